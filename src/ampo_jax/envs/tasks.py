@@ -1,0 +1,285 @@
+"""The paper's environments: observations, rewards, termination and start states.
+
+Observations, rewards and termination follow the Gym MuJoCo (v2) tasks that MBPO and AMPO use, with
+MBPO's truncated observations for ant (27-d) and humanoid (45-d). Model files are Brax's MJX-ready
+assets (one collision-trimmed MuJoCo XML per robot), except the fixed swimmer, which is ours
+(``assets/fixed_swimmer.xml``). Every env computes ``terminated`` from its physics state in
+``_terminated`` and, separately, from observations in ``termination_fn``; the tests check that the
+two agree on real transitions.
+
+Deviations from Gym, all deliberate:
+- heights (``obs[0]`` of hopper and walker2d) are the torso's world z, as in Gym; Brax's XMLs drop
+  the joint ``ref`` that made ``qpos[1]`` the height, so we add the torso's rest height back;
+- ant and humanoid have no contact cost: in the mujoco-py 2.x that MBPO and AMPO ran on, ``cfrc_ext``
+  was always zero, so their contact cost was zero too;
+- humanoid's forward reward uses the centre of mass after the step (Gym reads it one physics
+  sub-step stale).
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from ampo_jax.envs.base import MjxEnv, SolverOptions
+
+
+def _brax_asset(filename: str) -> str:
+    import brax.envs
+
+    return os.path.join(os.path.dirname(brax.envs.__file__), "assets", filename)
+
+
+def _our_asset(filename: str) -> str:
+    return str(importlib.resources.files("ampo_jax.envs") / "assets" / filename)
+
+
+def _all_finite(x: jax.Array) -> jax.Array:
+    return jnp.all(jnp.isfinite(x), axis=-1)
+
+
+class _PlanarWalker(MjxEnv):
+    """Shared by hopper and walker2d: root joints (x slide, z slide, y hinge) then limb hinges.
+
+    obs = [torso height, qpos[2:], clip(qvel, -10, 10)].
+    reward = forward velocity + healthy bonus - ctrl_cost_weight * |ctrl|^2.
+    """
+
+    xml = ""
+    healthy_reward = 1.0
+    ctrl_cost_weight = 1e-3
+    reset_noise_scale = 5e-3
+    velocity_clip = 10.0
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = mujoco.MjModel.from_xml_path(_brax_asset(self.xml))
+        self._torso_rest_z = float(model.body("torso").pos[2])  # world z of the torso when qpos[1] = 0
+        super().__init__(model, n_frames=4, episode_length=episode_length, solver=solver)
+
+    def _start_qpos_qvel(self, key):
+        return self._noisy_start(key, self.reset_noise_scale, self.reset_noise_scale)
+
+    def _height(self, data):
+        return data.qpos[1] + self._torso_rest_z
+
+    def _observed_qvel(self, data):
+        return jnp.clip(data.qvel, -self.velocity_clip, self.velocity_clip)
+
+    def _obs(self, data):
+        return jnp.concatenate([self._height(data)[None], data.qpos[2:], self._observed_qvel(data)])
+
+    def _reward(self, data0, data1, ctrl):
+        forward = (data1.qpos[0] - data0.qpos[0]) / self.dt
+        return forward + self.healthy_reward - self.ctrl_cost_weight * jnp.sum(jnp.square(ctrl))
+
+
+class Hopper(_PlanarWalker):
+    """Hopper (11-d obs, 3-d action). Gym's rule: healthy iff the state is finite, all of
+    ``[qpos[2:], qvel]`` are inside (-100, 100), height > 0.7 and |pitch| < 0.2. Velocities enter as
+    observed (clipped to +-10), so that the rule is a function of the observation."""
+
+    name = "hopper"
+    xml = "hopper.xml"
+
+    def _terminated(self, data):
+        qvel = self._observed_qvel(data)
+        state = jnp.concatenate([data.qpos[2:], qvel])
+        healthy = (
+            jnp.all(jnp.isfinite(data.qpos[1:])) & jnp.all(jnp.isfinite(qvel))
+            & jnp.all(jnp.abs(state) < 100.0)
+            & (self._height(data) > 0.7)
+            & (jnp.abs(data.qpos[2]) < 0.2)
+        )
+        return jnp.logical_not(healthy)
+
+    def termination_fn(self, next_obs):
+        height, angle = next_obs[..., 0], next_obs[..., 1]
+        healthy = (
+            _all_finite(next_obs)
+            & jnp.all(jnp.abs(next_obs[..., 1:]) < 100.0, axis=-1)
+            & (height > 0.7)
+            & (jnp.abs(angle) < 0.2)
+        )
+        return jnp.logical_not(healthy)
+
+
+class Walker2d(_PlanarWalker):
+    """Walker2d (17-d obs, 6-d action). Gym's rule: healthy iff 0.8 < height < 2 and -1 < pitch < 1
+    (a non-finite height or pitch fails the comparisons and so terminates)."""
+
+    name = "walker2d"
+    xml = "walker2d.xml"
+
+    def _terminated(self, data):
+        height, angle = self._height(data), data.qpos[2]
+        healthy = (height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0)
+        return jnp.logical_not(healthy)
+
+    def termination_fn(self, next_obs):
+        height, angle = next_obs[..., 0], next_obs[..., 1]
+        healthy = (height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0)
+        return jnp.logical_not(healthy)
+
+
+class HalfCheetah(MjxEnv):
+    """HalfCheetah (17-d obs, 6-d action): obs = [qpos[1:], qvel]; reward = forward velocity -
+    0.1 |ctrl|^2; never terminates."""
+
+    name = "halfcheetah"
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = mujoco.MjModel.from_xml_path(_brax_asset("half_cheetah.xml"))
+        super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
+
+    def _start_qpos_qvel(self, key):
+        return self._noisy_start(key, 0.1, 0.1, qvel_normal=True)
+
+    def _obs(self, data):
+        return jnp.concatenate([data.qpos[1:], data.qvel])
+
+    def _reward(self, data0, data1, ctrl):
+        forward = (data1.qpos[0] - data0.qpos[0]) / self.dt
+        return forward - 0.1 * jnp.sum(jnp.square(ctrl))
+
+    def _terminated(self, data):
+        return jnp.zeros((), bool)
+
+    def termination_fn(self, next_obs):
+        return jnp.zeros(next_obs.shape[:-1], bool)
+
+
+class Ant(MjxEnv):
+    """Ant with MBPO's truncated 27-d obs = [qpos[2:], qvel] (no contact forces), 8-d action.
+    reward = forward velocity + 1 - 0.5 |ctrl|^2. Gym's rule: healthy iff the state is finite and
+    0.2 <= torso z <= 1.0 (``qpos[2]``, also ``obs[0]``)."""
+
+    name = "ant"
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = mujoco.MjModel.from_xml_path(_brax_asset("ant.xml"))
+        super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
+
+    def _start_qpos_qvel(self, key):
+        return self._noisy_start(key, 0.1, 0.1, qvel_normal=True)
+
+    def _obs(self, data):
+        return jnp.concatenate([data.qpos[2:], data.qvel])
+
+    def _reward(self, data0, data1, ctrl):
+        forward = (data1.qpos[0] - data0.qpos[0]) / self.dt
+        return forward + 1.0 - 0.5 * jnp.sum(jnp.square(ctrl))
+
+    def _terminated(self, data):
+        z = data.qpos[2]
+        finite = jnp.all(jnp.isfinite(data.qpos[2:])) & jnp.all(jnp.isfinite(data.qvel))
+        return jnp.logical_not(finite & (z >= 0.2) & (z <= 1.0))
+
+    def termination_fn(self, next_obs):
+        z = next_obs[..., 0]
+        return jnp.logical_not(_all_finite(next_obs) & (z >= 0.2) & (z <= 1.0))
+
+
+class Humanoid(MjxEnv):
+    """Humanoid with MBPO's truncated 45-d obs = [qpos[2:], qvel], 17-d action.
+    reward = 1.25 * centre-of-mass x velocity + 5 - 0.1 |ctrl|^2. Gym's rule: terminated iff
+    torso z (``qpos[2]`` = ``obs[0]``) < 1 or > 2."""
+
+    name = "humanoid"
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = mujoco.MjModel.from_xml_path(_brax_asset("humanoid.xml"))
+        super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
+
+    def _start_qpos_qvel(self, key):
+        return self._noisy_start(key, 0.01, 0.01)
+
+    def _obs(self, data):
+        return jnp.concatenate([data.qpos[2:], data.qvel])
+
+    def _com_x(self, data):
+        data = mjx.com_pos(self.sys, mjx.kinematics(self.sys, data))
+        return data.subtree_com[1, 0]  # body 1 is the root: its subtree is the whole robot
+
+    def _reward(self, data0, data1, ctrl):
+        forward = (self._com_x(data1) - self._com_x(data0)) / self.dt
+        return 1.25 * forward + 5.0 - 0.1 * jnp.sum(jnp.square(ctrl))
+
+    def _terminated(self, data):
+        z = data.qpos[2]
+        return (z < 1.0) | (z > 2.0)
+
+    def termination_fn(self, next_obs):
+        z = next_obs[..., 0]
+        return (z < 1.0) | (z > 2.0)
+
+
+class InvertedPendulum(MjxEnv):
+    """InvertedPendulum (4-d obs = [qpos, qvel], 1-d action scaled to the +-3 ctrlrange); reward 1
+    per step. Gym's rule: healthy iff the obs is finite and |pole angle| <= 0.2."""
+
+    name = "inverted_pendulum"
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = mujoco.MjModel.from_xml_path(_brax_asset("inverted_pendulum.xml"))
+        super().__init__(model, n_frames=2, episode_length=episode_length, solver=solver)
+
+    def _start_qpos_qvel(self, key):
+        return self._noisy_start(key, 0.01, 0.01)
+
+    def _obs(self, data):
+        return jnp.concatenate([data.qpos, data.qvel])
+
+    def _reward(self, data0, data1, ctrl):
+        return jnp.ones((), jnp.float32)
+
+    def _terminated(self, data):
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        return jnp.logical_not(finite & (jnp.abs(data.qpos[1]) <= 0.2))
+
+    def termination_fn(self, next_obs):
+        return jnp.logical_not(_all_finite(next_obs) & (jnp.abs(next_obs[..., 1]) <= 0.2))
+
+
+class FixedSwimmer(MjxEnv):
+    """The fixed swimmer of the MBBL benchmark (see ``assets/fixed_swimmer.xml``): three unit capsules
+    in a viscous medium, root hinge at the middle of the chain, two actuated hinges.
+    obs = [qpos[2:] (3 hinge angles), qvel (5)]; reward = x-velocity of the front tip site over the
+    step - 1e-4 |ctrl|^2; never terminates."""
+
+    name = "swimmer"
+    ctrl_cost_weight = 1e-4
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = mujoco.MjModel.from_xml_path(_our_asset("fixed_swimmer.xml"))
+        self._tip = int(model.site("tip").id)
+        super().__init__(model, n_frames=4, episode_length=episode_length, solver=solver)
+
+    def _start_qpos_qvel(self, key):
+        return self._noisy_start(key, 0.1, 0.1)
+
+    def _obs(self, data):
+        return jnp.concatenate([data.qpos[2:], data.qvel])
+
+    def tip_x(self, data):
+        return mjx.kinematics(self.sys, data).site_xpos[self._tip, 0]
+
+    def _reward(self, data0, data1, ctrl):
+        forward = (self.tip_x(data1) - self.tip_x(data0)) / self.dt
+        return forward - self.ctrl_cost_weight * jnp.sum(jnp.square(ctrl))
+
+    def _terminated(self, data):
+        return jnp.zeros((), bool)
+
+    def termination_fn(self, next_obs):
+        return jnp.zeros(next_obs.shape[:-1], bool)
+
+
+__all__ = [
+    "Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid", "InvertedPendulum", "FixedSwimmer",
+    "SolverOptions",
+]
