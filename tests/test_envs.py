@@ -1,0 +1,326 @@
+"""Properties of the MJX environments: shapes, determinism, batching, auto-reset and termination."""
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from ampo_jax import envs
+from rollout_utils import mixed_biases, random_policy_rollout
+
+# (obs_dim, act_dim) from PAPER_SETTINGS' environment table.
+DIMS = {
+    "inverted_pendulum": (4, 1),
+    "swimmer": (8, 2),
+    "hopper": (11, 3),
+    "walker2d": (17, 6),
+    "ant": (27, 8),
+    "halfcheetah": (17, 6),
+    "humanoid": (45, 17),
+}
+TERMINATING = ("inverted_pendulum", "hopper", "walker2d", "ant", "humanoid")
+N_ENVS, N_STEPS = 64, 48  # 3072 transitions per env, half random, half random with a bias
+
+
+@functools.lru_cache(maxsize=None)
+def make(name, episode_length=1000):
+    return envs.make(name, episode_length=episode_length)
+
+
+def test_registry_covers_the_paper_envs():
+    assert set(envs.ENV_NAMES) == set(DIMS)
+
+
+def test_unknown_env_name_lists_valid_names():
+    with pytest.raises(ValueError) as err:
+        envs.make("hoper")
+    message = str(err.value)
+    assert "'hoper'" in message
+    for name in DIMS:
+        assert name in message
+
+
+def test_non_positive_episode_length_is_refused():
+    with pytest.raises(ValueError, match="episode_length"):
+        envs.make("hopper", episode_length=0)
+
+
+@pytest.mark.parametrize("name", sorted(DIMS))
+def test_spec_and_shapes(name):
+    env = make(name)
+    obs_dim, act_dim = DIMS[name]
+    assert (env.spec.obs_dim, env.spec.act_dim) == (obs_dim, act_dim)
+    assert env.spec.episode_length == 1000
+    assert (env.spec.action_low, env.spec.action_high) == (-1.0, 1.0)
+    state = env.reset(jax.random.key(0))
+    chex.assert_shape([state.obs, state.next_obs], (obs_dim,))
+    chex.assert_shape([state.reward, state.terminated, state.truncated, state.t], ())
+    state = env.step(state, jnp.zeros(act_dim))
+    chex.assert_shape([state.obs, state.next_obs], (obs_dim,))
+    assert state.terminated.dtype == jnp.bool_ and state.truncated.dtype == jnp.bool_
+    assert np.isfinite(np.asarray(state.obs)).all()
+
+
+def test_action_of_wrong_shape_fails_at_trace_time_naming_the_expected_shape():
+    env = make("hopper")
+    state = env.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match=r"action must have shape \(3,\).*got \(2,\)"):
+        env.step(state, jnp.zeros(2))
+    with pytest.raises(ValueError, match=r"got \(4, 3\)"):
+        jax.jit(env.step)(state, jnp.zeros((4, 3)))  # batched actions need vmap
+
+
+def test_reset_is_deterministic_in_its_key():
+    env = make("hopper")
+    a, b = env.reset(jax.random.key(3)), env.reset(jax.random.key(3))
+    chex.assert_trees_all_equal(a, b)
+    c = env.reset(jax.random.key(4))
+    assert not np.allclose(a.obs, c.obs)
+    assert not np.allclose(a.data.qvel, c.data.qvel)
+
+
+@pytest.mark.parametrize("name", ["hopper", "swimmer"])
+def test_vmapped_stepping_equals_sequential_stepping(name):
+    env = make(name)
+    n, steps = 4, 5
+    keys = jax.random.split(jax.random.key(7), n)
+    actions = jax.random.uniform(jax.random.key(8), (steps, n, env.spec.act_dim), minval=-1, maxval=1)
+    batched = jax.vmap(env.reset)(keys)
+    for t in range(steps):
+        batched = jax.vmap(env.step)(batched, actions[t])
+    for i in range(n):
+        single = env.reset(keys[i])
+        for t in range(steps):
+            single = env.step(single, actions[t, i])
+        one = jax.tree.map(lambda x: x[i], batched)
+        chex.assert_trees_all_close(one.obs, single.obs, atol=1e-5, rtol=1e-5)
+        chex.assert_trees_all_close(one.reward, single.reward, atol=1e-4, rtol=1e-5)
+        assert bool(one.terminated) == bool(single.terminated)
+
+
+@functools.lru_cache(maxsize=None)
+def real_transitions(name):
+    """3072 real transitions of ``name`` under random and biased-random policies (host arrays)."""
+    env = make(name)
+    rollout = jax.jit(lambda k, b: random_policy_rollout(env, k, b, N_STEPS))
+    traj = rollout(jax.random.key(1), mixed_biases(N_ENVS, env.spec.act_dim))
+    return jax.tree.map(np.asarray, traj.replace(data=None, key=None))
+
+
+@pytest.mark.parametrize("name", sorted(DIMS))
+def test_termination_fn_matches_env_terminated_on_real_transitions(name):
+    env = make(name)
+    traj = real_transitions(name)
+    assert traj.terminated.size >= 2000
+    predicted = np.asarray(env.termination_fn(jnp.asarray(traj.next_obs)))
+    assert predicted.shape == traj.terminated.shape
+    disagreements = int((predicted != traj.terminated).sum())
+    assert disagreements == 0
+    if name in TERMINATING:
+        assert traj.terminated.sum() >= 10, "the policies must reach terminal states"
+    else:
+        assert not traj.terminated.any()
+
+
+@pytest.mark.parametrize("name", TERMINATING)
+def test_true_next_obs_is_kept_across_auto_reset(name):
+    env = make(name)
+    traj = real_transitions(name)
+    t_idx, e_idx = np.nonzero(traj.terminated)
+    # A terminal step's next_obs is the fallen state; obs is the fresh episode's first observation.
+    assert np.all(env.termination_fn(jnp.asarray(traj.next_obs[t_idx, e_idx])))
+    assert not np.any(env.termination_fn(jnp.asarray(traj.obs[t_idx, e_idx])))
+    assert np.all(traj.t[t_idx, e_idx] == 0)
+    assert not np.allclose(traj.obs[t_idx, e_idx], traj.next_obs[t_idx, e_idx])
+    # Non-terminal steps continue the episode: obs == next_obs.
+    alive = ~traj.terminated & ~traj.truncated
+    np.testing.assert_array_equal(traj.obs[alive], traj.next_obs[alive])
+
+
+def test_truncation_keeps_true_next_obs_and_is_not_termination():
+    """At the time limit the slot resets, but next_obs equals the un-reset continuation."""
+    short, long = make("halfcheetah", episode_length=5), make("halfcheetah")
+    key = jax.random.key(11)
+    actions = jax.random.uniform(jax.random.key(12), (7, 6), minval=-1, maxval=1)
+    s_short, s_long = short.reset(key), long.reset(key)
+    for t in range(7):
+        s_short, s_long = short.step(s_short, actions[t]), long.step(s_long, actions[t])
+        if t < 4:
+            np.testing.assert_allclose(s_short.obs, s_long.obs, atol=1e-6)
+        if t == 4:  # the 5th step hits the limit
+            assert bool(s_short.truncated) and not bool(s_short.terminated)
+            assert int(s_short.t) == 0
+            np.testing.assert_allclose(s_short.next_obs, s_long.next_obs, atol=1e-6)
+            assert not np.allclose(s_short.obs, s_long.obs)
+        else:
+            assert not bool(s_short.truncated)
+    assert not bool(s_long.truncated)
+
+
+def test_auto_reset_draws_a_fresh_start_state_each_episode():
+    env = make("inverted_pendulum", episode_length=3)
+    state = env.reset(jax.random.key(5))
+    starts = [np.asarray(state.obs)]
+    for _ in range(6):
+        for _ in range(3):
+            state = env.step(state, jnp.zeros(1))
+        starts.append(np.asarray(state.obs))
+    starts = np.stack(starts)
+    distances = np.abs(starts[:, None] - starts[None]).sum(-1) + np.eye(len(starts))
+    assert distances.min() > 1e-4, "every episode must start from its own random state"
+    assert np.abs(starts).max() <= 0.01 + 1e-6  # inside the reset noise U(-0.01, 0.01)
+
+
+# --- termination boundaries: strict or not, both code paths must agree ----------------------------
+
+# env -> (qpos index of the checked quantity, boundary values in qpos units, obs index)
+BOUNDARIES = {
+    "hopper": [(1, [0.7 - 1.25], 0), (2, [-0.2, 0.2], 1)],
+    "walker2d": [(1, [0.8 - 1.25, 2.0 - 1.25], 0), (2, [-1.0, 1.0], 1)],
+    "ant": [(2, [0.2, 1.0], 0)],
+    "humanoid": [(2, [1.0, 2.0], 0)],
+    "inverted_pendulum": [(1, [-0.2, 0.2], 1)],
+}
+
+
+@pytest.mark.parametrize("name", sorted(BOUNDARIES))
+def test_termination_paths_agree_at_the_boundaries(name):
+    """Sweep each terminating quantity across its boundary in float32 ulps: the physics-state rule and
+    ``termination_fn`` on the resulting observation must give the same verdict at every value."""
+    env = make(name)
+    base = env.reset(jax.random.key(0)).data
+    values, indices = [], []
+    for qpos_index, bounds, _ in BOUNDARIES[name]:
+        for b in bounds:
+            b32 = np.float32(b)
+            ulps = np.arange(-4, 5)
+            sweep = b32 + ulps * np.spacing(b32)
+            values.append(sweep.astype(np.float32))
+            indices.append(np.full(len(sweep), qpos_index))
+    values, indices = np.concatenate(values), np.concatenate(indices)
+
+    def verdicts(index, value):
+        data = base.replace(qpos=base.qpos.at[index].set(value))
+        return env._terminated(data), env.termination_fn(env._obs(data))
+
+    from_state, from_obs = jax.jit(jax.vmap(verdicts))(jnp.asarray(indices), jnp.asarray(values))
+    np.testing.assert_array_equal(np.asarray(from_state), np.asarray(from_obs))
+    assert from_state.any() and not from_state.all()  # the sweep really crosses the boundary
+
+
+@pytest.mark.parametrize(
+    "name, obs_index, value, terminated",
+    [
+        ("hopper", 0, 0.7, True),  # healthy needs height > 0.7
+        ("hopper", 1, 0.2, True),  # and |angle| < 0.2
+        ("hopper", 1, 0.1999, False),
+        ("walker2d", 0, 0.8, True),  # healthy needs 0.8 < height < 2
+        ("walker2d", 0, 2.0, True),
+        ("walker2d", 1, -1.0, True),  # and -1 < angle < 1
+        ("ant", 0, 0.2, False),  # healthy allows 0.2 <= z <= 1
+        ("ant", 0, 1.0, False),
+        ("ant", 0, 1.0001, True),
+        ("humanoid", 0, 1.0, False),  # terminated iff z < 1 or z > 2
+        ("humanoid", 0, 2.0, False),
+        ("humanoid", 0, 0.9999, True),
+        ("inverted_pendulum", 1, 0.2, False),  # healthy allows |angle| <= 0.2
+        ("inverted_pendulum", 1, 0.2001, True),
+    ],
+)
+def test_termination_fn_follows_the_paper_table_at_the_boundary(name, obs_index, value, terminated):
+    env = make(name)
+    obs = np.asarray(env.reset(jax.random.key(0)).obs).copy()
+    obs[obs_index] = value
+    assert bool(env.termination_fn(jnp.asarray(obs))) is terminated
+
+
+@pytest.mark.parametrize("name, nan_terminates", [
+    ("hopper", True), ("ant", True), ("inverted_pendulum", True), ("walker2d", False),
+    ("humanoid", False), ("halfcheetah", False), ("swimmer", False)])
+def test_non_finite_observation_terminates_where_the_env_checks_finiteness(name, nan_terminates):
+    env = make(name)
+    obs = np.asarray(env.reset(jax.random.key(0)).obs).copy()
+    obs[-1] = np.nan  # a velocity: no height or angle comparison sees it
+    assert bool(env.termination_fn(jnp.asarray(obs))) is nan_terminates
+
+
+def test_termination_fn_is_batched_over_leading_axes():
+    env = make("hopper")
+    obs = jnp.tile(env.reset(jax.random.key(0)).obs, (3, 5, 1))
+    obs = obs.at[1, 2, 0].set(0.1)
+    done = env.termination_fn(obs)
+    assert done.shape == (3, 5)
+    assert int(done.sum()) == 1 and bool(done[1, 2])
+
+
+# --- the fixed swimmer ----------------------------------------------------------------------------
+
+def test_fixed_swimmer_geometry_root_at_middle_and_tip_at_front():
+    env = make("swimmer")
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    ends = []
+    for g in range(m.ngeom):
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            axis = d.geom_xmat[g].reshape(3, 3)[:, 2]
+            half = m.geom_size[g, 1]
+            ends.append(sorted([d.geom_xpos[g, 0] - half * axis[0], d.geom_xpos[g, 0] + half * axis[0]]))
+    ends = np.array(sorted(ends))
+    np.testing.assert_allclose(ends, [[-1.5, -0.5], [-0.5, 0.5], [0.5, 1.5]], atol=1e-9)  # 3 x length 1
+    root = m.joint("root")
+    assert m.jnt_type[root.id] == mujoco.mjtJoint.mjJNT_HINGE
+    np.testing.assert_allclose(d.xanchor[root.id], [0, 0, 0], atol=1e-12)  # middle of the chain
+    np.testing.assert_allclose(d.site_xpos[m.site("tip").id], [1.5, 0, 0], atol=1e-12)  # front tip
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and m.opt.timestep == 0.01
+    assert (m.opt.viscosity, m.opt.density) == (0.1, 4000.0)
+    np.testing.assert_allclose(m.actuator_gear[:, 0], [150, 150])
+    assert env.n_frames == 4
+
+
+def test_fixed_swimmer_reward_is_tip_x_velocity_minus_ctrl_cost():
+    """Recompute the tip's x position with MuJoCo's C kinematics from the MJX states' qpos."""
+    env = make("swimmer")
+    m, d = env.mj_model, mujoco.MjData(env.mj_model)
+    tip = m.site("tip").id
+
+    def tip_x(qpos):
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[tip, 0]
+
+    state = env.reset(jax.random.key(2))
+    actions = np.asarray(jax.random.uniform(jax.random.key(3), (20, 2), minval=-1, maxval=1))
+    for a in actions:
+        before = np.asarray(state.data.qpos, np.float64)
+        state = env.step(state, jnp.asarray(a))
+        after = np.asarray(state.data.qpos, np.float64)
+        expected = (tip_x(after) - tip_x(before)) / env.dt - 1e-4 * np.sum(a**2)
+        np.testing.assert_allclose(float(state.reward), expected, rtol=1e-4, atol=1e-4)
+    assert abs(float(state.reward)) > 1e-3  # the swimmer actually moves
+
+
+def test_fixed_swimmer_mjx_matches_mujoco_c_physics():
+    """RK4 and the viscous medium as simulated by MJX equal MuJoCo's C implementation."""
+    env = make("swimmer")
+    m, d = env.mj_model, mujoco.MjData(env.mj_model)
+    state = env.reset(jax.random.key(4))
+    d.qpos[:], d.qvel[:] = np.asarray(state.data.qpos), np.asarray(state.data.qvel)
+    actions = np.asarray(jax.random.uniform(jax.random.key(5), (10, 2), minval=-1, maxval=1))
+    for a in actions:
+        state = env.step(state, jnp.asarray(a))
+        d.ctrl[:] = a
+        mujoco.mj_step(m, d, nstep=env.n_frames)
+    np.testing.assert_allclose(np.asarray(state.data.qpos), d.qpos, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(state.data.qvel), d.qvel, atol=2e-2)
+
+
+def test_action_is_scaled_onto_the_ctrlrange():
+    env = make("inverted_pendulum")  # ctrlrange [-3, 3]
+    np.testing.assert_allclose(env.action_to_ctrl(jnp.array([1.0])), [3.0])
+    np.testing.assert_allclose(env.action_to_ctrl(jnp.array([-0.5])), [-1.5])
+    np.testing.assert_allclose(env.action_to_ctrl(jnp.array([7.0])), [3.0])  # clipped to [-1, 1]
