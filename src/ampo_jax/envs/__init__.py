@@ -13,10 +13,11 @@ from typing import Optional
 from ampo_jax.envs.base import EnvSpec, EnvState, MjxEnv, SolverOptions
 from ampo_jax.envs import tasks
 
-# Solver settings for CPU speed. The XML defaults (Newton, 4-8 iterations, 50 line-search iterations,
-# implicit Euler damping) are 2-10x slower on CPU; one Newton iteration with 4 line-search iterations
-# keeps random-policy returns and trajectories close to the defaults (README, "Solver tuning").
-TUNED = SolverOptions(solver="newton", iterations=1, ls_iterations=4, eulerdamp=False)
+# Solver settings for CPU speed: one Newton iteration with 4 line-search iterations instead of the
+# model files' 4-8 iterations and 50 line-search iterations (2-7x more steps/s at batch 128). Implicit
+# Euler damping stays on: turning it off bought no speed here but changed s' - s by 4-7% on
+# inverted_pendulum and halfcheetah (README, "Solver tuning", has the measurements).
+TUNED = SolverOptions(solver="newton", iterations=1, ls_iterations=4)
 XML_DEFAULTS = SolverOptions()
 
 # name -> (env class, solver options used by default)

@@ -17,14 +17,18 @@ Conventions (the same for every env):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import mujoco
 from flax import struct
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" without a GPU
+    from mujoco import mjx
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,474 @@
+"""Bootstrapped ensemble of probabilistic MLPs: the dynamics model that MBPO and AMPO share.
+
+Each of E members maps standardized ``x = [s, a]`` to a diagonal Gaussian over the targets
+``y = [r, s' - s]`` (reward first). The network is split into
+
+- ``features``: the hidden layers (4 x 200, swish), ``x -> h: [E, B, 200]``. AMPO's adaptation
+  replaces this subtree (``ModelParams.features``) and nothing else;
+- ``decoder``: one linear layer ``h -> (mean, raw log-variance)``, then the soft bounds with the
+  learned ``max_logvar`` / ``min_logvar``, which belong to the decoder subtree.
+
+The model is exactly ``decode(params.decoder, features(params.features, x))``. All E members live in
+stacked weight arrays ``w: [E, in, out]`` and are evaluated with one batched matmul per layer.
+
+Components follow the optax style: pure functions of pytrees (``init``, ``train``, ``step``), with
+the numbers of DESIGN.md section 5 in ``DynamicsConfig``. ``train`` is jittable with the config as a
+static argument (``jax.jit(train, static_argnames="config")``); buffer capacity is static, the fill
+level ``size`` is a traced int, so the buffer filling up never recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+# ----------------------------------------------------------------------------------------------
+# Config, data, state
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsConfig:
+    """Every number of the dynamics model (DESIGN.md section 5). Frozen and hashable: a static arg."""
+
+    ensemble_size: int = 7
+    num_elites: int = 5
+    hidden_sizes: tuple[int, ...] = (200, 200, 200, 200)  # swish after each; the last is the feature
+    # L2 decay c * sum(W^2) / 2 per layer: the hidden layers, then the output (decoder) layer.
+    weight_decays: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+    learning_rate: float = 1e-3  # Adam
+    batch_size: int = 256
+    holdout_ratio: float = 0.2  # holdout = min(floor(holdout_ratio * size), max_holdout)
+    max_holdout: int = 5000
+    improvement_threshold: float = 0.01  # a member improved if its holdout MSE fell by > 1% relative
+    patience: int = 5  # stop when no member improved for more than `patience` consecutive passes
+    max_passes: int = 1000  # safety cap on passes per training (the reference code has none)
+    # Inputs standardized by the training inputs' mean/std; a dim with std < floor gets std 1 (the
+    # reference code's rule with floor 1e-12; 1e-6 keeps float32 noise in a constant dim from being
+    # magnified by 1e6).
+    input_std_floor: float = 1e-6
+    init_max_logvar: float = 0.5
+    init_min_logvar: float = -10.0
+    logvar_bound_coef: float = 0.01  # loss += coef * (sum max_logvar - sum min_logvar)
+    history_length: int = 0  # > 0: metrics carry the per-pass holdout MSE [history_length, E]
+
+    def __post_init__(self):
+        if len(self.weight_decays) != len(self.hidden_sizes) + 1:
+            raise ValueError("weight_decays needs one coefficient per hidden layer plus the output layer")
+        if not 0 < self.num_elites <= self.ensemble_size:
+            raise ValueError("need 0 < num_elites <= ensemble_size")
+
+
+class Transitions(NamedTuple):
+    """A fixed-capacity buffer of real transitions; only the first ``size`` rows are valid.
+
+    obs: [N, obs_dim], act: [N, act_dim], reward: [N], next_obs: [N, obs_dim]. Any pytree (or
+    mapping) with these four fields is accepted by ``train``; other fields are ignored.
+    """
+
+    obs: jax.Array
+    act: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+
+
+class Normalizer(struct.PyTreeNode):
+    """Input standardization ``(x - mean) / std``; mean, std: [obs_dim + act_dim]."""
+
+    mean: jax.Array
+    std: jax.Array
+
+
+class ModelParams(struct.PyTreeNode):
+    """features: tuple of {"w": [E, in, out], "b": [E, out]} per hidden layer.
+    decoder: {"w": [E, hidden, 2 * D], "b": [E, 2 * D], "max_logvar": [D], "min_logvar": [D]},
+    D = 1 + obs_dim. The log-variance bounds are shared by all members (as in the reference code:
+    one penalty term, and they are not part of the per-member best-weights snapshots)."""
+
+    features: tuple
+    decoder: dict
+
+
+class ModelState(struct.PyTreeNode):
+    """params, Adam state (persists across trainings: warm start), input normalizer, elites [K]."""
+
+    params: ModelParams
+    opt_state: Any
+    normalizer: Normalizer
+    elites: jax.Array
+
+
+_MEMBER_KEYS = ("w", "b")  # decoder leaves with a leading ensemble axis (the bounds have none)
+
+
+def _optimizer(config: DynamicsConfig) -> optax.GradientTransformation:
+    return optax.adam(config.learning_rate)
+
+
+def init(key: jax.Array, obs_dim: int, act_dim: int, config: DynamicsConfig = DynamicsConfig()) -> ModelState:
+    """Fresh ensemble. Weights ~ truncated normal, std 1 / (2 sqrt(fan_in)), biases 0 (reference code)."""
+    E, in_dim, out_dim = config.ensemble_size, obs_dim + act_dim, 1 + obs_dim
+    sizes = (in_dim,) + tuple(config.hidden_sizes) + (2 * out_dim,)
+    keys = jax.random.split(key, len(sizes) - 1)
+    layers = []
+    for k, n_in, n_out in zip(keys, sizes[:-1], sizes[1:]):
+        w = jax.random.truncated_normal(k, -2.0, 2.0, (E, n_in, n_out)) / (2.0 * math.sqrt(n_in))
+        layers.append({"w": w, "b": jnp.zeros((E, n_out))})
+    decoder = dict(layers[-1])
+    # dtype given explicitly: a weakly typed leaf would make the first train call compile twice.
+    decoder["max_logvar"] = jnp.full((out_dim,), config.init_max_logvar, jnp.float32)
+    decoder["min_logvar"] = jnp.full((out_dim,), config.init_min_logvar, jnp.float32)
+    params = ModelParams(features=tuple(layers[:-1]), decoder=decoder)
+    return ModelState(
+        params=params,
+        opt_state=_optimizer(config).init(params),
+        normalizer=Normalizer(mean=jnp.zeros((in_dim,), jnp.float32), std=jnp.ones((in_dim,), jnp.float32)),
+        elites=jnp.arange(config.num_elites, dtype=jnp.int32),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# The network and the paper's equations
+# ----------------------------------------------------------------------------------------------
+
+
+def features(feature_params, x: jax.Array) -> jax.Array:
+    """Hidden layers: x [B, in] (same inputs for every member) or [E, B, in] -> h [E, B, hidden[-1]].
+
+    ``feature_params`` is ``ModelParams.features`` (a whole ``ModelParams`` is also accepted).
+    """
+    if isinstance(feature_params, ModelParams):
+        feature_params = feature_params.features
+    h = x
+    for layer in feature_params:
+        spec = "bi,eio->ebo" if h.ndim == 2 else "ebi,eio->ebo"
+        h = jax.nn.swish(jnp.einsum(spec, h, layer["w"]) + layer["b"][:, None, :])
+    return h
+
+
+def soft_bound_logvar(raw: jax.Array, min_logvar: jax.Array, max_logvar: jax.Array) -> jax.Array:
+    """Soft log-variance bounds of PETS/MBPO; the result lies in (min, max + log1p(exp(min - max)))."""
+    # lv = max - softplus(max - raw);  lv = min + softplus(lv - min)
+    lv = max_logvar - jax.nn.softplus(max_logvar - raw)
+    return min_logvar + jax.nn.softplus(lv - min_logvar)
+
+
+def decode(decoder_params, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Output layer: h [E, B, hidden] -> (mean, logvar), each [E, B, D] over targets [r, s' - s].
+
+    ``decoder_params`` is ``ModelParams.decoder`` (a whole ``ModelParams`` is also accepted).
+    """
+    if isinstance(decoder_params, ModelParams):
+        decoder_params = decoder_params.decoder
+    out = jnp.einsum("ebi,eio->ebo", h, decoder_params["w"]) + decoder_params["b"][:, None, :]
+    mean, raw = jnp.split(out, 2, axis=-1)
+    return mean, soft_bound_logvar(raw, decoder_params["min_logvar"], decoder_params["max_logvar"])
+
+
+def apply(params: ModelParams, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The model: ``decode(features(x))``; x [B, in] or [E, B, in] standardized -> mean, logvar [E, B, D]."""
+    return decode(params.decoder, features(params.features, x))
+
+
+def gaussian_nll(mean: jax.Array, logvar: jax.Array, target: jax.Array) -> jax.Array:
+    """Elementwise Gaussian NLL without constants (PETS eq. / MBPO loss); same shape as the inputs."""
+    # nll = (mu - y)^2 * exp(-lv) + lv
+    return jnp.square(mean - target) * jnp.exp(-logvar) + logvar
+
+
+def weight_decay_loss(params: ModelParams, config: DynamicsConfig) -> jax.Array:
+    """L2 decay summed over members: sum_l c_l * sum(W_l^2) / 2 (weights only, as the reference code)."""
+    ws = [layer["w"] for layer in params.features] + [params.decoder["w"]]
+    return sum(c * 0.5 * jnp.sum(jnp.square(w)) for c, w in zip(config.weight_decays, ws))
+
+
+def logvar_bound_penalty(params: ModelParams, config: DynamicsConfig) -> jax.Array:
+    """Keeps the learned bounds tight: coef * (sum max_logvar - sum min_logvar)."""
+    d = params.decoder
+    return config.logvar_bound_coef * (jnp.sum(d["max_logvar"]) - jnp.sum(d["min_logvar"]))
+
+
+def model_loss(params: ModelParams, x: jax.Array, y: jax.Array, mask: jax.Array, config: DynamicsConfig):
+    """Training loss. x [E, B, in] standardized, y [E, B, D], mask [B] (valid rows).
+
+    Returns (total, nll [E]) with nll_e = masked mean over batch and dims of ``gaussian_nll`` and
+    total = sum_e nll_e + weight_decay_loss + logvar_bound_penalty (one sum: members stay independent).
+    """
+    mean, logvar = apply(params, x)
+    per_row = jnp.mean(gaussian_nll(mean, logvar, y), axis=-1)  # [E, B]
+    count = jnp.maximum(jnp.sum(mask), 1)
+    nll = jnp.sum(jnp.where(mask, per_row, 0.0), axis=-1) / count
+    total = jnp.sum(nll) + weight_decay_loss(params, config) + logvar_bound_penalty(params, config)
+    return total, nll
+
+
+# ----------------------------------------------------------------------------------------------
+# Data plumbing
+# ----------------------------------------------------------------------------------------------
+
+
+def _field(data, name):
+    return data[name] if isinstance(data, Mapping) else getattr(data, name)
+
+
+def model_inputs(obs: jax.Array, act: jax.Array) -> jax.Array:
+    """[..., obs_dim], [..., act_dim] -> x = [s, a]: [..., obs_dim + act_dim]."""
+    return jnp.concatenate([obs, act], axis=-1)
+
+
+def model_targets(obs: jax.Array, reward: jax.Array, next_obs: jax.Array) -> jax.Array:
+    """Targets y = [r, s' - s]: [..., 1 + obs_dim] (reward first)."""
+    return jnp.concatenate([reward[..., None], next_obs - obs], axis=-1)
+
+
+def normalize(normalizer: Normalizer, x: jax.Array) -> jax.Array:
+    return (x - normalizer.mean) / normalizer.std
+
+
+def _member_select(mask: jax.Array, new: ModelParams, old: ModelParams) -> ModelParams:
+    """Per member e: new if mask[e] else old. The shared log-variance bounds are taken from ``new``."""
+    pick = lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+    feats = jax.tree.map(pick, new.features, old.features)
+    dec = dict(new.decoder)
+    for k in _MEMBER_KEYS:
+        dec[k] = pick(new.decoder[k], old.decoder[k])
+    return ModelParams(features=feats, decoder=dec)
+
+
+def _gather_members(params: ModelParams, idx: jax.Array) -> ModelParams:
+    """Sub-ensemble params[idx] (idx [K]); the shared bounds are unchanged."""
+    dec = dict(params.decoder)
+    for k in _MEMBER_KEYS:
+        dec[k] = params.decoder[k][idx]
+    return ModelParams(features=jax.tree.map(lambda a: a[idx], params.features), decoder=dec)
+
+
+def _holdout_mse(params, xh, yh, mask_h):
+    """Per-member MSE of the mean prediction over valid holdout rows and all target dims: [E]."""
+    mean, _ = apply(params, xh)
+    per_row = jnp.mean(jnp.square(mean - yh), axis=-1)  # [E, H]
+    return jnp.sum(jnp.where(mask_h, per_row, 0.0), axis=-1) / jnp.maximum(jnp.sum(mask_h), 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+def bootstrap_indices(key: jax.Array, num_members: int, capacity: int, n_train) -> jax.Array:
+    """Each member's bootstrap: i.i.d. uniform draws from [0, n_train) with replacement, [E, capacity];
+    entries t < n_train form member e's bootstrap sample (n_train may be traced)."""
+    return jax.random.randint(key, (num_members, capacity), 0, n_train)
+
+
+
+def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig = DynamicsConfig()):
+    """Train on the first ``size`` rows of ``data`` until holdout early stopping (MBPO's procedure).
+
+    data: ``Transitions``-like, capacity N (static). size: int32 scalar, traced or not, 1 <= size <= N
+    (clipped into that range; pass it as a ``jnp.int32`` every time, since a Python int and an array
+    are different jit signatures).
+    1. A random permutation of [0, size) splits holdout (first n_hold = min(floor(ratio*size),
+       max_holdout)) from training rows (n_train = size - n_hold). Rows >= size are masked out with
+       ``where`` before any arithmetic, so they may hold garbage or NaN without effect.
+    2. The normalizer is refit on the training inputs; params and Adam state continue (warm start).
+    3. Each member draws its own bootstrap: n_train row indices with replacement.
+    4. A pass = ceil(n_train / batch) Adam steps; each member walks a fresh shuffle of its bootstrap
+       (the last minibatch is partial, masked). After each pass: holdout MSE per member; a member
+       improved if MSE < (1 - threshold) * its last improved MSE; stop when no member improved for
+       more than ``patience`` passes, or after ``max_passes``.
+    5. Each member's weights are restored to its pass with the lowest holdout MSE (the true minimum;
+       the reference code keeps the last pass that beat its snapshot by > 1%, which can be slightly
+       worse); the shared log-variance bounds and the Adam state keep their final values, as in the
+       reference code. Elites = the ``num_elites`` members with the lowest holdout MSE after restore.
+    Returns (state, metrics) with metrics: passes, grad_steps, stopped_early, n_train, n_holdout,
+    train_nll [E] (mean over the last pass), holdout_mse [E], elites [K], elite_holdout_mse
+    (mean over elites), and holdout_mse_history [history_length, E] if configured (NaN after the end).
+    """
+    E, K, bs = config.ensemble_size, config.num_elites, config.batch_size
+    if state.params.decoder["w"].shape[0] != E or state.elites.shape[0] != K:
+        raise ValueError("state was not initialized with this config (ensemble_size / num_elites)")
+    obs, act = _field(data, "obs"), _field(data, "act")
+    reward, next_obs = _field(data, "reward"), _field(data, "next_obs")
+    N = obs.shape[0]
+    H = min(config.max_holdout, N)  # static holdout slots; the first n_hold are used
+    size = jnp.clip(jnp.asarray(size, jnp.int32), 1, N)
+    n_hold = jnp.minimum(jnp.floor(size.astype(jnp.float32) * config.holdout_ratio).astype(jnp.int32),
+                         config.max_holdout)
+    n_hold = jnp.minimum(n_hold, size - 1)  # keep at least one training row
+    n_train = size - n_hold
+    k_perm, k_boot, k_loop = jax.random.split(key, 3)
+
+    # 1. split: valid rows first in random order (rows >= size get key 2 > any uniform draw).
+    ar = jnp.arange(N)
+    valid = ar < size
+    perm = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (N,)), 2.0))
+    rank = jnp.zeros((N,), jnp.int32).at[perm].set(ar.astype(jnp.int32))  # position of row i in perm
+    is_train = valid & (rank >= n_hold)
+
+    # 2. normalizer on training inputs; garbage rows are zeroed before they touch arithmetic.
+    x_raw = jnp.where(valid[:, None], model_inputs(obs, act), 0.0)
+    y_all = jnp.where(valid[:, None], model_targets(obs, reward, next_obs), 0.0)
+    w = is_train[:, None].astype(x_raw.dtype)
+    mean = jnp.sum(x_raw * w, axis=0) / n_train
+    std = jnp.sqrt(jnp.sum(jnp.square(x_raw - mean) * w, axis=0) / n_train)
+    std = jnp.where(std < config.input_std_floor, 1.0, std)
+    normalizer = Normalizer(mean=mean, std=std)
+    x_all = jnp.where(valid[:, None], normalize(normalizer, x_raw), 0.0)
+    hold_rows = perm[:H]
+    mask_h = jnp.arange(H) < n_hold
+    xh, yh = x_all[hold_rows], y_all[hold_rows]
+
+    # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
+    train_rows = perm[n_hold + bootstrap_indices(k_boot, E, N, n_train)]  # [E, N], all valid rows
+    num_batches = (n_train + bs - 1) // bs
+    opt = _optimizer(config)
+    grad_fn = jax.value_and_grad(model_loss, has_aux=True)
+    pos = jnp.arange(N)
+
+    def minibatch_step(b, carry):
+        params, opt_state, nll_sum, rows = carry
+        p = b * bs + jnp.arange(bs)
+        rows_b = rows[:, jnp.minimum(p, N - 1)]  # [E, bs]
+        (_, nll), grads = grad_fn(params, x_all[rows_b], y_all[rows_b], p < n_train, config)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, nll_sum + nll, rows
+
+    def one_pass(c):
+        key, k_shuf = jax.random.split(c["key"])
+        # 4. fresh shuffle of each member's bootstrap (only its first n_train entries are used).
+        order = jnp.argsort(jnp.where(pos < n_train, jax.random.uniform(k_shuf, (E, N)), 2.0), axis=-1)
+        rows = jnp.take_along_axis(train_rows, order, axis=-1)
+        params, opt_state, nll_sum, _ = jax.lax.fori_loop(
+            0, num_batches, minibatch_step, (c["params"], c["opt_state"], jnp.zeros((E,)), rows))
+        mse = _holdout_mse(params, xh, yh, mask_h)
+        improved = mse < (1.0 - config.improvement_threshold) * c["ref_mse"]
+        better = mse < c["best_mse"]
+        out = dict(
+            key=key, params=params, opt_state=opt_state,
+            best_params=_member_select(better, params, c["best_params"]),
+            best_mse=jnp.where(better, mse, c["best_mse"]),
+            ref_mse=jnp.where(improved, mse, c["ref_mse"]),
+            since=jnp.where(jnp.any(improved), 0, c["since"] + 1),
+            passes=c["passes"] + 1,
+            train_nll=nll_sum / num_batches,
+        )
+        if config.history_length > 0:
+            out["history"] = c["history"].at[c["passes"]].set(mse, mode="drop")
+        return out
+
+    def keep_going(c):
+        return (c["passes"] < config.max_passes) & (c["since"] <= config.patience)
+
+    inf = jnp.full((E,), jnp.inf)
+    carry = dict(
+        key=k_loop, params=state.params, opt_state=state.opt_state, best_params=state.params,
+        best_mse=inf, ref_mse=inf, since=jnp.zeros((), jnp.int32), passes=jnp.zeros((), jnp.int32),
+        train_nll=jnp.full((E,), jnp.nan),
+    )
+    if config.history_length > 0:
+        carry["history"] = jnp.full((config.history_length, E), jnp.nan)
+    c = jax.lax.while_loop(keep_going, one_pass, carry)
+
+    # 5. each member's best weights (a member that never had a finite holdout MSE keeps its warm-start
+    # weights); the shared log-variance bounds in best_params are the last pass's.
+    params = c["best_params"]
+    holdout_mse = _holdout_mse(params, xh, yh, mask_h)
+    elites = jnp.argsort(holdout_mse)[:K].astype(jnp.int32)
+    metrics = dict(
+        passes=c["passes"], grad_steps=c["passes"] * num_batches,
+        stopped_early=c["since"] > config.patience, n_train=n_train, n_holdout=n_hold,
+        train_nll=c["train_nll"], holdout_mse=holdout_mse, elites=elites,
+        elite_holdout_mse=jnp.mean(holdout_mse[elites]),
+    )
+    if config.history_length > 0:
+        metrics["holdout_mse_history"] = c["history"]
+    new_state = ModelState(params=params, opt_state=c["opt_state"], normalizer=normalizer, elites=elites)
+    return new_state, metrics
+
+
+# ----------------------------------------------------------------------------------------------
+# Prediction and model rollouts
+# ----------------------------------------------------------------------------------------------
+
+
+def predict_all(state: ModelState, obs: jax.Array, act: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """All members on all samples: obs [B, obs_dim], act [B, act_dim] -> mean, logvar [E, B, 1 + obs_dim]
+    in target space [r, s' - s]."""
+    return apply(state.params, normalize(state.normalizer, model_inputs(obs, act)))
+
+
+def _split_sample(obs, sample):
+    """sample [..., 1 + obs_dim] in target space -> (next_obs = obs + ds, reward = r)."""
+    return obs + sample[..., 1:], sample[..., 0]
+
+
+def step(state: ModelState, obs: jax.Array, act: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One stochastic model step, each sample through one uniformly random elite, computing only it.
+
+    obs [B, obs_dim], act [B, act_dim] -> next_obs [B, obs_dim], reward [B]; next = mean + std * noise.
+    The batch is randomly permuted and cut into K = num_elites equal groups, group j runs through
+    elite j in one batched matmul [K, B/K, in]. If K divides B every elite gets exactly B/K samples;
+    otherwise the batch is padded to the next multiple of K (shares then differ by at most the pad).
+    Each sample's elite is uniform over the elites (as with per-sample draws: ``step_all_members``).
+    """
+    B, K = obs.shape[0], state.elites.shape[0]
+    G = -(-B // K)
+    P = G * K
+    k_perm, k_noise = jax.random.split(key)
+    x = normalize(state.normalizer, model_inputs(obs, act))
+    x = jnp.pad(x, ((0, P - B), (0, 0)))
+    perm = jax.random.permutation(k_perm, P)  # slot s holds sample perm[s]; slot s is in group s // G
+    mean, logvar = apply(_gather_members(state.params, state.elites), x[perm].reshape(K, G, -1))
+    sample = mean + jnp.exp(0.5 * logvar) * jax.random.normal(k_noise, mean.shape)  # [K, G, D]
+    sample = jnp.zeros((P, mean.shape[-1]), mean.dtype).at[perm].set(sample.reshape(P, -1))[:B]
+    return _split_sample(obs, sample)
+
+
+def step_all_members(state: ModelState, obs: jax.Array, act: jax.Array, key: jax.Array):
+    """Reference-code step: all E members on every sample, then one elite drawn per sample (i.i.d.).
+
+    Same signature and distribution as ``step``, about E times the FLOPs; kept for tests and timing.
+    """
+    B = obs.shape[0]
+    k_pick, k_noise = jax.random.split(key)
+    mean, logvar = predict_all(state, obs, act)  # [E, B, D]
+    sample = mean + jnp.exp(0.5 * logvar) * jax.random.normal(k_noise, mean.shape)
+    member = state.elites[jax.random.randint(k_pick, (B,), 0, state.elites.shape[0])]
+    return _split_sample(obs, sample[member, jnp.arange(B)])
+
+
+def predict_mean(state: ModelState, obs: jax.Array, act: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Deterministic prediction: the mean over elites of each elite's mean. obs [..., obs_dim] ->
+    (next_obs [..., obs_dim], reward [...])."""
+    lead, obs_dim = obs.shape[:-1], obs.shape[-1]
+    obs = obs.reshape(-1, obs_dim)
+    x = normalize(state.normalizer, model_inputs(obs, act.reshape(obs.shape[0], -1)))
+    mean, _ = apply(_gather_members(state.params, state.elites), x)  # [K, B, D]
+    next_obs, reward = _split_sample(obs, jnp.mean(mean, axis=0))
+    return next_obs.reshape(lead + (obs_dim,)), reward.reshape(lead)
+
+
+def compounding_error(state: ModelState, obs_traj: jax.Array, act_traj: jax.Array, h: int) -> jax.Array:
+    """AMPO's h-step compounding error: eps_h = (1/h) sum_{i=1..h} ||s_hat_i - s_i||^2.
+
+    obs_traj [h+1, obs_dim] (or [N, h+1, obs_dim]) real states s_0..s_h, act_traj [h, act_dim] (or
+    [N, h, act_dim]) the real actions. s_hat_0 = s_0 and s_hat_i = model(s_hat_{i-1}, a_{i-1}) using
+    the deterministic prediction ``predict_mean`` (mean over elites of their means; no sampling, so
+    the number is not noisy). Returns [] (or [N]).
+    """
+    if obs_traj.shape[-2] < h + 1 or act_traj.shape[-2] < h:
+        raise ValueError(f"need h + 1 = {h + 1} states and h = {h} actions")
+
+    def body(s_hat, i):
+        s_hat, _ = predict_mean(state, s_hat, act_traj[..., i, :])
+        return s_hat, jnp.sum(jnp.square(s_hat - obs_traj[..., i + 1, :]), axis=-1)
+
+    _, sq = jax.lax.scan(body, obs_traj[..., 0, :], jnp.arange(h))  # [h] or [h, N]
+    return jnp.mean(sq, axis=0)
