@@ -20,9 +20,12 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
-# The main job. Today the project's runnable job is the environment check: every env is built,
-# stepped with random actions, and timed at batch 1 and 128 (the README's env table comes from it).
+# The main job: SAC on inverted_pendulum, 3 seeds side by side, 15,000 env steps (README, "Results").
 run: $(STAMP)
+	$(BIN)/ampo train --env inverted_pendulum --algo sac --seeds 3 --epochs 60 --out runs/sac_inverted_pendulum --overwrite
+
+# Every env built, stepped with random actions and timed at batch 1 and 128 (the README's env table).
+env-speed: $(STAMP)
 	$(BIN)/python experiments/env_speed.py --out runs/env_speed
 
 clean:

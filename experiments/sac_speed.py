@@ -109,7 +109,7 @@ def main():
     c1 = update.lower(state, pool[0], key, config=cfg).compile()
     res["single_compile_s"] = time.perf_counter() - t
     res["xla_gflop_per_update"] = flops(c1) / 1e9
-    res["analytic_matmul_gflop_per_update"] = sac.flops_per_update(OBS, ACT, B, cfg) / 1e9
+    res["analytic_matmul_gflop_per_update"] = sac.flops_per_update(OBS, ACT, cfg) / 1e9
     keys = list(jax.random.split(jax.random.PRNGKey(3), args.python_updates))
     s = state
     for i in range(20):  # warm-up
@@ -140,7 +140,9 @@ def main():
     t = time.perf_counter()
     c2 = jax.jit(run).lower(state, batches, scan_keys).compile()
     res["scan_compile_s"] = time.perf_counter() - t
-    res["scan_xla_gflop_per_update"] = flops(c2) / 1e9 / N
+    # XLA's cost analysis counts a while-loop body once, not times its trip count: this is the
+    # whole scan program's count, about one update's, recorded only to show that.
+    res["scan_program_xla_gflop"] = flops(c2) / 1e9
     jax.block_until_ready(c2(state, batches, scan_keys))  # warm-up
     ts = []
     s = state
@@ -165,7 +167,7 @@ def main():
 
     print(f"device {res['device']}  jax {res['jax']}  cpus {res['cpus']}")
     print(f"load before: {res['load_before']}\nload after:  {res['load_after']}")
-    print(f"FLOPs/update: XLA {g:.3f} GFLOP (scan program {res['scan_xla_gflop_per_update']:.3f}); "
+    print(f"FLOPs/update: XLA {g:.3f} GFLOP (whole scan program {res['scan_program_xla_gflop']:.3f}: loop body counted once); "
           f"analytic matmul {res['analytic_matmul_gflop_per_update']:.3f} GFLOP")
     print(f"single jitted update from Python: {res['single_updates_per_s']:.1f} updates/s "
           f"({res['single_gflops']:.1f} GFLOP/s); compile {res['single_compile_s']:.2f} s; "

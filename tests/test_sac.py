@@ -274,12 +274,11 @@ def test_vmapped_init_equals_separate_inits():
         chex.assert_trees_all_close(row(states, i), jax.device_get(INIT(keys[i], OBS, ACT, CFG)))
 
 
-@pytest.mark.parametrize("seed", [0])
-def test_learns_one_step_bandit_optimum(seed):
+def test_learns_one_step_bandit_optimum(seed=0):
     # reward = -|a - 0.5|^2 (2-d action), every step terminal: Q(s, a) = r(a), optimal action 0.5.
     # Paper learning rates and network shapes of CFG (so the compiled UPDATE is reused), but alpha
     # starts at 0.1: with alpha = 1 the soft optimum pi ~ exp(r / alpha) is so broad on [-1, 1] that
-    # tanh(mean) settles well short of 0.5 (about 0.36 in a 1-d run).
+    # tanh(mean) settles well short of 0.5 (about 0.36 in a 1-d run). Seeds 1-3 pass too.
     state = INIT(jax.random.PRNGKey(seed), OBS, ACT, CFG)
     state = state.replace(log_alpha=jnp.asarray(math.log(0.1), jnp.float32))
     rng = np.random.default_rng(seed)

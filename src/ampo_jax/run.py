@@ -128,7 +128,8 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, comm
             for name in METRIC_COLUMNS[4:-2]:
                 values = np.asarray(metrics[name], np.float64)
                 for i, v in enumerate(values):
-                    writer.add_scalar(f"{name}/seed_{cfg.seed + i}", v, env_steps)
+                    if np.isfinite(v):  # train_return is NaN in an epoch where no episode ended
+                        writer.add_scalar(f"{name}/seed_{cfg.seed + i}", v, env_steps)
                 if np.isfinite(values).any():
                     writer.add_scalar(f"{name}/mean", np.nanmean(values), env_steps)
             writer.flush()

@@ -1,5 +1,6 @@
 """Soft Actor-Critic with a learned temperature (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms
-and Applications"), as MBPO and AMPO use it (the softlearning code that MBPO's reference builds on).
+and Applications", arXiv:1812.05905; the equation numbers below are that paper's), as MBPO and AMPO
+use it (the softlearning code that MBPO's reference implementation builds on).
 
 - actor: MLP ``s -> (mean, log_std)`` (2 x 256 ReLU), log_std hard-clipped into [-20, 2], action
   ``a = tanh(u)``, ``u ~ N(mean, std^2)``; the deterministic action is ``tanh(mean)``;
@@ -156,7 +157,7 @@ def critic_apply(critic_params, obs: jax.Array, act: jax.Array) -> jax.Array:
 def tanh_gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
     """log pi(a) of a = tanh(u), u ~ N(mean, exp(log_std)^2), summed over the last axis: [...].
 
-    Change of variables (SAC paper, appendix C): log pi(a) = log N(u) - sum log(1 - tanh(u)^2), with
+    Change of variables (SAC appendix C, eq. 21): log pi(a) = log N(u) - sum log(1 - tanh(u)^2), with
     log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) (stable for large |u|; tfp's Tanh bijector).
     """
     # log N(u; mu, sigma) = -0.5 ((u - mu) / sigma)^2 - log sigma - 0.5 log(2 pi)
@@ -201,7 +202,7 @@ def act(state_or_actor_params, obs: jax.Array, key: jax.Array | None = None, det
 def critic_target(actor_params, target_critic_params, log_alpha: jax.Array, reward: jax.Array,
                   next_obs: jax.Array, terminated: jax.Array, key: jax.Array,
                   config: SACConfig = SACConfig()) -> jax.Array:
-    """Soft TD target (SAC eq. 3 with the twin-critic minimum), gradient-stopped: y [B].
+    """Soft TD target (SAC eqs. 2-3 with the twin-critic minimum), gradient-stopped: y [B].
 
     reward [B], next_obs [B, obs_dim], terminated [B] (1 = MDP ended; truncation is 0). a' is drawn
     by ``sample_action(actor_params, next_obs, key)``.
@@ -229,7 +230,7 @@ def critic_loss(critic_params, obs: jax.Array, act: jax.Array, target: jax.Array
 
 def actor_loss(actor_params, critic_params, log_alpha: jax.Array, obs: jax.Array, key: jax.Array,
                config: SACConfig = SACConfig()):
-    """Policy loss (SAC eq. 7, reparametrized), gradient only into the actor: (loss [], log_pi [B]).
+    """Policy loss (SAC eq. 9, the reparametrized eq. 7), gradient only into the actor: (loss [], log_pi [B]).
 
     The critics and alpha enter gradient-stopped; ``log_pi`` is returned for ``alpha_loss``.
     """
@@ -265,7 +266,8 @@ def update(state: SACState, batch: Batch, key: jax.Array, config: SACConfig = SA
     gradients from the pre-update parameters, then the Polyak step toward the new critics.
 
     batch: ``Batch`` with B rows. Returns (state, metrics) with scalar metrics: q_loss (the summed
-    ``critic_loss``), actor_loss, alpha_loss, alpha (after the update), entropy (-mean log pi of the
+    ``critic_loss``, the minimized objective; the reference's logged ``Q_loss`` is the mean over the
+    two critics, i.e. q_loss / 2), actor_loss, alpha_loss, alpha (after the update), entropy (-mean log pi of the
     actor step's sample), q_mean (mean of both critics' Q on the batch, before the update).
     """
     k_target, k_actor = jax.random.split(key)
@@ -302,8 +304,10 @@ def update(state: SACState, batch: Batch, key: jax.Array, config: SACConfig = SA
     return new_state, metrics
 
 
-def flops_per_update(obs_dim: int, act_dim: int, batch_size: int, config: SACConfig = SACConfig()) -> int:
-    """Analytic matmul FLOPs (2 per multiply-add) of one ``update``; elementwise work not counted.
+def flops_per_update(obs_dim: int, act_dim: int, config: SACConfig = SACConfig(), batch_size: int | None = None) -> int:
+    """Analytic matmul FLOPs (2 per multiply-add) of one ``update`` on a batch of ``batch_size``
+    (default ``config.batch_size``); elementwise work not counted. Hopper at the paper sizes: 0.564
+    GFLOP (XLA's cost analysis of the compiled update: 0.572 GFLOP).
 
     With F(net) = one forward of one net on the batch: target = actor + 2 critics forward;
     critic step = 2 critics forward + backward (weight grads of every layer, input grads of all but
@@ -311,6 +315,7 @@ def flops_per_update(obs_dim: int, act_dim: int, batch_size: int, config: SACCon
     (weight grads of every layer, input grads of all but the first).
     """
     hidden = tuple(config.hidden_sizes)
+    batch_size = config.batch_size if batch_size is None else batch_size
 
     def layers(sizes):
         return [2 * batch_size * a * b for a, b in zip(sizes[:-1], sizes[1:])]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import importlib.resources
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +38,21 @@ def _brax_asset(filename: str) -> str:
 
 def _our_asset(filename: str) -> str:
     return str(importlib.resources.files("ampo_jax.envs") / "assets" / filename)
+
+
+def _load(path: str) -> mujoco.MjModel:
+    """Compile a model file. ``<compiler settotalmass>`` is deprecated in MuJoCo 3.17 and makes the
+    compiler drop a MUJOCO_LOG.TXT in the working directory, so it is applied after compiling
+    instead, with ``mj_setTotalmass`` (the same scaling of masses and inertias)."""
+    with open(path) as f:
+        xml = f.read()
+    match = re.search(r'\s+settotalmass="([^"]+)"', xml)
+    if match is None:
+        return mujoco.MjModel.from_xml_path(path)
+    model = mujoco.MjModel.from_xml_string(xml.replace(match.group(0), ""))
+    mujoco.mj_setTotalmass(model, float(match.group(1)))
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+    return model
 
 
 def _all_finite(x: jax.Array) -> jax.Array:
@@ -57,7 +73,7 @@ class _PlanarWalker(MjxEnv):
     velocity_clip = 10.0
 
     def __init__(self, solver=None, episode_length=1000):
-        model = mujoco.MjModel.from_xml_path(_brax_asset(self.xml))
+        model = _load(_brax_asset(self.xml))
         self._torso_rest_z = float(model.body("torso").pos[2])  # world z of the torso when qpos[1] = 0
         super().__init__(model, n_frames=4, episode_length=episode_length, solver=solver)
 
@@ -133,7 +149,7 @@ class HalfCheetah(MjxEnv):
     name = "halfcheetah"
 
     def __init__(self, solver=None, episode_length=1000):
-        model = mujoco.MjModel.from_xml_path(_brax_asset("half_cheetah.xml"))
+        model = _load(_brax_asset("half_cheetah.xml"))
         super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
 
     def _start_qpos_qvel(self, key):
@@ -161,7 +177,7 @@ class Ant(MjxEnv):
     name = "ant"
 
     def __init__(self, solver=None, episode_length=1000):
-        model = mujoco.MjModel.from_xml_path(_brax_asset("ant.xml"))
+        model = _load(_brax_asset("ant.xml"))
         super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
 
     def _start_qpos_qvel(self, key):
@@ -192,7 +208,7 @@ class Humanoid(MjxEnv):
     name = "humanoid"
 
     def __init__(self, solver=None, episode_length=1000):
-        model = mujoco.MjModel.from_xml_path(_brax_asset("humanoid.xml"))
+        model = _load(_brax_asset("humanoid.xml"))
         super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
 
     def _start_qpos_qvel(self, key):
@@ -225,7 +241,7 @@ class InvertedPendulum(MjxEnv):
     name = "inverted_pendulum"
 
     def __init__(self, solver=None, episode_length=1000):
-        model = mujoco.MjModel.from_xml_path(_brax_asset("inverted_pendulum.xml"))
+        model = _load(_brax_asset("inverted_pendulum.xml"))
         super().__init__(model, n_frames=2, episode_length=episode_length, solver=solver)
 
     def _start_qpos_qvel(self, key):
@@ -255,7 +271,7 @@ class FixedSwimmer(MjxEnv):
     ctrl_cost_weight = 1e-4
 
     def __init__(self, solver=None, episode_length=1000):
-        model = mujoco.MjModel.from_xml_path(_our_asset("fixed_swimmer.xml"))
+        model = _load(_our_asset("fixed_swimmer.xml"))
         self._tip = int(model.site("tip").id)
         super().__init__(model, n_frames=4, episode_length=episode_length, solver=solver)
 
