@@ -31,7 +31,12 @@ import jax.numpy as jnp  # noqa: E402
 
 from ampo_jax import envs  # noqa: E402
 
-SOLVERS = {"xml": envs.XML_DEFAULTS, "tuned": envs.TUNED}
+SOLVERS = ("xml", "tuned")
+
+
+def solver(name, kind):
+    """The model file's own solver options, or the tuned ones ``envs.make`` uses for ``name``."""
+    return envs.XML_DEFAULTS if kind == "xml" else envs.ENVS[name][1]
 
 
 def make_rollout(env, batch, steps):
@@ -60,7 +65,7 @@ def make_rollout(env, batch, steps):
 
 
 def measure(name, solver_name, batch, steps, repeats):
-    env = envs.make(name, solver=SOLVERS[solver_name])
+    env = envs.make(name, solver=solver(name, solver_name))
     fn = make_rollout(env, batch, steps)
     key = jax.random.key(0)
     t0 = time.perf_counter()
@@ -83,7 +88,7 @@ def measure(name, solver_name, batch, steps, repeats):
 
 def one_step_deviation(name, batch=128, warmup_steps=60):
     """Relative difference of s' - s between the tuned and the XML solver from the same states."""
-    xml_env, tuned_env = (envs.make(name, solver=SOLVERS[k]) for k in ("xml", "tuned"))
+    xml_env, tuned_env = (envs.make(name, solver=solver(name, k)) for k in SOLVERS)
     act_dim = xml_env.spec.act_dim
 
     @jax.jit

@@ -4,6 +4,12 @@ Importing the package turns on JAX's persistent compilation cache, so a second r
 program skips XLA compilation. The cache folder is ``$AMPO_JAX_CACHE_DIR`` if set (set it to an empty
 string or ``off`` to disable the cache), else ``$XDG_CACHE_HOME/ampo_jax/jax`` (``~/.cache/ampo_jax/jax``).
 A cache directory already configured through JAX's own ``JAX_COMPILATION_CACHE_DIR`` is left alone.
+
+It also adds ``--xla_cpu_multi_thread_eigen=false`` to ``XLA_FLAGS`` (unless ``XLA_FLAGS`` already
+sets it, or ``AMPO_JAX_MULTI_THREAD_EIGEN=1``): with XLA's multi-threaded Eigen pool, large vmapped
+MJX programs (humanoid) hung here three times with every thread idle, a known XLA CPU deadlock.
+Without it the SAC update was 5% slower on 2 cores (94 against 99 updates/s, docs/sac_speed.md).
+This has to happen before JAX creates its CPU client, so import ampo_jax before running JAX code.
 """
 
 import os
@@ -27,4 +33,12 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def _avoid_eigen_pool_deadlock() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" in flags or os.environ.get("AMPO_JAX_MULTI_THREAD_EIGEN") == "1":
+        return
+    os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+
+
+_avoid_eigen_pool_deadlock()
 _enable_compilation_cache()

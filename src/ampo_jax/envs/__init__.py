@@ -14,10 +14,13 @@ from ampo_jax.envs.base import EnvSpec, EnvState, MjxEnv, SolverOptions
 from ampo_jax.envs import tasks
 
 # Solver settings for CPU speed: one Newton iteration with 4 line-search iterations instead of the
-# model files' 4-8 iterations and 50 line-search iterations (2-7x more steps/s at batch 128). Implicit
-# Euler damping stays on: turning it off bought no speed here but changed s' - s by 4-7% on
-# inverted_pendulum and halfcheetah (README, "Solver tuning", has the measurements).
+# model files' 4-8 iterations and 50 line-search iterations (2-14x more steps/s at batch 128).
+# Whether to keep the Euler integrator's implicit damping was measured per env (README, "Solver
+# tuning"): turning it off changed s' - s by 4-7% on inverted_pendulum and halfcheetah, but kept
+# ant and walker2d closer to the model file's dynamics (ant's random-policy termination rate is 4x
+# off with it on). The swimmer integrates with RK4, where the flag has no effect.
 TUNED = SolverOptions(solver="newton", iterations=1, ls_iterations=4)
+TUNED_NO_EULERDAMP = SolverOptions(solver="newton", iterations=1, ls_iterations=4, eulerdamp=False)
 XML_DEFAULTS = SolverOptions()
 
 # name -> (env class, solver options used by default)
@@ -25,10 +28,10 @@ ENVS: dict[str, tuple[type[MjxEnv], SolverOptions]] = {
     "inverted_pendulum": (tasks.InvertedPendulum, TUNED),
     "swimmer": (tasks.FixedSwimmer, TUNED),
     "hopper": (tasks.Hopper, TUNED),
-    "walker2d": (tasks.Walker2d, TUNED),
-    "ant": (tasks.Ant, TUNED),
+    "walker2d": (tasks.Walker2d, TUNED_NO_EULERDAMP),
+    "ant": (tasks.Ant, TUNED_NO_EULERDAMP),
     "halfcheetah": (tasks.HalfCheetah, TUNED),
-    "humanoid": (tasks.Humanoid, TUNED),
+    "humanoid": (tasks.Humanoid, TUNED_NO_EULERDAMP),
 }
 ENV_NAMES = tuple(ENVS)
 
@@ -45,4 +48,4 @@ def make(name: str, *, solver: Optional[SolverOptions] = None, episode_length: i
 
 
 __all__ = ["make", "ENVS", "ENV_NAMES", "EnvSpec", "EnvState", "MjxEnv", "SolverOptions", "TUNED",
-           "XML_DEFAULTS"]
+           "TUNED_NO_EULERDAMP", "XML_DEFAULTS"]
