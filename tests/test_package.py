@@ -23,11 +23,11 @@ def test_compilation_cache_folder_is_overridable_and_can_be_disabled(tmp_path):
     assert _cache_dir({"AMPO_JAX_CACHE_DIR": "off"}) == "None"
 
 
-def test_import_turns_off_the_multi_threaded_eigen_pool_unless_told_otherwise():
+def test_import_turns_off_the_concurrent_cpu_scheduler_unless_told_otherwise():
     probe = "import ampo_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "AMPO_JAX_MULTI_THREAD_EIGEN")}
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "AMPO_JAX_CONCURRENT_SCHEDULER")}
     run = lambda extra: subprocess.run([sys.executable, "-c", probe], env={**env, **extra},
                                        capture_output=True, text=True, check=True).stdout.strip()
-    assert run({}) == "--xla_cpu_multi_thread_eigen=false"
-    assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x --xla_cpu_multi_thread_eigen=false"
-    assert run({"AMPO_JAX_MULTI_THREAD_EIGEN": "1"}) == ""
+    assert run({}) == "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    assert run({"AMPO_JAX_CONCURRENT_SCHEDULER": "1"}) == ""

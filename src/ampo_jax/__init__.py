@@ -5,11 +5,14 @@ program skips XLA compilation. The cache folder is ``$AMPO_JAX_CACHE_DIR`` if se
 string or ``off`` to disable the cache), else ``$XDG_CACHE_HOME/ampo_jax/jax`` (``~/.cache/ampo_jax/jax``).
 A cache directory already configured through JAX's own ``JAX_COMPILATION_CACHE_DIR`` is left alone.
 
-It also adds ``--xla_cpu_multi_thread_eigen=false`` to ``XLA_FLAGS`` (unless ``XLA_FLAGS`` already
-sets it, or ``AMPO_JAX_MULTI_THREAD_EIGEN=1``): with XLA's multi-threaded Eigen pool, large vmapped
-MJX programs (humanoid) hung here three times with every thread idle, a known XLA CPU deadlock.
-Without it the SAC update was 5% slower on 2 cores (94 against 99 updates/s, docs/sac_speed.md).
-This has to happen before JAX creates its CPU client, so import ampo_jax before running JAX code.
+It also adds ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (unless
+``XLA_FLAGS`` already sets it, or ``AMPO_JAX_CONCURRENT_SCHEDULER=1``). With XLA's default CPU
+scheduler, two independent batched Cholesky factorizations in one program (MJX's Newton solver and
+implicit Euler damping on humanoid do this) can run at once, each blocking one of the intra-op pool's
+threads while waiting for the pool: on 2 cores the program then deadlocks, every thread idle. A
+10-line reproducer (two ``jnp.linalg.cholesky`` of [128, 23, 23]) hung within 1,500 calls with the
+default scheduler and never in 16,000 calls with this flag. It must be set before JAX creates its
+CPU client, so import ampo_jax before running any JAX code.
 """
 
 import os
@@ -33,12 +36,13 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-def _avoid_eigen_pool_deadlock() -> None:
+def _avoid_cpu_pool_deadlock() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" in flags or os.environ.get("AMPO_JAX_MULTI_THREAD_EIGEN") == "1":
+    flag = "xla_cpu_enable_concurrency_optimized_scheduler"
+    if flag in flags or os.environ.get("AMPO_JAX_CONCURRENT_SCHEDULER") == "1":
         return
-    os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+    os.environ["XLA_FLAGS"] = (flags + f" --{flag}=false").strip()
 
 
-_avoid_eigen_pool_deadlock()
+_avoid_cpu_pool_deadlock()
 _enable_compilation_cache()
