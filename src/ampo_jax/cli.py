@@ -59,9 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "train":
-        return _train(parser, args, argv)
-    parser.error(f"unknown command {args.command!r}")
+    return _train(parser, args, argv)  # "train" is the only command so far
 
 
 def _train(parser, args, argv) -> int:

@@ -49,7 +49,6 @@ class Config:
 
 
 # PAPER_SETTINGS.md, AMPO table (humanoid from the MBPO table): per-env facts shared by all algorithms.
-# epoch_length, model_train_freq, init_steps, g3 (model-based), target_entropy, epochs
 PAPER_ENV = {
     "inverted_pendulum": dict(epoch_length=250, init_steps=300, target_entropy=-0.05, epochs=80),
     "swimmer": dict(epoch_length=1000, init_steps=2000, target_entropy=-1.0, epochs=300),
@@ -157,8 +156,6 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"{name} must be a positive integer, got {_get(cfg, name)}")
     if cfg.loop.init_steps < 0:
         raise ConfigError(f"loop.init_steps must be >= 0, got {cfg.loop.init_steps}")
-    if cfg.loop.init_steps == 0 and cfg.loop.updates_per_step > 0 and cfg.loop.epoch_length < 1:
-        raise ConfigError("the replay buffer would be empty at the first update")
     for name in ("sac.actor_lr", "sac.critic_lr", "sac.alpha_lr", "sac.tau"):
         if not _get(cfg, name) > 0:
             raise ConfigError(f"{name} must be > 0, got {_get(cfg, name)}")

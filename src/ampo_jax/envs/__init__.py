@@ -14,11 +14,11 @@ from ampo_jax.envs.base import EnvSpec, EnvState, MjxEnv, SolverOptions
 from ampo_jax.envs import tasks
 
 # Solver settings for CPU speed: one Newton iteration with 4 line-search iterations instead of the
-# model files' 4-8 iterations and 50 line-search iterations (2-14x more steps/s at batch 128).
+# model files' 4-8 iterations and 50 line-search iterations (3-12x more steps/s at batch 128).
 # Whether to keep the Euler integrator's implicit damping was measured per env (README, "Solver
-# tuning"): turning it off changed s' - s by 4-7% on inverted_pendulum and halfcheetah, but kept
-# ant and walker2d closer to the model file's dynamics (ant's random-policy termination rate is 4x
-# off with it on). The swimmer integrates with RK4, where the flag has no effect.
+# tuning"): turning it off changed s' - s by 4-12% (median) on inverted_pendulum, halfcheetah and
+# humanoid, but kept ant and walker2d closer to the model file's dynamics (ant's random-policy
+# termination rate is 4x off with it on). The swimmer integrates with RK4, where the flag has no effect.
 TUNED = SolverOptions(solver="newton", iterations=1, ls_iterations=4)
 TUNED_NO_EULERDAMP = SolverOptions(solver="newton", iterations=1, ls_iterations=4, eulerdamp=False)
 XML_DEFAULTS = SolverOptions()
@@ -31,7 +31,7 @@ ENVS: dict[str, tuple[type[MjxEnv], SolverOptions]] = {
     "walker2d": (tasks.Walker2d, TUNED_NO_EULERDAMP),
     "ant": (tasks.Ant, TUNED_NO_EULERDAMP),
     "halfcheetah": (tasks.HalfCheetah, TUNED),
-    "humanoid": (tasks.Humanoid, TUNED_NO_EULERDAMP),
+    "humanoid": (tasks.Humanoid, TUNED),
 }
 ENV_NAMES = tuple(ENVS)
 
