@@ -59,23 +59,38 @@ def _all_finite(x: jax.Array) -> jax.Array:
     return jnp.all(jnp.isfinite(x), axis=-1)
 
 
-class _PlanarWalker(MjxEnv):
+class _Task(MjxEnv):
+    """An env built from one model file: ``xml`` (a Brax asset, or ours with ``our_asset``) stepped
+    ``frames`` physics steps per env step. ``_setup(model)`` reads model constants before compiling."""
+
+    xml = ""
+    our_asset = False
+    frames = 1
+
+    def __init__(self, solver=None, episode_length=1000):
+        model = _load(_our_asset(self.xml) if self.our_asset else _brax_asset(self.xml))
+        self._setup(model)
+        super().__init__(model, n_frames=self.frames, episode_length=episode_length, solver=solver)
+
+    def _setup(self, model: mujoco.MjModel) -> None:
+        pass
+
+
+class _PlanarWalker(_Task):
     """Shared by hopper and walker2d: root joints (x slide, z slide, y hinge) then limb hinges.
 
     obs = [torso height, qpos[2:], clip(qvel, -10, 10)].
     reward = forward velocity + healthy bonus - ctrl_cost_weight * |ctrl|^2.
     """
 
-    xml = ""
+    frames = 4
     healthy_reward = 1.0
     ctrl_cost_weight = 1e-3
     reset_noise_scale = 5e-3
     velocity_clip = 10.0
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_brax_asset(self.xml))
+    def _setup(self, model):
         self._torso_rest_z = float(model.body("torso").pos[2])  # world z of the torso when qpos[1] = 0
-        super().__init__(model, n_frames=4, episode_length=episode_length, solver=solver)
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, self.reset_noise_scale, self.reset_noise_scale)
@@ -142,15 +157,14 @@ class Walker2d(_PlanarWalker):
         return jnp.logical_not(healthy)
 
 
-class HalfCheetah(MjxEnv):
+class HalfCheetah(_Task):
     """HalfCheetah (17-d obs, 6-d action): obs = [qpos[1:], qvel]; reward = forward velocity -
     0.1 |ctrl|^2; never terminates."""
 
     name = "halfcheetah"
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_brax_asset("half_cheetah.xml"))
-        super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
+    xml = "half_cheetah.xml"
+    frames = 5
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, 0.1, 0.1, qvel_normal=True)
@@ -169,16 +183,15 @@ class HalfCheetah(MjxEnv):
         return jnp.zeros(next_obs.shape[:-1], bool)
 
 
-class Ant(MjxEnv):
+class Ant(_Task):
     """Ant with MBPO's truncated 27-d obs = [qpos[2:], qvel] (no contact forces), 8-d action.
     reward = forward velocity + 1 - 0.5 |ctrl|^2. Gym's rule: healthy iff the state is finite and
     0.2 <= torso z <= 1.0 (``qpos[2]``, also ``obs[0]``)."""
 
     name = "ant"
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_brax_asset("ant.xml"))
-        super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
+    xml = "ant.xml"
+    frames = 5
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, 0.1, 0.1, qvel_normal=True)
@@ -200,16 +213,15 @@ class Ant(MjxEnv):
         return jnp.logical_not(_all_finite(next_obs) & (z >= 0.2) & (z <= 1.0))
 
 
-class Humanoid(MjxEnv):
+class Humanoid(_Task):
     """Humanoid with MBPO's truncated 45-d obs = [qpos[2:], qvel], 17-d action.
     reward = 1.25 * centre-of-mass x velocity + 5 - 0.1 |ctrl|^2. Gym's rule: terminated iff
     torso z (``qpos[2]`` = ``obs[0]``) < 1 or > 2."""
 
     name = "humanoid"
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_brax_asset("humanoid.xml"))
-        super().__init__(model, n_frames=5, episode_length=episode_length, solver=solver)
+    xml = "humanoid.xml"
+    frames = 5
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, 0.01, 0.01)
@@ -234,15 +246,14 @@ class Humanoid(MjxEnv):
         return (z < 1.0) | (z > 2.0)
 
 
-class InvertedPendulum(MjxEnv):
+class InvertedPendulum(_Task):
     """InvertedPendulum (4-d obs = [qpos, qvel], 1-d action scaled to the +-3 ctrlrange); reward 1
     per step. Gym's rule: healthy iff the obs is finite and |pole angle| <= 0.2."""
 
     name = "inverted_pendulum"
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_brax_asset("inverted_pendulum.xml"))
-        super().__init__(model, n_frames=2, episode_length=episode_length, solver=solver)
+    xml = "inverted_pendulum.xml"
+    frames = 2
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, 0.01, 0.01)
@@ -261,7 +272,7 @@ class InvertedPendulum(MjxEnv):
         return jnp.logical_not(_all_finite(next_obs) & (jnp.abs(next_obs[..., 1]) <= 0.2))
 
 
-class FixedSwimmer(MjxEnv):
+class FixedSwimmer(_Task):
     """The fixed swimmer of the MBBL benchmark (see ``assets/fixed_swimmer.xml``): three unit capsules
     in a viscous medium, root hinge at the middle of the chain, two actuated hinges.
     obs = [qpos[2:] (3 hinge angles), qvel (5)]; reward = x-velocity of the front tip site over the
@@ -270,10 +281,12 @@ class FixedSwimmer(MjxEnv):
     name = "swimmer"
     ctrl_cost_weight = 1e-4
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_our_asset("fixed_swimmer.xml"))
+    xml = "fixed_swimmer.xml"
+    our_asset = True
+    frames = 4
+
+    def _setup(self, model):
         self._tip = int(model.site("tip").id)
-        super().__init__(model, n_frames=4, episode_length=episode_length, solver=solver)
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, 0.1, 0.1)
