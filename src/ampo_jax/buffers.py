@@ -68,3 +68,37 @@ def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
     """``batch_size`` items drawn uniformly with replacement from the filled slots (size must be > 0)."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
     return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def add_masked(state: BufferState, items: Any, mask: jax.Array) -> BufferState:
+    """Append the items whose ``mask`` is true (leaves [n, ...], mask [n]), in order, overwriting the
+    oldest. Shapes stay static: the rows that are kept are scattered to consecutive slots, the others
+    to an out-of-range slot that the scatter drops. Needs n <= capacity."""
+    capacity = state.capacity
+    n = mask.shape[0]
+    if n > capacity:
+        raise ValueError(f"cannot add {n} items to a buffer of capacity {capacity}")
+    rank = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    count = jnp.sum(mask.astype(jnp.int32))
+    idx = jnp.where(mask, (state.ptr + rank) % capacity, capacity)
+    data = jax.tree.map(lambda buf, x: buf.at[idx].set(x.astype(buf.dtype), mode="drop"), state.data, items)
+    return BufferState(
+        data=data,
+        ptr=(state.ptr + count) % capacity,
+        size=jnp.minimum(state.size + count, capacity).astype(jnp.int32),
+    )
+
+
+def recent_size(state: BufferState, window) -> jax.Array:
+    """How many items ``sample_recent`` draws from: the newest ``min(size, window)``."""
+    return jnp.minimum(state.size, jnp.asarray(window, jnp.int32))
+
+
+def sample_recent(state: BufferState, key: jax.Array, batch_size: int, window) -> Any:
+    """``batch_size`` items drawn uniformly with replacement from the newest ``min(size, window)``
+    (``window`` may be traced): a FIFO pool of that size, as MBPO resizes its model pool to the current
+    rollout length, without reallocating. Needs a non-empty buffer."""
+    n = jnp.maximum(recent_size(state, window), 1)
+    age = jax.random.randint(key, (batch_size,), 0, n)
+    idx = (state.ptr - 1 - age) % state.capacity
+    return jax.tree.map(lambda buf: buf[idx], state.data)

@@ -12,12 +12,15 @@ import dataclasses
 import difflib
 from typing import Any, Mapping, Sequence
 
-from ampo_jax import sac
+from ampo_jax import dynamics, sac
 from ampo_jax.envs import ENV_NAMES
 
-ALGOS = ("sac",)  # the algorithms this version implements
-PLANNED_ALGOS = ("mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")
-PRESETS = ("paper", "smoke")
+ALGOS = ("sac", "mbpo")  # the algorithms this version implements
+MODEL_BASED = ("mbpo",)  # the algorithms that train a dynamics model and learn from its rollouts
+PLANNED_ALGOS = ("ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")
+# paper: the AMPO paper's settings (for mbpo too: the paper compares both under them);
+# mbpo: the MBPO paper's own settings (G3 and rollout schedule); smoke: tiny sizes for CI.
+PRESETS = ("paper", "mbpo", "smoke")
 
 
 class ConfigError(ValueError):
@@ -37,6 +40,20 @@ class LoopConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class MBPOConfig:
+    """Model rollouts and the real/model data mix (DESIGN.md sections 4 and 5)."""
+
+    model_train_freq: int = 250  # E: real steps between model trainings (and rollouts)
+    rollout_batch_size: int = 100_000  # F: rollout start states drawn from the real buffer
+    # [a, b, x, y]: k = x up to epoch a, rising linearly to y at epoch b, y after (int, truncated)
+    rollout_schedule: tuple[int, ...] = (0, 1, 1, 1)
+    retain_epochs: int = 1  # the model buffer keeps this many epochs of rollouts
+    real_ratio: float = 0.05  # share of real transitions in each SAC batch
+    compounding_horizon: int = 10  # h of the compounding-error metric
+    compounding_windows: int = 64  # h-step windows of recent real data it averages over
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     env: str = "hopper"
     algo: str = "sac"
@@ -46,6 +63,12 @@ class Config:
     epochs: int = 300
     loop: LoopConfig = LoopConfig()
     sac: sac.SACConfig = sac.SACConfig()
+    model: dynamics.DynamicsConfig = dynamics.DynamicsConfig()
+    mbpo: MBPOConfig = MBPOConfig()
+
+    @property
+    def model_based(self) -> bool:
+        return self.algo in MODEL_BASED
 
 
 # PAPER_SETTINGS.md, AMPO table (humanoid from the MBPO table): per-env facts shared by all algorithms.
@@ -59,13 +82,39 @@ PAPER_ENV = {
     "humanoid": dict(epoch_length=1000, init_steps=5000, target_entropy=-2.0, epochs=300),
 }
 # Model-free SAC: one update per real step (the SAC baseline of the MBPO and AMPO papers).
-PAPER_ALGO = {"sac": dict(updates_per_step=1)}
+PAPER_SAC = dict(loop=dict(updates_per_step=1))
+# Model-based, AMPO paper table: G3, model training period E and rollout schedule per env (humanoid,
+# which the AMPO paper does not run, from the MBPO table).
+PAPER_MODEL_BASED = {
+    "inverted_pendulum": dict(loop=dict(updates_per_step=30), mbpo=dict(model_train_freq=125)),
+    "swimmer": dict(loop=dict(updates_per_step=20)),
+    "hopper": dict(loop=dict(updates_per_step=20), mbpo=dict(rollout_schedule=(5, 45, 1, 20))),
+    "walker2d": dict(loop=dict(updates_per_step=20)),
+    "ant": dict(loop=dict(updates_per_step=20), mbpo=dict(rollout_schedule=(10, 50, 1, 20))),
+    "halfcheetah": dict(loop=dict(updates_per_step=40), mbpo=dict(rollout_schedule=(1, 30, 1, 5))),
+    "humanoid": dict(loop=dict(updates_per_step=20),
+                     mbpo=dict(model_train_freq=1000, rollout_schedule=(20, 300, 1, 25), retain_epochs=5),
+                     model=dict(hidden_sizes=(400, 400, 400, 400))),
+}
+# The MBPO paper's own settings where they differ from the AMPO table (the `mbpo` preset); the
+# swimmer, which MBPO does not run, keeps the AMPO settings.
+MBPO_OWN = {
+    "inverted_pendulum": dict(loop=dict(updates_per_step=10)),
+    "hopper": dict(epochs=125, mbpo=dict(rollout_schedule=(20, 150, 1, 15))),
+    "halfcheetah": dict(epochs=400, mbpo=dict(rollout_schedule=(0, 1, 1, 1))),
+    "ant": dict(mbpo=dict(rollout_schedule=(20, 100, 1, 25))),
+}
 # Tiny sizes that finish in seconds on 2 CPU cores (the CLI smoke tests and CI).
 SMOKE = dict(
     epochs=2,
     loop=dict(epoch_length=50, init_steps=100, updates_per_step=1, eval_episodes=2, eval_max_steps=50,
               replay_capacity=10_000),
     sac=dict(hidden_sizes=(32, 32), batch_size=32),
+)
+SMOKE_MODEL_BASED = dict(
+    loop=dict(updates_per_step=2),
+    mbpo=dict(model_train_freq=25, rollout_batch_size=64, rollout_schedule=(0, 2, 1, 3)),
+    model=dict(hidden_sizes=(32, 32, 32, 32), batch_size=32, max_passes=10),
 )
 # Shorthands accepted by --set: one name setting several fields.
 ALIASES = {"sac.lr": ("sac.actor_lr", "sac.critic_lr", "sac.alpha_lr")}
@@ -163,23 +212,55 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sac.gamma must be in [0, 1], got {cfg.sac.gamma}")
     if not cfg.sac.hidden_sizes or min(cfg.sac.hidden_sizes) < 1:
         raise ConfigError(f"sac.hidden_sizes must be positive layer widths, got {cfg.sac.hidden_sizes}")
+    if cfg.model_based:
+        _validate_model_based(cfg)
+
+
+def _validate_model_based(cfg: Config) -> None:
+    m = cfg.mbpo
+    for name in ("mbpo.model_train_freq", "mbpo.rollout_batch_size", "mbpo.retain_epochs",
+                 "mbpo.compounding_horizon", "mbpo.compounding_windows", "model.batch_size",
+                 "model.max_passes"):
+        if _get(cfg, name) < 1:
+            raise ConfigError(f"{name} must be a positive integer, got {_get(cfg, name)}")
+    if cfg.loop.epoch_length % m.model_train_freq:
+        raise ConfigError(f"loop.epoch_length ({cfg.loop.epoch_length}) must be a multiple of "
+                          f"mbpo.model_train_freq ({m.model_train_freq})")
+    schedule = m.rollout_schedule
+    if len(schedule) != 4 or schedule[1] <= schedule[0] or min(schedule[2:]) < 1:
+        raise ConfigError(f"mbpo.rollout_schedule must be a,b,x,y with a < b and lengths x, y >= 1, got "
+                          f"{','.join(map(str, schedule))}")
+    if not 0 <= m.real_ratio <= 1:
+        raise ConfigError(f"mbpo.real_ratio must be in [0, 1], got {m.real_ratio}")
+    if cfg.loop.init_steps < 1:
+        raise ConfigError(f"{cfg.algo} needs real data before its first model training: loop.init_steps "
+                          f"must be >= 1, got {cfg.loop.init_steps}")
+    if not cfg.model.hidden_sizes or min(cfg.model.hidden_sizes) < 1:
+        raise ConfigError(f"model.hidden_sizes must be positive layer widths, got {cfg.model.hidden_sizes}")
 
 
 def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, str] | None = None,
             **top: Any) -> Config:
-    """The full config of a run: defaults <- paper tables <- smoke preset <- ``top`` <- overrides."""
+    """The full config of a run: defaults <- paper tables (<- MBPO's own) <- smoke <- ``top`` <- overrides."""
     _one_of("env", env, ENV_NAMES)
     _one_of("preset", preset, PRESETS)
     cfg = Config(env=env, algo=algo, preset=preset)
     facts = PAPER_ENV[env]
     cfg = _apply_dict(cfg, {
         "epochs": facts["epochs"],
-        "loop": {"epoch_length": facts["epoch_length"], "init_steps": facts["init_steps"],
-                 **PAPER_ALGO.get(algo, {})},
+        "loop": {"epoch_length": facts["epoch_length"], "init_steps": facts["init_steps"]},
         "sac": {"target_entropy": facts["target_entropy"]},
     })
+    if algo in MODEL_BASED:
+        cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
+        if preset == "mbpo":
+            cfg = _apply_dict(cfg, MBPO_OWN.get(env, {}))
+    else:
+        cfg = _apply_dict(cfg, PAPER_SAC)
     if preset == "smoke":
         cfg = _apply_dict(cfg, SMOKE)
+        if algo in MODEL_BASED:
+            cfg = _apply_dict(cfg, SMOKE_MODEL_BASED)
     cfg = _apply_dict(cfg, {k: v for k, v in top.items() if v is not None})
     valid = field_names(cfg)
     for key, text in (overrides or {}).items():
@@ -191,7 +272,12 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
                 raise ConfigError(f"--set {key}: no such config field{hint}")
             if target in ("env", "algo", "preset"):
                 raise ConfigError(f"--set {key}: use --{key} instead")
-            cfg = _set(cfg, target, _parse(key, text, _get(cfg, target)))
+            try:
+                cfg = _set(cfg, target, _parse(key, text, _get(cfg, target)))
+            except ConfigError:
+                raise
+            except ValueError as err:  # a component config's own consistency check
+                raise ConfigError(f"--set {key}={text}: {err}") from None
     validate(cfg)
     return cfg
 

@@ -1,28 +1,38 @@
 """The compiled training loop (DESIGN.md section 4), shaped after PureJaxRL's ``make_train``.
 
-``make_train(config, env)`` returns pure functions of one seed's ``TrainState``:
+``make_train(config, env)`` returns a ``Program`` of pure functions of one seed's ``TrainState``:
 
-- ``init(key) -> TrainState``: env, agent, replay buffer, RNG;
+- ``init(key) -> TrainState``: env, agent, replay buffer(s), dynamics model, RNG;
 - ``explore(ts) -> ts``: ``loop.init_steps`` uniform random actions, stored (one ``lax.scan``);
-- ``epoch(ts, epoch_index) -> (ts, metrics)``: ``loop.epoch_length`` real steps, each followed by
-  G3 = ``loop.updates_per_step`` SAC updates on replay minibatches, then ``loop.eval_episodes``
-  deterministic evaluation episodes on vmapped eval envs. ``epoch_index`` is an unbatched argument
-  (``in_axes=None`` under the seed vmap), so schedules derived from it stay shared by all seeds.
+- ``epoch(ts, epoch_index) -> (ts, metrics)``: ``loop.epoch_length`` real steps in chunks of
+  ``mbpo.model_train_freq`` (E) steps. Model-based algorithms (MBPO) start each chunk by training the
+  model on all real data (early stopping) and rolling the current policy out in it from F real start
+  states for k = schedule(epoch) steps into the model buffer. Each real step is followed by
+  G3 = ``loop.updates_per_step`` SAC updates, on real minibatches (SAC) or on batches of
+  ``real_ratio`` real and the rest model transitions (MBPO). Then ``loop.eval_episodes``
+  deterministic episodes on vmapped eval envs. ``epoch_index`` is an unbatched argument
+  (``in_axes=None`` under the seed vmap), so the rollout length derived from it is shared by all
+  seeds and the rollout loop runs exactly k steps.
+
+Shapes never depend on the schedule: the model buffer is allocated once for the largest k, the
+rollout loop count and every fill level are traced values, so a run compiles its epoch once.
 
 The host vmaps these over seeds and jits them once per run (``Trainer``). Metrics leave the program
-as per-epoch scalars per seed (means over the epoch's updates, last values), never per-update stacks.
+as per-epoch scalars per seed (means, last values), never per-update stacks. ``nonfinite_<phase>``
+metrics (1.0 where a loss, parameter or observation of that phase went non-finite in the epoch)
+feed the host's NaN guard.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import buffers, sac
+from ampo_jax import buffers, dynamics, sac
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
@@ -33,10 +43,12 @@ class TrainState(struct.PyTreeNode):
 
     env_state: EnvState
     agent: sac.SACState
-    buffer: buffers.BufferState
+    buffer: buffers.BufferState  # real transitions
     key: jax.Array
     episode_return: jax.Array  # [] running return of the current training episode
     env_steps: jax.Array  # [] int32 real env steps so far, initial exploration included
+    model: Optional[dynamics.ModelState] = None  # model-based algorithms only
+    model_buffer: Optional[buffers.BufferState] = None  # model rollouts (model-based only)
 
 
 def replay_capacity(config: Config) -> int:
@@ -45,21 +57,81 @@ def replay_capacity(config: Config) -> int:
     return max(1, min(config.loop.replay_capacity, total))
 
 
+def chunks_per_epoch(config: Config) -> int:
+    return config.loop.epoch_length // config.mbpo.model_train_freq if config.model_based else 1
+
+
+def max_rollout_length(config: Config) -> int:
+    return max(config.mbpo.rollout_schedule[2:])
+
+
+def model_buffer_capacity(config: Config) -> int:
+    """Rollouts of ``retain_epochs`` epochs at the largest k: F * k_max * (epoch_length / E) * retain."""
+    m = config.mbpo
+    return m.rollout_batch_size * max_rollout_length(config) * chunks_per_epoch(config) * m.retain_epochs
+
+
+def rollout_length(schedule, epoch) -> jax.Array:
+    """k(epoch) for ``schedule = (a, b, x, y)``: ``int(x + min(1, max(0, (e - a) / (b - a))) * (y - x))``,
+    in exact integer arithmetic (x + floor(t (y - x) / (b - a)) equals the truncation for k >= 1)."""
+    a, b, x, y = (int(v) for v in schedule)
+    t = jnp.clip(jnp.asarray(epoch, jnp.int32) - a, 0, b - a)
+    return (x + (t * (y - x)) // (b - a)).astype(jnp.int32)
+
+
+def model_window(config: Config, k) -> jax.Array:
+    """The model pool SAC samples from: the newest F * k * (epoch_length / E) * retain rollout samples
+    (MBPO sizes its pool this way for the current k)."""
+    m = config.mbpo
+    return (m.rollout_batch_size * chunks_per_epoch(config) * m.retain_epochs) * jnp.asarray(k, jnp.int32)
+
+
+def real_batch_size(config: Config) -> int:
+    """Real transitions in each SAC batch: ``int(batch * real_ratio)`` (MBPO's split); all for SAC."""
+    if not config.model_based:
+        return config.sac.batch_size
+    return int(config.sac.batch_size * config.mbpo.real_ratio)
+
+
 SAC_METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
+MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length",
+                 "model_buffer_size", "rollout_terminal_frac", "compounding_error")
+PHASES = ("env", "model", "rollout", "sac", "eval")  # the NaN guard names the phase that went bad
 
 
-def make_train(config: Config, env: MjxEnv):
-    lc, sc = config.loop, config.sac
+def _finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _transition_example(obs_dim, act_dim) -> Transition:
+    return Transition(obs=jnp.zeros(obs_dim), act=jnp.zeros(act_dim), reward=jnp.zeros(()),
+                      next_obs=jnp.zeros(obs_dim), terminated=jnp.zeros(()))
+
+
+class Program(NamedTuple):
+    """The pure functions of one seed. ``parts`` holds the phases one by one (benchmarks, tests)."""
+
+    init: Callable
+    explore: Callable
+    epoch: Callable
+    parts: dict
+
+
+def make_train(config: Config, env: MjxEnv) -> Program:
+    lc, sc, mc, dc = config.loop, config.sac, config.mbpo, config.model
+    model_based = config.model_based
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
     capacity = replay_capacity(config)
     update = functools.partial(sac.update, config=sc)
+    n_chunks, chunk_len = chunks_per_epoch(config), lc.epoch_length // chunks_per_epoch(config)
+    n_real = real_batch_size(config)
+    n_model = sc.batch_size - n_real
 
     def init(key: jax.Array) -> TrainState:
-        key, env_key, agent_key = jax.random.split(key, 3)
-        example = Transition(
-            obs=jnp.zeros(obs_dim), act=jnp.zeros(act_dim), reward=jnp.zeros(()),
-            next_obs=jnp.zeros(obs_dim), terminated=jnp.zeros(()))
-        return TrainState(
+        key, env_key, agent_key, model_key = jax.random.split(key, 4)
+        example = _transition_example(obs_dim, act_dim)
+        ts = TrainState(
             env_state=env.reset(env_key),
             agent=sac.init(agent_key, obs_dim, act_dim, sc),
             buffer=buffers.init(capacity, example),
@@ -67,6 +139,10 @@ def make_train(config: Config, env: MjxEnv):
             episode_return=jnp.zeros(()),
             env_steps=jnp.zeros((), jnp.int32),
         )
+        if model_based:
+            ts = ts.replace(model=dynamics.init(model_key, obs_dim, act_dim, dc),
+                            model_buffer=buffers.init(model_buffer_capacity(config), example))
+        return ts
 
     def env_step(ts: TrainState, action: jax.Array):
         """Step the real env, store the transition (true next obs, terminal flag only)."""
@@ -79,30 +155,107 @@ def make_train(config: Config, env: MjxEnv):
         ts = ts.replace(
             env_state=es, buffer=buffers.add_one(ts.buffer, transition),
             episode_return=jnp.where(done, 0.0, ret), env_steps=ts.env_steps + 1)
-        return ts, done, ret
+        return ts, done, ret, _finite((es.next_obs, es.reward))
 
     def explore(ts: TrainState) -> TrainState:
         def body(ts, _):
             key, k = jax.random.split(ts.key)
             action = jax.random.uniform(k, (act_dim,), minval=-1.0, maxval=1.0)
-            ts, _, _ = env_step(ts.replace(key=key), action)
+            ts = env_step(ts.replace(key=key), action)[0]
             return ts, None
 
         return jax.lax.scan(body, ts, None, lc.init_steps)[0] if lc.init_steps else ts
 
-    def sac_updates(agent, buffer, key):
-        """G3 updates on uniform replay minibatches; returns the mean of each metric over them."""
+    def sac_batch(ts: TrainState, window, key) -> sac.Batch:
+        """A SAC minibatch: ``n_real`` real transitions, then ``n_model`` from the model pool (the
+        newest ``window`` rollout samples). An empty pool (every rollout ended at once) is replaced
+        by real data rather than sampled as zeros."""
+        k_real, k_model, k_fill = jax.random.split(key, 3)
+        parts = []
+        if n_real:
+            parts.append(buffers.sample(ts.buffer, k_real, n_real))
+        if n_model:
+            simulated = buffers.sample_recent(ts.model_buffer, k_model, n_model, window)
+            fill = buffers.sample(ts.buffer, k_fill, n_model)
+            empty = buffers.recent_size(ts.model_buffer, window) == 0
+            parts.append(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated))
+        b = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+        return sac.Batch(obs=b.obs, act=b.act, reward=b.reward, next_obs=b.next_obs, terminated=b.terminated)
+
+    def sac_updates(ts: TrainState, window, key):
+        """G3 updates; returns the agent and the mean of each metric over them."""
 
         def body(agent, k):
             k_sample, k_update = jax.random.split(k)
-            b = buffers.sample(buffer, k_sample, sc.batch_size)
-            batch = sac.Batch(obs=b.obs, act=b.act, reward=b.reward, next_obs=b.next_obs,
-                              terminated=b.terminated)
-            agent, m = update(agent, batch, k_update)
+            agent, m = update(agent, sac_batch(ts, window, k_sample), k_update)
             return agent, jnp.stack([m[name] for name in SAC_METRICS])
 
-        agent, m = jax.lax.scan(body, agent, jax.random.split(key, lc.updates_per_step))
+        agent, m = jax.lax.scan(body, ts.agent, jax.random.split(key, lc.updates_per_step))
         return agent, m.mean(axis=0)
+
+    def train_model(ts: TrainState, key):
+        """Model training on all real data until early stopping (warm start)."""
+        model, m = dynamics.train(ts.model, ts.buffer.data, ts.buffer.size, key, dc)
+        elites = m["elites"]
+        stats = dict(train_loss=jnp.mean(m["train_nll"][elites]), val_loss=m["elite_holdout_mse"],
+                     passes=m["passes"].astype(jnp.float32))
+        ok = _finite((stats["train_loss"], stats["val_loss"], model.params))
+        return ts.replace(model=model), stats, ok
+
+    def rollout(ts: TrainState, k, key):
+        """k-step branched rollouts of the stochastic policy in the model from F real start states.
+
+        Each step stores the transitions of the samples still alive, with ``terminated`` from the
+        env's termination function on the predicted next state (MBPO stores a terminal transition,
+        so that the critic learns that the episode ends there), and then drops the terminated
+        samples: a sample that has terminated never enters the buffer again. A sample whose
+        prediction is not finite is dropped too, and counted (the NaN guard's ``rollout`` phase).
+        """
+        F = mc.rollout_batch_size
+        k_start, key = jax.random.split(key)
+        start = jax.random.randint(k_start, (F,), 0, jnp.maximum(ts.buffer.size, 1))
+        obs = ts.buffer.data.obs[start]
+
+        def body(i, c):
+            obs, alive, mbuf, key, stored, terminal, bad = c
+            key, k_act, k_model = jax.random.split(key, 3)
+            act = sac.act(ts.agent, obs, k_act, config=sc)
+            next_obs, reward = dynamics.step(ts.model, obs, act, k_model)
+            finite = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
+            term = env.termination_fn(next_obs)
+            keep = alive & finite
+            mbuf = buffers.add_masked(
+                mbuf, Transition(obs=obs, act=act, reward=reward, next_obs=next_obs,
+                                 terminated=term.astype(jnp.float32)), keep)
+            stored = stored + jnp.sum(keep)
+            terminal = terminal + jnp.sum(keep & term)
+            bad = bad + jnp.sum(alive & ~finite)
+            alive = keep & ~term
+            obs = jnp.where(alive[:, None], next_obs, obs)
+            return obs, alive, mbuf, key, stored, terminal, bad
+
+        zero = jnp.zeros((), jnp.int32)
+        carry = (obs, jnp.ones((F,), bool), ts.model_buffer, key, zero, zero, zero)
+        _, _, mbuf, _, stored, terminal, bad = jax.lax.fori_loop(0, k, body, carry)
+        stats = dict(stored=stored.astype(jnp.float32), terminal=terminal.astype(jnp.float32))
+        return ts.replace(model_buffer=mbuf), stats, bad == 0
+
+    def recent_compounding_error(ts: TrainState):
+        """AMPO's h-step compounding error on the last epoch's real data: the mean over
+        ``compounding_windows`` evenly spaced h-step windows that lie within one episode (NaN if
+        none does)."""
+        h, W, buf = mc.compounding_horizon, mc.compounding_windows, ts.buffer
+        span = jnp.minimum(buf.size, lc.epoch_length)
+        first = buf.ptr - span  # the oldest transition of the span, as an unwrapped index
+        offsets = (jnp.arange(W) * jnp.maximum(span - h, 0)) // max(W - 1, 1)
+        idx = (first + offsets[:, None] + jnp.arange(h)) % buf.capacity  # [W, h]
+        d = buf.data
+        obs_traj = jnp.concatenate([d.obs[idx[:, :1]], d.next_obs[idx]], axis=1)  # [W, h + 1]
+        chained = jnp.all(d.obs[idx[:, 1:]] == d.next_obs[idx[:, :-1]], axis=(1, 2))
+        valid = chained & (jnp.sum(d.terminated[idx[:, :-1]], axis=1) == 0) & (span >= h)
+        err = dynamics.compounding_error(ts.model, obs_traj, d.act[idx], h)  # [W]
+        count = jnp.sum(valid)
+        return jnp.where(count > 0, jnp.sum(jnp.where(valid, err, 0.0)) / jnp.maximum(count, 1), jnp.nan)
 
     def evaluate(agent, key):
         """``eval_episodes`` deterministic episodes in parallel, each until it ends or is cut."""
@@ -125,28 +278,48 @@ def make_train(config: Config, env: MjxEnv):
         _, _, returns, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), states, returns, alive))
         return returns
 
+    def real_step(carry, _):
+        ts, window, sums = carry
+        key, k_act, k_update = jax.random.split(ts.key, 3)
+        action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
+        ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
+        agent, m = sac_updates(ts, window, k_update)
+        sums = dict(
+            sums,
+            sac=sums["sac"] + m,
+            episodes=sums["episodes"] + done,
+            train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
+            env_ok=sums["env_ok"] & env_ok,
+            sac_ok=sums["sac_ok"] & jnp.all(jnp.isfinite(m)),
+        )
+        return (ts.replace(agent=agent), window, sums), None
+
     def epoch(ts: TrainState, epoch_index: jax.Array):
-        del epoch_index  # model-free SAC has no schedules; MBPO/AMPO derive theirs from it
+        k = rollout_length(mc.rollout_schedule, epoch_index) if model_based else jnp.zeros((), jnp.int32)
+        window = model_window(config, k)
 
-        def real_step(carry, _):
+        def chunk(carry, _):
             ts, sums = carry
-            key, k_act, k_update = jax.random.split(ts.key, 3)
-            action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
-            ts, done, ret = env_step(ts.replace(key=key), action)
-            agent, m = sac_updates(ts.agent, ts.buffer, k_update)
-            sums = dict(
-                sac=sums["sac"] + m,
-                episodes=sums["episodes"] + done,
-                train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
-            )
-            return (ts.replace(agent=agent), sums), None
+            stats = {}
+            if model_based:
+                key, k_model, k_roll = jax.random.split(ts.key, 3)
+                ts, model_stats, model_ok = train_model(ts.replace(key=key), k_model)
+                ts, roll_stats, roll_ok = rollout(ts, k, k_roll)
+                stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
+                sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
+            (ts, _, sums), _ = jax.lax.scan(real_step, (ts, window, sums), None, chunk_len)
+            return (ts, sums), stats
 
-        zero = jnp.zeros(())
-        sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero)
-        (ts, sums), _ = jax.lax.scan(real_step, (ts, sums), None, lc.epoch_length)
+        zero, yes = jnp.zeros(()), jnp.asarray(True)
+        sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
+                    sac_ok=yes, model_ok=yes, rollout_ok=yes)
+        (ts, sums), chunk_stats = jax.lax.scan(chunk, (ts, sums), None, n_chunks)
         key, eval_key = jax.random.split(ts.key)
         returns = evaluate(ts.agent, eval_key)
         sac_means = sums["sac"] / lc.epoch_length
+        ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"],
+                  sac=sums["sac_ok"] & _finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha)),
+                  eval=jnp.all(jnp.isfinite(returns)))
         metrics = dict(
             eval_return=returns.mean(),
             eval_return_std=returns.std(),
@@ -154,10 +327,62 @@ def make_train(config: Config, env: MjxEnv):
             train_episodes=sums["episodes"],
             env_steps_total=ts.env_steps,
             **{f"sac_{name}": sac_means[i] for i, name in enumerate(SAC_METRICS)},
+            **{f"nonfinite_{phase}": 1.0 - ok[phase].astype(jnp.float32) for phase in PHASES},
         )
+        if model_based:
+            stored = jnp.sum(chunk_stats["rollout_stored"])
+            metrics.update(
+                model_train_loss=chunk_stats["train_loss"][-1],
+                model_val_loss=chunk_stats["val_loss"][-1],
+                model_passes=jnp.mean(chunk_stats["passes"]),
+                rollout_length=k.astype(jnp.float32),
+                model_buffer_size=buffers.recent_size(ts.model_buffer, window).astype(jnp.float32),
+                rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0),
+                compounding_error=recent_compounding_error(ts),
+            )
         return ts.replace(key=key), metrics
 
-    return init, explore, epoch
+    parts = dict(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, train_model=train_model,
+                 rollout=rollout, evaluate=evaluate, compounding_error=recent_compounding_error)
+    return Program(init=init, explore=explore, epoch=epoch, parts=parts)
+
+
+def _nbytes(tree) -> int:
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
+
+
+def memory_estimate(config: Config, env: MjxEnv) -> dict:
+    """Bytes one seed needs: its training state (from the shapes ``init`` returns, nothing allocated)
+    and the largest temporaries of the epoch (model training's standardized copy of the real data,
+    its [E, N] bootstrap and shuffle indices, a rollout step's F-row arrays)."""
+    shapes = jax.eval_shape(make_train(config, env).init, jax.random.PRNGKey(0))
+    per_seed = dict(real_buffer=_nbytes(shapes.buffer), model_buffer=_nbytes(shapes.model_buffer),
+                    state=_nbytes(shapes))
+    work = 0
+    if config.model_based:
+        n, d_in, d_out = replay_capacity(config), env.spec.obs_dim + env.spec.act_dim, 1 + env.spec.obs_dim
+        work += 4 * n * (2 * (d_in + d_out) + 4 * config.model.ensemble_size)
+        work += 4 * 8 * config.mbpo.rollout_batch_size * (2 * env.spec.obs_dim + env.spec.act_dim + 2)
+    per_seed["working"] = work
+    per_seed["total"] = per_seed["state"] + work
+    return per_seed
+
+
+def available_memory() -> tuple[int, str]:
+    """(bytes, what) the run may use: the accelerator's memory limit, or the host's available RAM."""
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"]), f"{device.device_kind} memory"
+    try:
+        with open("/proc/meminfo") as f:
+            info = dict(line.split(":", 1) for line in f)
+        return int(info["MemAvailable"].split()[0]) * 1024, "available host memory"
+    except (OSError, KeyError, ValueError):
+        import os
+
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "host memory"
 
 
 def seed_keys(base_seed: int, num_seeds: int) -> jax.Array:
@@ -170,7 +395,7 @@ class Trainer:
 
     def __init__(self, config: Config, env: MjxEnv):
         self.config = config
-        init, explore, epoch = make_train(config, env)
+        init, explore, epoch, _ = make_train(config, env)
         self.init = jax.jit(jax.vmap(init))
         self.explore = jax.jit(jax.vmap(explore), donate_argnums=0)
         self.epoch = jax.jit(jax.vmap(epoch, in_axes=(0, None)), donate_argnums=0)
