@@ -30,3 +30,27 @@ def test_sampling_is_uniform_over_filled_slots_only():
 def test_non_positive_capacity_is_refused():
     with pytest.raises(ValueError, match="capacity must be a positive integer, got 0"):
         buffers.init(0, jnp.zeros(()))
+
+
+def test_add_masked_stores_only_the_kept_rows_in_order_and_wraps():
+    buf = buffers.init(6, {"y": jnp.zeros((), jnp.int32)})
+    buf = buffers.add_masked(buf, {"y": jnp.arange(5)}, jnp.array([True, False, True, True, False]))
+    assert (int(buf.size), int(buf.ptr)) == (3, 3)
+    assert np.asarray(buf.data["y"])[:3].tolist() == [0, 2, 3]
+    buf = buffers.add_masked(buf, {"y": jnp.arange(10, 15)}, jnp.array([True, True, False, True, True]))
+    assert (int(buf.size), int(buf.ptr)) == (6, 1)
+    assert np.asarray(buf.data["y"]).tolist() == [14, 2, 3, 10, 11, 13]  # 14 wrapped over the oldest
+    same = buffers.add_masked(buf, {"y": jnp.arange(5)}, jnp.zeros(5, bool))
+    assert np.asarray(same.data["y"]).tolist() == np.asarray(buf.data["y"]).tolist() and int(same.ptr) == 1
+
+
+def test_sample_recent_draws_only_from_the_newest_window():
+    buf = buffers.init(50, {"y": jnp.zeros((), jnp.int32)})
+    buf = buffers.add(buf, {"y": jnp.arange(40)})
+    buf = buffers.add(buf, {"y": jnp.arange(40, 70)})  # wraps: holds 20..69, newest 69 at slot 19
+    draws = np.asarray(buffers.sample_recent(buf, jax.random.PRNGKey(0), 4000, 15)["y"])
+    assert draws.min() == 55 and draws.max() == 69  # the newest 15, all of them hit
+    assert len(np.unique(draws)) == 15
+    assert int(buffers.recent_size(buf, 15)) == 15 and int(buffers.recent_size(buf, 500)) == 50
+    everything = np.asarray(buffers.sample_recent(buf, jax.random.PRNGKey(1), 4000, 10**6)["y"])
+    assert everything.min() == 20 and everything.max() == 69

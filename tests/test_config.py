@@ -1,5 +1,7 @@
 """Config resolution: the paper tables, the smoke preset, dotted overrides and their errors."""
 
+import dataclasses
+
 import pytest
 
 from ampo_jax import config as C
@@ -37,10 +39,45 @@ def test_top_level_arguments_override_the_preset():
     assert (cfg.seeds, cfg.seed, cfg.epochs) == (4, 7, 9)
 
 
+def test_model_based_presets_follow_the_ampo_and_mbpo_tables():
+    ip = C.resolve("inverted_pendulum", "mbpo", "paper")
+    assert (ip.loop.updates_per_step, ip.mbpo.model_train_freq, ip.mbpo.rollout_schedule) == (30, 125, (0, 1, 1, 1))
+    assert (ip.mbpo.rollout_batch_size, ip.mbpo.real_ratio, ip.mbpo.retain_epochs) == (100_000, 0.05, 1)
+    hopper = C.resolve("hopper", "mbpo", "paper")
+    assert (hopper.loop.updates_per_step, hopper.mbpo.rollout_schedule, hopper.epochs) == (20, (5, 45, 1, 20), 300)
+    own = C.resolve("hopper", "mbpo", "mbpo")
+    assert (own.mbpo.rollout_schedule, own.epochs) == ((20, 150, 1, 15), 125)
+    assert C.resolve("inverted_pendulum", "mbpo", "mbpo").loop.updates_per_step == 10
+    assert C.resolve("halfcheetah", "mbpo", "paper").mbpo.rollout_schedule == (1, 30, 1, 5)
+    assert C.resolve("halfcheetah", "mbpo", "mbpo").mbpo.rollout_schedule == (0, 1, 1, 1)
+    assert C.resolve("halfcheetah", "mbpo", "paper").loop.updates_per_step == 40
+    human = C.resolve("humanoid", "mbpo", "paper")
+    assert (human.mbpo.model_train_freq, human.mbpo.retain_epochs, human.model.hidden_sizes) == (
+        1000, 5, (400,) * 4)
+    # MBPO does not run the swimmer: its preset keeps the AMPO settings
+    assert C.resolve("swimmer", "mbpo", "mbpo") == dataclasses.replace(C.resolve("swimmer", "mbpo", "paper"),
+                                                                       preset="mbpo")
+    # the model's own numbers are DESIGN.md's, whatever the preset
+    assert (hopper.model.ensemble_size, hopper.model.num_elites, hopper.model.hidden_sizes) == (7, 5, (200,) * 4)
+    # SAC runs ignore the model tables
+    assert C.resolve("hopper", "sac", "paper").loop.updates_per_step == 1
+    assert C.resolve("hopper", "mbpo", "paper", {"mbpo.rollout_schedule": "1,10,2,8"}).mbpo.rollout_schedule == (
+        1, 10, 2, 8)
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(env="hoper", algo="sac"), "unknown env 'hoper'; valid: inverted_pendulum"),
-    (dict(env="hopper", algo="ppo"), "unknown algo 'ppo'; valid: sac"),
-    (dict(env="hopper", algo="mbpo"), "algo 'mbpo' is not implemented yet"),
+    (dict(env="hopper", algo="ppo"), "unknown algo 'ppo'; valid: sac, mbpo"),
+    (dict(env="hopper", algo="ampo"), "algo 'ampo' is not implemented yet"),
+    (dict(env="hopper", algo="mbpo", overrides={"mbpo.model_train_freq": "300"}),
+     "loop.epoch_length (1000) must be a multiple of mbpo.model_train_freq (300)"),
+    (dict(env="hopper", algo="mbpo", overrides={"mbpo.rollout_schedule": "5,1,1,20"}),
+     "mbpo.rollout_schedule must be a,b,x,y with a < b"),
+    (dict(env="hopper", algo="mbpo", overrides={"mbpo.rollout_schedule": "0,1,0,1"}), "lengths x, y >= 1"),
+    (dict(env="hopper", algo="mbpo", overrides={"mbpo.real_ratio": "1.5"}), "mbpo.real_ratio must be in [0, 1]"),
+    (dict(env="hopper", algo="mbpo", overrides={"model.hidden_sizes": "200,200"}),
+     "weight_decays needs one coefficient per hidden layer"),
+    (dict(env="hopper", algo="mbpo", overrides={"loop.init_steps": "0"}), "mbpo needs real data"),
     (dict(env="hopper", algo="sac", overrides={"sac.actor_lrr": "1"}), "did you mean sac.actor_lr"),
     (dict(env="hopper", algo="sac", overrides={"sac.batch_size": "abc"}), "expected int, got 'abc'"),
     (dict(env="hopper", algo="sac", overrides={"sac.batch_size": "2.5"}), "expected int"),

@@ -9,6 +9,7 @@ from ampo_jax import config as config_lib
 from ampo_jax.envs import ENV_NAMES
 
 EXIT_USAGE = 2
+EXIT_NONFINITE = 3  # the NaN guard stopped the run
 
 
 class _Parser(argparse.ArgumentParser):
@@ -47,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs", type=int, default=None,
                        help="epochs to train (default: the preset's: paper table, or 2 for smoke)")
     train.add_argument("--preset", default="paper", choices=config_lib.PRESETS,
-                       help="paper: PAPER_SETTINGS values; smoke: tiny sizes for CI (default: paper)")
+                       help="paper: the AMPO paper's settings; mbpo: the MBPO paper's own G3 and rollout "
+                       "schedule; smoke: tiny sizes for CI (default: paper)")
     train.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config field by dotted name, e.g. sac.lr=1e-4 (repeatable)")
@@ -75,8 +77,14 @@ def _train(parser, args, argv) -> int:
         run.check_out_dir(args.out, args.overwrite)
     except (config_lib.ConfigError, run.RunDirError) as err:
         parser.error(str(err))
-    run.train(cfg, args.out, overwrite=args.overwrite,
-              command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
+    try:
+        run.train(cfg, args.out, overwrite=args.overwrite,
+                  command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
+    except run.MemoryLimitError as err:  # raised before anything is written
+        parser.error(str(err))
+    except run.NonFiniteError as err:
+        sys.stderr.write(f"ampo: error: {err}\n")
+        return EXIT_NONFINITE
     return 0
 
 

@@ -4,7 +4,12 @@ Run directory contract (DESIGN.md section 6):
   config.json   the fully resolved config, versions of python/jax/jaxlib/flax/optax/mujoco, device
   metrics.csv   one row per seed per epoch (columns ``METRIC_COLUMNS``), flushed every epoch
   tb/           TensorBoard event files: each metric per seed (``name/seed_S``) and its seed mean
-  summary.json  compile times, total wall time and the last epoch's eval return per seed
+  summary.json  compile times, total wall time, the last epoch's eval return per seed, and why the run
+                stopped early if it did (``stopped``)
+
+Before anything is written the run's memory is estimated (per seed and in all) and a run that cannot
+fit is refused. After every epoch the NaN guard checks each seed's ``nonfinite_<phase>`` flags; a bad
+epoch is not written as a result, the run stops with one message naming the seed, phase and epoch.
 """
 
 from __future__ import annotations
@@ -24,16 +29,73 @@ import numpy as np
 
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax.loop import SAC_METRICS, Trainer
+from ampo_jax import loop
+from ampo_jax.loop import MODEL_METRICS, PHASES, SAC_METRICS, Trainer
 
 METRIC_COLUMNS = (
     "seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
     "train_episodes", *(f"sac_{m}" for m in SAC_METRICS), "epoch_time_s", "wall_time_s",
 )
+_HOST_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total", "epoch_time_s", "wall_time_s")
+
+
+def metric_columns(cfg: config_lib.Config) -> tuple:
+    """The columns of ``metrics.csv``: the SAC ones, then the model's for model-based algorithms.
+    A value that does not exist in an epoch (no training episode ended, no h-step window of real
+    data within one episode) is an empty cell."""
+    return METRIC_COLUMNS[:-2] + (MODEL_METRICS if cfg.model_based else ()) + METRIC_COLUMNS[-2:]
 
 
 class RunDirError(ValueError):
     """The output folder cannot be used; one line for the user."""
+
+
+class MemoryLimitError(ValueError):
+    """The run's buffers cannot fit in the machine's memory; one line for the user."""
+
+
+class NonFiniteError(RuntimeError):
+    """A seed's loss, parameters or observations went non-finite; one line for the user."""
+
+
+def _mib(n: float) -> str:
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print) -> dict:
+    """Print what the buffers and state take per seed and for all seeds; refuse a run that cannot fit
+    (over 90% of the device's memory, or of the host's available memory on CPU)."""
+    est = loop.memory_estimate(cfg, env)
+    total = est["total"] * cfg.seeds
+    limit, what = loop.available_memory()
+    log(f"memory per seed: real buffer {_mib(est['real_buffer'])}, model buffer {_mib(est['model_buffer'])}, "
+        f"all state {_mib(est['state'])} + working {_mib(est['working'])}; {cfg.seeds} seed(s): "
+        f"{_mib(total)} of {_mib(limit)} {what}")
+    if total > 0.9 * limit:
+        per_seed = est["total"]
+        fits = max(0, int(0.9 * limit // per_seed))
+        raise MemoryLimitError(
+            f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {_mib(total)} ({_mib(per_seed)} per seed) "
+            f"but only {_mib(limit)} of {what} is there; at most {fits} seed(s) fit (smaller buffers: "
+            f"--set mbpo.rollout_batch_size=..., loop.replay_capacity=...)")
+    return dict(est, seeds_total=total, limit=limit)
+
+
+def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optional[str]:
+    """None if every seed's epoch is finite, else one line naming the first bad seed and its phases."""
+    for i in range(cfg.seeds):
+        bad = [p for p in PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0]
+        if bad:
+            others = [cfg.seed + j for j in range(cfg.seeds) if j != i and any(
+                float(metrics[f"nonfinite_{p}"][j]) > 0 for p in PHASES)]
+            also = f" (also seed(s) {', '.join(map(str, others))})" if others else ""
+            return (f"non-finite values in seed {cfg.seed + i}{also}, phase {'/'.join(bad)}, epoch {epoch}: "
+                    f"stopped; that epoch is not written, metrics.csv holds epochs 0-{epoch - 1}")
+    return None
+
+
+def _cell(value: float):
+    return round(value, 6) if math.isfinite(value) else ""
 
 
 def check_out_dir(path: str, overwrite: bool) -> None:
@@ -79,6 +141,7 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, comm
     """Train ``cfg.seeds`` seeds side by side, writing the run directory; returns the metric rows."""
     check_out_dir(out_dir, overwrite)
     env = envs.make(cfg.env)
+    memory = check_memory(cfg, env, log)
     if os.path.isdir(out_dir) and overwrite:
         shutil.rmtree(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -102,16 +165,24 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, comm
     log(f"initial exploration done in {t_compile - t_start:.1f} s; epoch program compiled in {compile_s:.1f} s")
 
     rows: list[dict] = []
+    columns = metric_columns(cfg)
+    series = [c for c in columns if c not in _HOST_COLUMNS]
     writer = SummaryWriter(os.path.join(out_dir, "tb"))
+    stopped = None
+    metrics = None
     with open(os.path.join(out_dir, "metrics.csv"), "w", newline="") as f:
-        out = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+        out = csv.DictWriter(f, fieldnames=columns)
         out.writeheader()
         epoch_times = []
         for e in range(cfg.epochs):
             t0 = time.perf_counter()
-            ts, metrics = epoch_program(ts, np.int32(e))
-            metrics = jax.device_get(metrics)
+            ts, new_metrics = epoch_program(ts, np.int32(e))
+            new_metrics = jax.device_get(new_metrics)
             epoch_s = time.perf_counter() - t0
+            stopped = nonfinite_report(new_metrics, cfg, e)
+            if stopped:
+                break
+            metrics = new_metrics
             epoch_times.append(epoch_s)
             wall = time.perf_counter() - t_start
             env_steps = (e + 1) * lc.epoch_length
@@ -119,13 +190,12 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, comm
                 row = {"seed": cfg.seed + i, "epoch": e, "env_steps": env_steps,
                        "env_steps_total": int(metrics["env_steps_total"][i]),
                        "epoch_time_s": round(epoch_s, 3), "wall_time_s": round(wall, 3)}
-                for name in METRIC_COLUMNS:
-                    if name not in row:
-                        row[name] = float(metrics[name][i])
+                for name in series:
+                    row[name] = _cell(float(metrics[name][i]))
                 out.writerow(row)
                 rows.append(row)
             f.flush()
-            for name in METRIC_COLUMNS[4:-2]:
+            for name in series:
                 values = np.asarray(metrics[name], np.float64)
                 for i, v in enumerate(values):
                     if np.isfinite(v):  # train_return is NaN in an epoch where no episode ended
@@ -135,15 +205,21 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, comm
             writer.flush()
             ret = np.asarray(metrics["eval_return"])
             eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
+            model = (f" | k {int(metrics['rollout_length'][0])} | model holdout mse "
+                     f"{np.mean(metrics['model_val_loss']):.4g}") if cfg.model_based else ""
             log(f"epoch {e + 1}/{cfg.epochs} | env steps {env_steps} | eval return "
-                f"{ret.mean():.1f} +- {ret.std():.1f} over {cfg.seeds} seed(s) | {epoch_s:.1f} s/epoch | "
+                f"{ret.mean():.1f} +- {ret.std():.1f} over {cfg.seeds} seed(s){model} | {epoch_s:.1f} s/epoch | "
                 f"ETA {_fmt_time(eta)}")
     writer.close()
-    last = {str(cfg.seed + i): float(metrics["eval_return"][i]) for i in range(cfg.seeds)}
+    last = {} if metrics is None else {str(cfg.seed + i): float(metrics["eval_return"][i]) for i in range(cfg.seeds)}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump({"epoch_compile_s": round(compile_s, 2), "exploration_s": round(t_compile - t_start, 2),
                    "wall_time_s": round(time.perf_counter() - t_start, 2),
                    "mean_epoch_s_after_first": round(float(np.mean(epoch_times[1:])), 3) if len(epoch_times) > 1 else None,
+                   "memory_bytes_per_seed": memory["total"], "memory_bytes_total": memory["seeds_total"],
                    "final_eval_return": last,
-                   "final_eval_return_mean": float(np.mean(list(last.values()))) if last else math.nan}, f, indent=1)
+                   "final_eval_return_mean": float(np.mean(list(last.values()))) if last else None,
+                   "stopped": stopped}, f, indent=1)
+    if stopped:
+        raise NonFiniteError(stopped)
     return rows
