@@ -249,11 +249,29 @@ def _gather_members(params: ModelParams, idx: jax.Array) -> ModelParams:
     return ModelParams(features=jax.tree.map(lambda a: a[idx], params.features), decoder=dec)
 
 
-def _holdout_mse(params, xh, yh, mask_h):
-    """Per-member MSE of the mean prediction over valid holdout rows and all target dims: [E]."""
-    mean, _ = apply(params, xh)
-    per_row = jnp.mean(jnp.square(mean - yh), axis=-1)  # [E, H]
-    return jnp.sum(jnp.where(mask_h, per_row, 0.0), axis=-1) / jnp.maximum(jnp.sum(mask_h), 1)
+_HOLDOUT_BLOCK = 500  # holdout rows evaluated per block
+
+
+def _holdout_mse(params, xh, yh, n_hold):
+    """Per-member MSE of the mean prediction over the first ``n_hold`` holdout rows and all target
+    dims: [E]. The rows go through in blocks, looping over ceil(n_hold / block) of them (a traced
+    count), so a small holdout costs little even though the holdout arrays are sized for the largest."""
+    H = xh.shape[0]
+    B = min(_HOLDOUT_BLOCK, H)
+    pad = -H % B
+    xh, yh = jnp.pad(xh, ((0, pad), (0, 0))), jnp.pad(yh, ((0, pad), (0, 0)))
+    E = params.decoder["w"].shape[0]
+
+    def block(i, total):
+        xb = jax.lax.dynamic_slice_in_dim(xh, i * B, B)
+        yb = jax.lax.dynamic_slice_in_dim(yh, i * B, B)
+        mean, _ = apply(params, xb)
+        per_row = jnp.mean(jnp.square(mean - yb), axis=-1)  # [E, B]
+        valid = i * B + jnp.arange(B) < n_hold
+        return total + jnp.sum(jnp.where(valid, per_row, 0.0), axis=-1)
+
+    total = jax.lax.fori_loop(0, (n_hold + B - 1) // B, block, jnp.zeros((E,), xh.dtype))
+    return total / jnp.maximum(n_hold, 1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -322,7 +340,6 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
     normalizer = Normalizer(mean=mean, std=std)
     x_all = jnp.where(valid[:, None], normalize(normalizer, x_raw), 0.0)
     hold_rows = perm[:H]
-    mask_h = jnp.arange(H) < n_hold
     xh, yh = x_all[hold_rows], y_all[hold_rows]
 
     # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
@@ -347,7 +364,7 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
         rows = jnp.take_along_axis(train_rows, order, axis=-1)
         params, opt_state, nll_sum, _ = jax.lax.fori_loop(
             0, num_batches, minibatch_step, (c["params"], c["opt_state"], jnp.zeros((E,)), rows))
-        mse = _holdout_mse(params, xh, yh, mask_h)
+        mse = _holdout_mse(params, xh, yh, n_hold)
         improved = mse < (1.0 - config.improvement_threshold) * c["ref_mse"]
         better = mse < c["best_mse"]
         out = dict(
@@ -379,7 +396,7 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
     # 5. each member's best weights (a member that never had a finite holdout MSE keeps its warm-start
     # weights); the shared log-variance bounds in best_params are the last pass's.
     params = c["best_params"]
-    holdout_mse = _holdout_mse(params, xh, yh, mask_h)
+    holdout_mse = _holdout_mse(params, xh, yh, n_hold)
     elites = jnp.argsort(holdout_mse)[:K].astype(jnp.int32)
     metrics = dict(
         passes=c["passes"], grad_steps=c["passes"] * num_batches,

@@ -1,0 +1,150 @@
+"""Seconds per epoch by phase for MBPO at a paper preset (default: hopper), one seed, on this device.
+
+A full hopper epoch (1000 real steps x G3 = 20 SAC updates, 4 model trainings, 4 rollouts of F =
+100,000 samples) takes many minutes on 2 CPU cores, so each phase is timed alone on a chunk, with the
+same functions the compiled epoch runs (``make_train(...).parts``), and extrapolated to one epoch:
+
+- env: ``--env-steps`` real steps (policy action + MJX step + buffer insert) in one ``lax.scan``;
+- sac: ``--sac-steps`` real steps' worth of G3 updates on mixed real/model batches (one scan);
+- model training: one early-stopped training on the real data after the initial exploration
+  (random-policy data, ``init_steps`` rows); its pass count, and the time per pass;
+- rollouts: one F-sample rollout at k = 1 and at k = ``--k`` (per-step cost = their difference);
+- eval: ``eval_episodes`` vmapped episodes run for the full ``eval_max_steps`` (a trained policy's
+  case; the random policy falls early).
+
+Each timed call is compiled first (compile time reported apart) and run ``--repeats`` times (the
+best is kept). Prints a markdown table and writes JSON with ``--out``.
+
+Usage: python experiments/mbpo_phases.py [--env hopper] [--preset paper] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ampo_jax import config as C
+from ampo_jax import envs, loop, sac
+
+
+def load() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def timed(fn, *args, repeats):
+    """(compile seconds, best run seconds, output) of jitted ``fn(*args)``."""
+    t = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t)
+    return compile_s, best, out
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="hopper")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--env-steps", type=int, default=1000)
+    p.add_argument("--sac-steps", type=int, default=10, help="real steps whose G3 updates are timed")
+    p.add_argument("--k", type=int, default=5, help="the longer rollout timed (per-step cost)")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+
+    cfg = C.resolve(args.env, "mbpo", args.preset)
+    env = envs.make(cfg.env)
+    program = loop.make_train(cfg, env)
+    parts, lc, sc = program.parts, cfg.loop, cfg.sac
+    load_before = load()
+    t = time.perf_counter()
+    ts = jax.block_until_ready(jax.jit(lambda k: program.explore(program.init(k)))(jax.random.PRNGKey(0)))
+    explore_s = time.perf_counter() - t
+    rows, info = [], {}
+
+    # model training on the exploration data (the first training of the run)
+    c, s, (ts_trained, stats, _) = timed(parts["train_model"], ts, jax.random.PRNGKey(1), repeats=args.repeats)
+    passes = float(stats["passes"])
+    n_train = cfg.epochs and int(ts.buffer.size)
+    rows.append(("model training", c, s, cfg.loop.epoch_length // cfg.mbpo.model_train_freq,
+                 f"{int(passes)} passes on {n_train} real rows, {s / passes:.3f} s per pass"))
+    ts = ts_trained
+
+    # rollouts at k = 1 and k = args.k (k is a traced loop count, as in the epoch)
+    roll = lambda ts, k, key: parts["rollout"](ts, k, key)[:2]
+    c1, s1, (ts_rolled, _) = timed(roll, ts, jnp.int32(1), jax.random.PRNGKey(2), repeats=args.repeats)
+    _, sk, _ = timed(roll, ts, jnp.int32(args.k), jax.random.PRNGKey(2), repeats=args.repeats)
+    per_step = max(sk - s1, 0.0) / (args.k - 1)
+    k_max = loop.max_rollout_length(cfg)
+    rows.append((f"rollout, k = 1 (F = {cfg.mbpo.rollout_batch_size})", c1, s1,
+                 cfg.loop.epoch_length // cfg.mbpo.model_train_freq,
+                 f"{per_step:.3f} s per extra model step; at k = {k_max}: {s1 + per_step * (k_max - 1):.2f} s"))
+    ts = ts_rolled
+    window = loop.model_window(cfg, 1)
+
+    def env_chunk(ts):
+        def body(ts, _):
+            key, k_act = jax.random.split(ts.key)
+            action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
+            return parts["env_step"](ts.replace(key=key), action)[0], None
+        return jax.lax.scan(body, ts, None, args.env_steps)[0]
+
+    c, s, _ = timed(env_chunk, ts, repeats=args.repeats)
+    rows.append((f"env steps ({args.env_steps})", c, s, lc.epoch_length / args.env_steps, "policy act + MJX step + store"))
+
+    def sac_chunk(ts, key):
+        def body(agent, k):
+            agent, m = parts["sac_updates"](ts.replace(agent=agent), window, k)
+            return agent, m
+        return jax.lax.scan(body, ts.agent, jax.random.split(key, args.sac_steps))[0]
+
+    c, s, _ = timed(sac_chunk, ts, jax.random.PRNGKey(3), repeats=args.repeats)
+    updates = args.sac_steps * lc.updates_per_step
+    rows.append((f"SAC, {updates} updates (G3 = {lc.updates_per_step})", c, s, lc.epoch_length / args.sac_steps,
+                 f"{updates / s:.1f} updates/s"))
+
+    def eval_full(agent, key):
+        states = jax.vmap(env.reset)(jax.random.split(key, lc.eval_episodes))
+
+        def body(states, _):
+            action = sac.act(agent, states.obs, deterministic=True, config=sc)
+            return jax.vmap(env.step)(states, action), None
+        return jax.lax.scan(body, states, None, lc.eval_max_steps)[0].reward
+
+    c, s, _ = timed(eval_full, ts.agent, jax.random.PRNGKey(4), repeats=args.repeats)
+    rows.append((f"eval, {lc.eval_episodes} x {lc.eval_max_steps} steps", c, s, 1, "full-length episodes"))
+
+    total = sum(s * n for _, _, s, n, _ in rows)
+    lines = [f"MBPO {cfg.env}, {cfg.preset} preset, 1 seed, {jax.devices()[0].device_kind}; load before: "
+             f"{load_before}; after: {load()}", "",
+             "| phase | compile s | s per call | calls per epoch | s per epoch | share | note |",
+             "|---|---|---|---|---|---|---|"]
+    for name, c, s, n, note in rows:
+        lines.append(f"| {name} | {c:.1f} | {s:.3f} | {n:g} | {s * n:.1f} | {s * n / total:.0%} | {note} |")
+    lines.append(f"| **epoch at k = 1** | | | | **{total:.1f}** | | initial exploration ({lc.init_steps} "
+                 f"steps) took {explore_s:.1f} s incl. compile |")
+    at_kmax = total + rows[1][3] * per_step * (k_max - 1)
+    lines.append(f"| epoch at k = {k_max} | | | | {at_kmax:.1f} | | |")
+    print("\n".join(lines))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"rows": [dict(phase=r[0], compile_s=r[1], seconds=r[2], calls_per_epoch=r[3], note=r[4])
+                                for r in rows],
+                       "epoch_s_k1": total, f"epoch_s_k{k_max}": at_kmax, "table": lines}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
