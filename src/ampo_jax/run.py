@@ -68,9 +68,9 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
     est = loop.memory_estimate(cfg, env)
     total = est["total"] * cfg.seeds
     limit, what = loop.available_memory()
-    log(f"memory per seed: real buffer {_mib(est['real_buffer'])}, model buffer {_mib(est['model_buffer'])}, "
-        f"all state {_mib(est['state'])} + working {_mib(est['working'])}; {cfg.seeds} seed(s): "
-        f"{_mib(total)} of {_mib(limit)} {what}")
+    model = f", model buffer {_mib(est['model_buffer'])}" if cfg.model_based else ""
+    log(f"memory per seed: real buffer {_mib(est['real_buffer'])}{model}, all state {_mib(est['state'])} + "
+        f"working {_mib(est['working'])}; {cfg.seeds} seed(s): {_mib(total)} of {_mib(limit)} {what}")
     if total > 0.9 * limit:
         per_seed = est["total"]
         fits = max(0, int(0.9 * limit // per_seed))
