@@ -6,8 +6,10 @@ same functions the compiled epoch runs (``make_train(...).parts``), and extrapol
 
 - env: ``--env-steps`` real steps (policy action + MJX step + buffer insert) in one ``lax.scan``;
 - sac: ``--sac-steps`` real steps' worth of G3 updates on mixed real/model batches (one scan);
-- model training: one early-stopped training on the real data after the initial exploration
-  (random-policy data, ``init_steps`` rows); its pass count, and the time per pass;
+- model training: one training on the real data after the initial exploration (random-policy
+  data, ``init_steps`` rows), capped at ``--model-passes`` passes: the time per pass (a pass costs
+  the same whether early stopping ends the training after it or not; how many passes a training
+  takes is data-dependent and is the ``model_passes`` column of a run's metrics.csv);
 - rollouts: one F-sample rollout at k = 1 and at k = ``--k`` (per-step cost = their difference);
 - eval: ``eval_episodes`` vmapped episodes run for the full ``eval_max_steps`` (a trained policy's
   case; the random policy falls early).
@@ -61,11 +63,12 @@ def main():
     p.add_argument("--env-steps", type=int, default=1000)
     p.add_argument("--sac-steps", type=int, default=10, help="real steps whose G3 updates are timed")
     p.add_argument("--k", type=int, default=5, help="the longer rollout timed (per-step cost)")
+    p.add_argument("--model-passes", type=int, default=10, help="cap on passes of the timed model training")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--out", default=None)
     args = p.parse_args()
 
-    cfg = C.resolve(args.env, "mbpo", args.preset)
+    cfg = C.resolve(args.env, "mbpo", args.preset, {"model.max_passes": str(args.model_passes)})
     env = envs.make(cfg.env)
     program = loop.make_train(cfg, env)
     parts, lc, sc = program.parts, cfg.loop, cfg.sac
@@ -78,9 +81,9 @@ def main():
     # model training on the exploration data (the first training of the run)
     c, s, (ts_trained, stats, _) = timed(parts["train_model"], ts, jax.random.PRNGKey(1), repeats=args.repeats)
     passes = float(stats["passes"])
-    n_train = cfg.epochs and int(ts.buffer.size)
-    rows.append(("model training", c, s, cfg.loop.epoch_length // cfg.mbpo.model_train_freq,
-                 f"{int(passes)} passes on {n_train} real rows, {s / passes:.3f} s per pass"))
+    rows.append((f"model training, {int(passes)} passes", c, s, cfg.loop.epoch_length // cfg.mbpo.model_train_freq,
+                 f"{s / passes:.3f} s per pass on {int(ts.buffer.size)} real rows (buffer capacity "
+                 f"{ts.buffer.capacity}); a pass costs about rows / 256 minibatch steps"))
     ts = ts_trained
 
     # rollouts at k = 1 and k = args.k (k is a traced loop count, as in the epoch)

@@ -344,3 +344,16 @@ def test_paper_size_model_fits_pendulum_to_holdout_mse_below_2e_4():
     data = pendulum(8192)
     st, m = jax.jit(dyn.train, static_argnames="config")(st, data, jnp.int32(8192), jax.random.PRNGKey(1), config=cfg)
     assert bool(m["stopped_early"]) and float(m["elite_holdout_mse"]) < 2e-4
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000, 1024, 4096, 65_521, 100_000, 305_000])
+def test_shuffle_order_is_a_fresh_permutation_of_the_used_rows(n):
+    capacity = max(n, 1000) + 17
+    orders = np.asarray(dyn.shuffle_order(jax.random.PRNGKey(n), 7, capacity, jnp.int32(n)))
+    assert orders.shape == (7, capacity) and orders.min() >= 0 and orders.max() < n
+    for member in orders:
+        np.testing.assert_array_equal(np.sort(member[:n]), np.arange(n))
+    if n >= 1000:  # members and passes walk their rows in different orders
+        assert len({tuple(o[:50]) for o in orders}) == 7
+        again = np.asarray(dyn.shuffle_order(jax.random.PRNGKey(n + 1), 7, capacity, jnp.int32(n)))
+        assert not np.array_equal(again[:, :n], orders[:, :n])

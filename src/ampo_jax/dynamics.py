@@ -286,6 +286,34 @@ def bootstrap_indices(key: jax.Array, num_members: int, capacity: int, n_train) 
 
 
 
+_AFFINE_LIMIT = 1 << 20  # (a * t) mod n in int32 is exact below this (see ``shuffle_order``)
+
+
+def shuffle_order(key: jax.Array, num_members: int, capacity: int, n) -> jax.Array:
+    """A fresh random order of [0, n) per member, [E, capacity] (entries t >= n are unused).
+
+    A sort of [E, capacity] random keys per pass is the slowest op of model training on XLA CPU
+    (about 1 s per pass at the paper's 305k-row capacity, whatever n is), so the order is a random
+    affine permutation ``t -> (a t + c) mod n`` with a random stride a coprime to n and a random
+    offset c, per member: O(capacity). Each member's bootstrap rows are i.i.d. draws, so walking them
+    in any order that changes every pass gives minibatches with the same distribution as a uniformly
+    random shuffle. Capacities of 2^20 rows or more fall back to the sort.
+    """
+    if capacity >= _AFFINE_LIMIT:
+        u = jax.random.uniform(key, (num_members, capacity))
+        return jnp.argsort(jnp.where(jnp.arange(capacity) < n, u, 2.0), axis=-1).astype(jnp.int32)
+    n = jnp.maximum(jnp.asarray(n, jnp.int32), 1)
+    k_a, k_c = jax.random.split(key)
+    candidates = jax.random.randint(k_a, (num_members, 32), 1, jnp.maximum(n, 2))
+    coprime = jnp.gcd(candidates, n) == 1
+    a = jnp.where(jnp.any(coprime, axis=-1), candidates[jnp.arange(num_members), jnp.argmax(coprime, axis=-1)], 1)
+    c = jax.random.randint(k_c, (num_members,), 0, n)
+    t = jnp.arange(capacity, dtype=jnp.int32)
+    hi, lo = t >> 10, t & 1023  # a * t mod n = ((a * hi mod n) * 1024 + a * lo) mod n, all < 2^31
+    at = (((a[:, None] * hi) % n) * 1024 % n + (a[:, None] * lo) % n) % n
+    return (at + c[:, None]) % n
+
+
 def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig = DynamicsConfig()):
     """Train on the first ``size`` rows of ``data`` until holdout early stopping (MBPO's procedure).
 
@@ -347,7 +375,6 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
     num_batches = (n_train + bs - 1) // bs
     opt = _optimizer(config)
     grad_fn = jax.value_and_grad(model_loss, has_aux=True)
-    pos = jnp.arange(N)
 
     def minibatch_step(b, carry):
         params, opt_state, nll_sum, rows = carry
@@ -360,7 +387,7 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
     def one_pass(c):
         key, k_shuf = jax.random.split(c["key"])
         # 4. fresh shuffle of each member's bootstrap (only its first n_train entries are used).
-        order = jnp.argsort(jnp.where(pos < n_train, jax.random.uniform(k_shuf, (E, N)), 2.0), axis=-1)
+        order = shuffle_order(k_shuf, E, N, n_train)
         rows = jnp.take_along_axis(train_rows, order, axis=-1)
         params, opt_state, nll_sum, _ = jax.lax.fori_loop(
             0, num_batches, minibatch_step, (c["params"], c["opt_state"], jnp.zeros((E,)), rows))
