@@ -10,7 +10,7 @@ from ampo_jax import envs, loop
 def test_exploration_stores_true_next_obs_and_terminal_flags():
     cfg = C.resolve("hopper", "sac", "smoke", {"loop.init_steps": "300"})
     env = envs.make("hopper")
-    init, explore, _ = loop.make_train(cfg, env)
+    init, explore, _, _ = loop.make_train(cfg, env)
     ts = jax.jit(lambda k: explore(init(k)))(jax.random.PRNGKey(0))
     buf = jax.tree.map(np.asarray, ts.buffer.data)
     n = int(ts.buffer.size)
