@@ -83,19 +83,20 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
 
 def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optional[str]:
     """None if every seed's epoch is finite, else one line naming the first bad seed and its phases."""
-    for i in range(cfg.seeds):
-        bad = [p for p in PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0]
-        if bad:
-            others = [cfg.seed + j for j in range(cfg.seeds) if j != i and any(
-                float(metrics[f"nonfinite_{p}"][j]) > 0 for p in PHASES)]
-            also = f" (also seed(s) {', '.join(map(str, others))})" if others else ""
-            return (f"non-finite values in seed {cfg.seed + i}{also}, phase {'/'.join(bad)}, epoch {epoch}: "
-                    f"stopped; that epoch is not written, metrics.csv holds epochs 0-{epoch - 1}")
-    return None
+    bad = {cfg.seed + i: [p for p in PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0] for i in range(cfg.seeds)}
+    bad = {seed: phases for seed, phases in bad.items() if phases}
+    if not bad:
+        return None
+    (seed, phases), *others = bad.items()
+    also = f" (also seed(s) {', '.join(str(s) for s, _ in others)})" if others else ""
+    kept = f"epochs 0-{epoch - 1}" if epoch else "no epochs"
+    return (f"non-finite values in seed {seed}{also}, phase {'/'.join(phases)}, epoch {epoch}: stopped; "
+            f"that epoch is not written, metrics.csv holds {kept}")
 
 
 def _cell(value: float):
-    return round(value, 6) if math.isfinite(value) else ""
+    """A metrics.csv cell: the value, or empty where it does not exist (NaN)."""
+    return value if math.isfinite(value) else ""
 
 
 def check_out_dir(path: str, overwrite: bool) -> None:
