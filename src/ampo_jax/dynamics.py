@@ -296,9 +296,9 @@ def shuffle_order(key: jax.Array, num_members: int, capacity: int, n) -> jax.Arr
     whatever n is (measured on 2 CPU cores with the sort: 0.65 s per pass over 5,000 rows at the
     paper's 305k-row hopper capacity against 0.56 s at a 15k capacity), so the order is a random
     affine permutation ``t -> (a t + c) mod n`` with a random stride a coprime to n and a random
-    offset c, per member: O(capacity), no sort. Each member's bootstrap rows are i.i.d. draws, so walking them
-    in any order that changes every pass gives minibatches with the same distribution as a uniformly
-    random shuffle. Capacities of 2^20 rows or more fall back to the sort.
+    offset c, per member: O(capacity), no sort. Each member's bootstrap rows are i.i.d. draws, so
+    walking them in any order that changes every pass gives minibatches with the same distribution
+    as a uniformly random shuffle. Capacities of 2^20 rows or more fall back to the sort.
     """
     if capacity >= _AFFINE_LIMIT:
         u = jax.random.uniform(key, (num_members, capacity))
