@@ -124,7 +124,8 @@ def make_train(config: Config, env: MjxEnv) -> Program:
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
     capacity = replay_capacity(config)
     update = functools.partial(sac.update, config=sc)
-    n_chunks, chunk_len = chunks_per_epoch(config), lc.epoch_length // chunks_per_epoch(config)
+    n_chunks = chunks_per_epoch(config)
+    chunk_len = lc.epoch_length // n_chunks
     n_real = real_batch_size(config)
     n_model = sc.batch_size - n_real
 
@@ -278,8 +279,8 @@ def make_train(config: Config, env: MjxEnv) -> Program:
         _, _, returns, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), states, returns, alive))
         return returns
 
-    def real_step(carry, _):
-        ts, window, sums = carry
+    def real_step(window, carry, _):
+        ts, sums = carry
         key, k_act, k_update = jax.random.split(ts.key, 3)
         action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
         ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
@@ -292,7 +293,7 @@ def make_train(config: Config, env: MjxEnv) -> Program:
             env_ok=sums["env_ok"] & env_ok,
             sac_ok=sums["sac_ok"] & jnp.all(jnp.isfinite(m)),
         )
-        return (ts.replace(agent=agent), window, sums), None
+        return (ts.replace(agent=agent), sums), None
 
     def epoch(ts: TrainState, epoch_index: jax.Array):
         k = rollout_length(mc.rollout_schedule, epoch_index) if model_based else jnp.zeros((), jnp.int32)
@@ -307,7 +308,7 @@ def make_train(config: Config, env: MjxEnv) -> Program:
                 ts, roll_stats, roll_ok = rollout(ts, k, k_roll)
                 stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
                 sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
-            (ts, _, sums), _ = jax.lax.scan(real_step, (ts, window, sums), None, chunk_len)
+            (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window), (ts, sums), None, chunk_len)
             return (ts, sums), stats
 
         zero, yes = jnp.zeros(()), jnp.asarray(True)
