@@ -25,15 +25,15 @@ def reference_rollout_length(schedule, epoch):
                                       (10, 50, 1, 20), (20, 300, 1, 25), (0, 10, 7, 2)])
 def test_rollout_schedule_matches_the_formula_everywhere(schedule):
     epochs = np.arange(0, 400)
-    got = np.asarray(jax.jit(jax.vmap(lambda e: loop.rollout_length(schedule, e)))(epochs))
+    got = np.asarray(jax.jit(jax.vmap(lambda e: loop.schedule_value(schedule, e)))(epochs))
     np.testing.assert_array_equal(got, [reference_rollout_length(schedule, e) for e in epochs])
 
 
 def test_rollout_schedule_at_its_ends_and_middle():
     hopper = (5, 45, 1, 20)
-    assert [int(loop.rollout_length(hopper, e)) for e in (0, 5, 25, 44, 45, 299)] == [1, 1, 10, 19, 20, 20]
+    assert [int(loop.schedule_value(hopper, e)) for e in (0, 5, 25, 44, 45, 299)] == [1, 1, 10, 19, 20, 20]
     cheetah = (1, 30, 1, 5)
-    assert [int(loop.rollout_length(cheetah, e)) for e in (0, 1, 15, 30, 100)] == [1, 1, 2, 5, 5]
+    assert [int(loop.schedule_value(cheetah, e)) for e in (0, 1, 15, 30, 100)] == [1, 1, 2, 5, 5]
 
 
 def test_model_buffer_is_sized_for_the_largest_k_and_the_window_for_the_current_one():
@@ -160,7 +160,7 @@ def test_smoke_preset_runs_end_to_end_for_two_seeds(tmp_path, capsys):
     assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
     cfg = json.load(open(os.path.join(out, "config.json")))["config"]
     for r in rows:
-        assert float(r["rollout_length"]) == loop.rollout_length(cfg["mbpo"]["rollout_schedule"], int(r["epoch"]))
+        assert float(r["rollout_length"]) == loop.schedule_value(cfg["mbpo"]["rollout_schedule"], int(r["epoch"]))
         assert 1 <= float(r["model_passes"]) <= cfg["model"]["max_passes"]
         assert 0 < float(r["model_val_loss"]) < 1 and np.isfinite(float(r["model_train_loss"]))
         assert 0 < float(r["model_buffer_size"]) <= int(loop.model_window(C.resolve(

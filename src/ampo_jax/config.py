@@ -12,12 +12,12 @@ import dataclasses
 import difflib
 from typing import Any, Mapping, Sequence
 
-from ampo_jax import dynamics, sac
+from ampo_jax import adaptation, dynamics, sac
 from ampo_jax.envs import ENV_NAMES
 
-ALGOS = ("sac", "mbpo")  # the algorithms this version implements
-MODEL_BASED = ("mbpo",)  # the algorithms that train a dynamics model and learn from its rollouts
-PLANNED_ALGOS = ("ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")
+ALGOS = ("sac", "mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")
+MODEL_BASED = ALGOS[1:]  # the algorithms that train a dynamics model and learn from its rollouts
+ADAPTING = ALGOS[2:]  # the algorithms that adapt the model's feature extractor (AMPO and its variants)
 # paper: the AMPO paper's settings (for mbpo too: the paper compares both under them);
 # mbpo: the MBPO paper's own settings (G3 and rollout schedule); smoke: tiny sizes for CI.
 PRESETS = ("paper", "mbpo", "smoke")
@@ -65,10 +65,22 @@ class Config:
     sac: sac.SACConfig = sac.SACConfig()
     model: dynamics.DynamicsConfig = dynamics.DynamicsConfig()
     mbpo: MBPOConfig = MBPOConfig()
+    adapt: adaptation.AdaptConfig = adaptation.AdaptConfig()
 
     @property
     def model_based(self) -> bool:
         return self.algo in MODEL_BASED
+
+    @property
+    def adapts(self) -> bool:
+        """AMPO and its variants adapt the model's features."""
+        return self.algo in ADAPTING
+
+    @property
+    def adaptation_phase(self) -> bool:
+        """An adaptation phase runs in the epoch: to adapt, or (mbpo, ``adapt.monitor``) to train a
+        critic that only measures the W1 estimate."""
+        return self.adapts or (self.algo == "mbpo" and self.adapt.monitor)
 
 
 # PAPER_SETTINGS.md, AMPO table (humanoid from the MBPO table): per-env facts shared by all algorithms.
@@ -96,6 +108,25 @@ PAPER_MODEL_BASED = {
                      mbpo=dict(model_train_freq=1000, rollout_schedule=(20, 300, 1, 25), retain_epochs=5),
                      model=dict(hidden_sizes=(400, 400, 400, 400))),
 }
+# Adaptation, AMPO paper table: G2 (extractor steps per model training), the stop epoch and the
+# per-member batch. mbpo uses the same numbers for its monitoring critic. Humanoid, which the AMPO
+# paper does not run, keeps the defaults (hopper's).
+PAPER_ADAPT = {
+    "inverted_pendulum": dict(steps=(6,), stop_epoch=6, batch_size=64),
+    "swimmer": dict(steps=(40,), stop_epoch=6),
+    "hopper": dict(steps=(400,), stop_epoch=40),
+    "walker2d": dict(steps=(1000,), stop_epoch=80),
+    "ant": dict(steps=(3000,), stop_epoch=60),
+    "halfcheetah": dict(steps=(0, 30, 100, 1000), stop_epoch=30),
+    "humanoid": dict(),
+}
+# The MMD variant's own settings in the reference code (PAPER_SETTINGS.md, "MMD variant overrides").
+PAPER_MMD = {
+    "hopper": dict(mbpo=dict(rollout_schedule=(5, 45, 1, 15)), adapt=dict(steps=(1000,), stop_epoch=45)),
+    "walker2d": dict(mbpo=dict(rollout_schedule=(20, 150, 1, 1)), adapt=dict(steps=(1000,), stop_epoch=60)),
+    "ant": dict(mbpo=dict(model_train_freq=200, real_ratio=0.1, rollout_schedule=(10, 60, 1, 20)),
+                adapt=dict(steps=(2000,), stop_epoch=60)),
+}
 # The MBPO paper's own settings where they differ from the AMPO table (the `mbpo` preset); the
 # swimmer, which MBPO does not run, keeps the AMPO settings.
 MBPO_OWN = {
@@ -115,6 +146,8 @@ SMOKE_MODEL_BASED = dict(
     loop=dict(updates_per_step=2),
     mbpo=dict(model_train_freq=25, rollout_batch_size=64, rollout_schedule=(0, 2, 1, 3)),
     model=dict(hidden_sizes=(32, 32, 32, 32), batch_size=32, max_passes=10),
+    # adaptation in epoch 0 only, so a 2-epoch smoke run takes both sides of the on/off branch
+    adapt=dict(steps=(2,), stop_epoch=0, batch_size=16, critic_hidden=16),
 )
 # Shorthands accepted by --set: one name setting several fields.
 ALIASES = {"sac.lr": ("sac.actor_lr", "sac.critic_lr", "sac.alpha_lr")}
@@ -194,10 +227,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, str]:
 def validate(cfg: Config) -> None:
     _one_of("env", cfg.env, ENV_NAMES)
     _one_of("preset", cfg.preset, PRESETS)
-    if cfg.algo not in ALGOS:
-        if cfg.algo in PLANNED_ALGOS:
-            raise ConfigError(f"algo {cfg.algo!r} is not implemented yet; available: {', '.join(ALGOS)}")
-        _one_of("algo", cfg.algo, ALGOS)
+    _one_of("algo", cfg.algo, ALGOS)
     positive = ["seeds", "epochs", "loop.epoch_length", "loop.updates_per_step", "loop.eval_episodes",
                 "loop.eval_max_steps", "loop.replay_capacity", "sac.batch_size"]
     for name in positive:
@@ -237,6 +267,8 @@ def _validate_model_based(cfg: Config) -> None:
                           f"must be >= 1, got {cfg.loop.init_steps}")
     if not cfg.model.hidden_sizes or min(cfg.model.hidden_sizes) < 1:
         raise ConfigError(f"model.hidden_sizes must be positive layer widths, got {cfg.model.hidden_sizes}")
+    if cfg.adaptation_phase and cfg.adapt.stop_epoch < 0:
+        raise ConfigError(f"adapt.stop_epoch must be >= 0, got {cfg.adapt.stop_epoch}")
 
 
 def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, str] | None = None,
@@ -253,6 +285,9 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
     })
     if algo in MODEL_BASED:
         cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
+        cfg = _apply_dict(cfg, {"adapt": PAPER_ADAPT[env]})
+        if algo == "ampo-mmd":
+            cfg = _apply_dict(cfg, PAPER_MMD.get(env, {}))
         if preset == "mbpo":
             cfg = _apply_dict(cfg, MBPO_OWN.get(env, {}))
     else:

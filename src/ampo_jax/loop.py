@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import buffers, dynamics, sac
+from ampo_jax import adaptation, buffers, dynamics, sac
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
@@ -49,6 +49,7 @@ class TrainState(struct.PyTreeNode):
     env_steps: jax.Array  # [] int32 real env steps so far, initial exploration included
     model: Optional[dynamics.ModelState] = None  # model-based algorithms only
     model_buffer: Optional[buffers.BufferState] = None  # model rollouts (model-based only)
+    adapt: Optional[adaptation.AdaptState] = None  # critic and optimizer states (an adaptation phase only)
 
 
 def replay_capacity(config: Config) -> int:
@@ -71,9 +72,10 @@ def model_buffer_capacity(config: Config) -> int:
     return m.rollout_batch_size * max_rollout_length(config) * chunks_per_epoch(config) * m.retain_epochs
 
 
-def rollout_length(schedule, epoch) -> jax.Array:
-    """k(epoch) for ``schedule = (a, b, x, y)``: ``int(x + min(1, max(0, (e - a) / (b - a))) * (y - x))``,
-    in exact integer arithmetic (x + floor(t (y - x) / (b - a)) equals the truncation for k >= 1)."""
+def schedule_value(schedule, epoch) -> jax.Array:
+    """A schedule ``(a, b, x, y)`` at ``epoch`` (the rollout length k, the adaptation steps G2):
+    ``int(x + min(1, max(0, (e - a) / (b - a))) * (y - x))`` in exact integer arithmetic
+    (x + floor(t (y - x) / (b - a)) equals the truncation for values >= 0)."""
     a, b, x, y = (int(v) for v in schedule)
     t = jnp.clip(jnp.asarray(epoch, jnp.int32) - a, 0, b - a)
     return (x + (t * (y - x)) // (b - a)).astype(jnp.int32)
@@ -96,7 +98,8 @@ def real_batch_size(config: Config) -> int:
 SAC_METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length",
                  "model_buffer_size", "rollout_terminal_frac", "compounding_error")
-PHASES = ("env", "model", "rollout", "sac", "eval")  # the NaN guard names the phase that went bad
+ADAPT_METRICS = adaptation.ADAPT_METRICS
+PHASES = ("env", "model", "rollout", "adapt", "sac", "eval")  # the NaN guard names the phase that went bad
 
 
 def _finite(tree) -> jax.Array:
@@ -128,6 +131,9 @@ def make_train(config: Config, env: MjxEnv) -> Program:
     chunk_len = lc.epoch_length // n_chunks
     n_real = real_batch_size(config)
     n_model = sc.batch_size - n_real
+    ac = config.adapt
+    adapt_phase = config.adaptation_phase
+    variant = adaptation.VARIANTS[config.algo] if adapt_phase else None
 
     def init(key: jax.Array) -> TrainState:
         key, env_key, agent_key, model_key = jax.random.split(key, 4)
@@ -143,6 +149,8 @@ def make_train(config: Config, env: MjxEnv) -> Program:
         if model_based:
             ts = ts.replace(model=dynamics.init(model_key, obs_dim, act_dim, dc),
                             model_buffer=buffers.init(model_buffer_capacity(config), example))
+        if adapt_phase:
+            ts = ts.replace(adapt=adaptation.init(jax.random.fold_in(model_key, 1), ts.model.params, ac, variant))
         return ts
 
     def env_step(ts: TrainState, action: jax.Array):
@@ -241,6 +249,33 @@ def make_train(config: Config, env: MjxEnv) -> Program:
         stats = dict(stored=stored.astype(jnp.float32), terminal=terminal.astype(jnp.float32))
         return ts.replace(model_buffer=mbuf), stats, bad == 0
 
+    def adapt(ts: TrainState, steps, window, key):
+        """G2 = ``steps`` adaptation iterations (``adaptation.adapt``) on per-member minibatches of real
+        inputs (the real buffer) and simulated inputs (the newest ``window`` model samples, the pool
+        SAC draws from), both standardized with the model's normalizer; the adapted extractor
+        becomes the model's features. An empty pool is replaced by real data."""
+        E, bs = dc.ensemble_size, ac.batch_size
+
+        def inputs(b):
+            x = dynamics.normalize(ts.model.normalizer, dynamics.model_inputs(b.obs, b.act))
+            return x.reshape(E, bs, -1)
+
+        def sample_real(k):
+            return inputs(buffers.sample(ts.buffer, k, E * bs))
+
+        def sample_sim(k):
+            k_sim, k_fill = jax.random.split(k)
+            sim = buffers.sample_recent(ts.model_buffer, k_sim, E * bs, window)
+            fill = buffers.sample(ts.buffer, k_fill, E * bs)
+            empty = buffers.recent_size(ts.model_buffer, window) == 0
+            return inputs(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, sim))
+
+        state, features, stats = adaptation.adapt(ts.adapt, ts.model.params, sample_real, sample_sim,
+                                                  steps, key, ac, variant)
+        model = ts.model.replace(params=ts.model.params.replace(features=features))
+        ok = _finite((features, state.critic))
+        return ts.replace(model=model, adapt=state), stats, ok
+
     def recent_compounding_error(ts: TrainState):
         """AMPO's h-step compounding error on the last epoch's real data: the mean over
         ``compounding_windows`` evenly spaced h-step windows that lie within one episode (NaN if
@@ -295,9 +330,22 @@ def make_train(config: Config, env: MjxEnv) -> Program:
         )
         return (ts.replace(agent=agent), sums), None
 
+    def adaptation_switch(ts: TrainState, active, steps, window, key):
+        """The adaptation phase if ``active`` (unbatched: a real branch under the seed vmap), else
+        nothing, with NaN metrics and zero steps."""
+
+        def off(ts):
+            stats = {name: jnp.full((), jnp.nan) for name in ADAPT_METRICS}
+            return ts, dict(stats, adapt_steps=jnp.zeros(())), jnp.asarray(True)
+
+        return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
+
     def epoch(ts: TrainState, epoch_index: jax.Array):
-        k = rollout_length(mc.rollout_schedule, epoch_index) if model_based else jnp.zeros((), jnp.int32)
+        k = schedule_value(mc.rollout_schedule, epoch_index) if model_based else jnp.zeros((), jnp.int32)
         window = model_window(config, k)
+        if adapt_phase:
+            active = epoch_index <= ac.stop_epoch if variant.stops else jnp.asarray(True)
+            g2 = schedule_value(ac.schedule, epoch_index)
 
         def chunk(carry, _):
             ts, sums = carry
@@ -308,17 +356,22 @@ def make_train(config: Config, env: MjxEnv) -> Program:
                 ts, roll_stats, roll_ok = rollout(ts, k, k_roll)
                 stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
                 sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
+            if adapt_phase:
+                # its own key stream: mbpo's monitoring critic leaves the training trajectory unchanged
+                ts, adapt_stats, adapt_ok = adaptation_switch(ts, active, g2, window, jax.random.fold_in(k_roll, 1))
+                stats.update({f"adapt_{n}": v for n, v in adapt_stats.items()})
+                sums = dict(sums, adapt_ok=sums["adapt_ok"] & adapt_ok)
             (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window), (ts, sums), None, chunk_len)
             return (ts, sums), stats
 
         zero, yes = jnp.zeros(()), jnp.asarray(True)
         sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
-                    sac_ok=yes, model_ok=yes, rollout_ok=yes)
+                    sac_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
         (ts, sums), chunk_stats = jax.lax.scan(chunk, (ts, sums), None, n_chunks)
         key, eval_key = jax.random.split(ts.key)
         returns = evaluate(ts.agent, eval_key)
         sac_means = sums["sac"] / lc.epoch_length
-        ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"],
+        ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"], adapt=sums["adapt_ok"],
                   sac=sums["sac_ok"] & _finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha)),
                   eval=jnp.all(jnp.isfinite(returns)))
         metrics = dict(
@@ -341,10 +394,14 @@ def make_train(config: Config, env: MjxEnv) -> Program:
                 rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0),
                 compounding_error=recent_compounding_error(ts),
             )
+        if adapt_phase:
+            # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
+            metrics.update({name: chunk_stats[f"adapt_{name}"][-1] for name in ADAPT_METRICS})
+            metrics["adapt_steps"] = jnp.sum(chunk_stats["adapt_adapt_steps"])
         return ts.replace(key=key), metrics
 
     parts = dict(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, train_model=train_model,
-                 rollout=rollout, evaluate=evaluate, compounding_error=recent_compounding_error)
+                 rollout=rollout, adapt=adapt, evaluate=evaluate, compounding_error=recent_compounding_error)
     return Program(init=init, explore=explore, epoch=epoch, parts=parts)
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from ampo_jax import config as config_lib
 from ampo_jax import envs
 from ampo_jax import loop
-from ampo_jax.loop import MODEL_METRICS, PHASES, SAC_METRICS, Trainer
+from ampo_jax.loop import ADAPT_METRICS, MODEL_METRICS, PHASES, SAC_METRICS, Trainer
 
 METRIC_COLUMNS = (
     "seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
@@ -43,7 +43,8 @@ def metric_columns(cfg: config_lib.Config) -> tuple:
     """The columns of ``metrics.csv``: the SAC ones, then the model's for model-based algorithms.
     A value that does not exist in an epoch (no training episode ended, no h-step window of real
     data within one episode) is an empty cell."""
-    return METRIC_COLUMNS[:-2] + (MODEL_METRICS if cfg.model_based else ()) + METRIC_COLUMNS[-2:]
+    extra = (MODEL_METRICS if cfg.model_based else ()) + (ADAPT_METRICS if cfg.adaptation_phase else ())
+    return METRIC_COLUMNS[:-2] + extra + METRIC_COLUMNS[-2:]
 
 
 class RunDirError(ValueError):
@@ -208,6 +209,9 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, comm
             eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
             model = (f" | k {int(metrics['rollout_length'][0])} | model holdout mse "
                      f"{np.mean(metrics['model_val_loss']):.4g}") if cfg.model_based else ""
+            for name, shown in (("wasserstein", "W1"), ("mmd", "MMD^2")) if cfg.adaptation_phase else ():
+                if np.isfinite(metrics[name]).any():  # empty after the stop epoch
+                    model += f" | {shown} {np.nanmean(metrics[name]):.4g}"
             log(f"epoch {e + 1}/{cfg.epochs} | env steps {env_steps} | eval return "
                 f"{ret.mean():.1f} +- {ret.std():.1f} over {cfg.seeds} seed(s){model} | {epoch_s:.1f} s/epoch | "
                 f"ETA {_fmt_time(eta)}")

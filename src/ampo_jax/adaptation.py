@@ -1,0 +1,305 @@
+"""AMPO's unsupervised model adaptation (Shen et al. 2020, section 4 and appendix; DESIGN.md section 5).
+
+After each model training and rollout, the dynamics model's feature extractor (its hidden layers,
+``dynamics.ModelParams.features``) is adapted so that the features of real inputs (s, a) from the
+env buffer and of simulated inputs from the model buffer become indistinguishable:
+
+- two copies of the extractor start from the model's: ``real`` maps real inputs, ``sim`` maps
+  simulated ones (``Variant.extractors``: ``"two"``; ``"shared"``: one copy maps both, AMPO-SW;
+  ``"frozen_real"``: the real copy never moves, ADDA);
+- ``loss="wgan"``: a per-member WGAN-GP critic ``200 -> 100 ReLU -> 1`` estimates the Wasserstein-1
+  distance ``L_WD = mean C(h_real) - mean C(h_sim)`` (``wasserstein_loss``); it maximizes
+  ``L_WD - gp_weight * GP`` (``gradient_penalty``) for ``critic_steps`` steps, then the extractors
+  take one step minimizing ``L_WD``; G2 such iterations per adaptation;
+- ``loss="mmd"``: the extractors minimize ``sqrt(max(sum_members MMD^2, 1e-6))`` with the unbiased
+  MMD^2 of a mixture of RBF kernels (``mmd2_unbiased``), G2 steps;
+- ``loss="monitor"`` (MBPO): the critic trains the same way on the model's own features, but nothing
+  is adapted; it exists to log the W1 estimate for algorithms that do not adapt (the paper's Fig. 4a).
+
+Afterwards the ``sim`` extractor's weights become the model's features, so the next model training
+starts from them; the decoder and the log-variance bounds are never touched.
+
+Every ensemble member has its own critic, its own minibatches and its own objective (the members'
+losses are summed, so their gradients stay separate). Everything is a pure function of pytrees;
+``adapt`` takes the input samplers as functions ``key -> x [E, B, in]`` so that the caller decides
+where the data comes from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ampo_jax import dynamics
+
+# ----------------------------------------------------------------------------------------------
+# Config, variants, state
+# ----------------------------------------------------------------------------------------------
+
+MMD_SIGMAS = (0.001, 0.005, 0.01, 0.05, 0.1, 1.0, 5.0, 10.0)  # the appendix's RBF bandwidths
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptConfig:
+    """Every number of the adaptation (DESIGN.md section 5). Frozen and hashable: a static arg."""
+
+    # G2, extractor steps per adaptation: one value, or a schedule a,b,x,y (x up to epoch a, linear
+    # to y at epoch b, y after; HalfCheetah's 0,30,100,1000).
+    steps: tuple[int, ...] = (400,)
+    stop_epoch: int = 40  # adaptation runs while epoch <= stop_epoch (never stops for ampo-nostop)
+    batch_size: int = 256  # per member, real and simulated each
+    critic_steps: int = 5  # WGAN-GP critic steps per extractor step
+    gp_weight: float = 10.0
+    critic_hidden: int = 100
+    critic_weight_decay: float = 1e-5  # L2 c * sum(W^2) / 2 on the critic's weights
+    learning_rate: float = 1e-4  # Adam, critic and extractors (WGAN-GP)
+    mmd_learning_rate: float = 1e-4  # Adam with beta1 = mmd_beta1 (MMD)
+    mmd_beta1: float = 0.5
+    mmd_sigmas: tuple[float, ...] = MMD_SIGMAS
+    mmd_floor: float = 1e-6  # the MMD objective is sqrt(max(sum MMD^2, floor))
+    monitor: bool = True  # mbpo: train a critic alongside (never adapting) to log the W1 estimate
+
+    def __post_init__(self):
+        s = self.steps
+        if len(s) not in (1, 4) or min(s) < 0 or (len(s) == 4 and s[1] <= s[0]):
+            raise ValueError(f"adapt.steps must be one count >= 0 or a schedule a,b,x,y with a < b and "
+                             f"counts x, y >= 0, got {','.join(map(str, s))}")
+        if self.batch_size < 2:
+            raise ValueError(f"adapt.batch_size must be >= 2 (the unbiased MMD needs 2 samples), got {self.batch_size}")
+        if self.critic_steps < 1 or self.critic_hidden < 1:
+            raise ValueError("adapt.critic_steps and adapt.critic_hidden must be positive integers")
+        if not (self.learning_rate > 0 and self.mmd_learning_rate > 0):
+            raise ValueError("adapt.learning_rate and adapt.mmd_learning_rate must be > 0")
+        if self.gp_weight < 0 or self.critic_weight_decay < 0:
+            raise ValueError("adapt.gp_weight and adapt.critic_weight_decay must be >= 0")
+        if not self.mmd_sigmas or min(self.mmd_sigmas) <= 0:
+            raise ValueError(f"adapt.mmd_sigmas must be positive bandwidths, got {self.mmd_sigmas}")
+
+    @property
+    def schedule(self) -> tuple[int, int, int, int]:
+        """G2 as a schedule a,b,x,y (a constant count c is 0,1,c,c)."""
+        return (0, 1, self.steps[0], self.steps[0]) if len(self.steps) == 1 else tuple(self.steps)
+
+
+class Variant(NamedTuple):
+    """What an algorithm adapts. loss: "wgan" | "mmd" | "monitor"; extractors: "two" | "shared" |
+    "frozen_real"; stops: whether adaptation ends after ``stop_epoch``."""
+
+    loss: str
+    extractors: str = "two"
+    stops: bool = True
+
+
+VARIANTS = {
+    "mbpo": Variant("monitor"),
+    "ampo": Variant("wgan"),
+    "ampo-mmd": Variant("mmd"),
+    "ampo-sw": Variant("wgan", extractors="shared"),
+    "ampo-adda": Variant("wgan", extractors="frozen_real"),
+    "ampo-nostop": Variant("wgan", stops=False),
+}
+
+
+class AdaptState(struct.PyTreeNode):
+    """Persists across adaptations: the per-member critic and the Adam states of the critic and of
+    the two extractor copies (the copies are re-taken from the model each time; their optimizer
+    state carries on, like the reference code's optimizer variables)."""
+
+    critic: dict  # {"w1": [E, F, H], "b1": [E, H], "w2": [E, H, 1], "b2": [E, 1]}
+    critic_opt: Any
+    real_opt: Any
+    sim_opt: Any
+
+
+def _critic_optimizer(config: AdaptConfig):
+    return optax.adam(config.learning_rate)
+
+
+def _extractor_optimizer(config: AdaptConfig, variant: Variant):
+    if variant.loss == "mmd":
+        return optax.adam(config.mmd_learning_rate, b1=config.mmd_beta1)
+    return optax.adam(config.learning_rate)
+
+
+def critic_init(key: jax.Array, num_members: int, feature_dim: int, hidden: int) -> dict:
+    """Per-member critic weights, Glorot-uniform, biases 0."""
+    k1, k2 = jax.random.split(key)
+    glorot = lambda k, n_in, n_out: jax.random.uniform(
+        k, (num_members, n_in, n_out), minval=-1.0, maxval=1.0) * math.sqrt(6.0 / (n_in + n_out))
+    return {"w1": glorot(k1, feature_dim, hidden), "b1": jnp.zeros((num_members, hidden)),
+            "w2": glorot(k2, hidden, 1), "b2": jnp.zeros((num_members, 1))}
+
+
+def init(key: jax.Array, model_params: dynamics.ModelParams, config: AdaptConfig, variant: Variant) -> AdaptState:
+    num_members, feature_dim = model_params.features[-1]["w"].shape[0], model_params.features[-1]["w"].shape[-1]
+    critic = critic_init(key, num_members, feature_dim, config.critic_hidden)
+    ext = _extractor_optimizer(config, variant)
+    return AdaptState(critic=critic, critic_opt=_critic_optimizer(config).init(critic),
+                      real_opt=ext.init(model_params.features), sim_opt=ext.init(model_params.features))
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's equations
+# ----------------------------------------------------------------------------------------------
+
+
+def critic_apply(critic: dict, h: jax.Array) -> jax.Array:
+    """C_e(h): h [E, B, F] -> [E, B]."""
+    z = jax.nn.relu(jnp.einsum("ebf,efh->ebh", h, critic["w1"]) + critic["b1"][:, None, :])
+    return (jnp.einsum("ebh,eho->ebo", z, critic["w2"]) + critic["b2"][:, None, :])[..., 0]
+
+
+def wasserstein_loss(c_real: jax.Array, c_sim: jax.Array) -> jax.Array:
+    """L_WD per member: c_real [E, B], c_sim [E, B'] -> [E]."""
+    # L_WD = mean_i C(h_real_i) - mean_j C(h_sim_j)
+    return jnp.mean(c_real, axis=-1) - jnp.mean(c_sim, axis=-1)
+
+
+def gradient_penalty(critic_fn: Callable[[jax.Array], jax.Array], h_real: jax.Array, h_sim: jax.Array,
+                     key: jax.Array) -> jax.Array:
+    """WGAN-GP's penalty per member (Gulrajani et al. 2017): h_real, h_sim [E, B, F] -> [E].
+
+    ``critic_fn`` maps [E, B, F] -> [E, B], each output depending only on its own row, so the
+    gradient of the sum is every interpolate's own gradient.
+    """
+    u = jax.random.uniform(key, h_real.shape[:-1] + (1,))
+    h_hat = h_sim + u * (h_real - h_sim)  # random points on the lines between the pairs
+    grads = jax.grad(lambda h: jnp.sum(critic_fn(h)))(h_hat)
+    # GP = mean_i (||grad_h C(h_hat_i)||_2 - 1)^2, the norm over the feature axis of each sample
+    norms = jnp.sqrt(jnp.sum(jnp.square(grads), axis=-1) + 1e-12)
+    return jnp.mean(jnp.square(norms - 1.0), axis=-1)
+
+
+def rbf_kernel_sum(x: jax.Array, y: jax.Array, sigmas) -> jax.Array:
+    """k(x_i, y_j) = sum_s exp(-|x_i - y_j|^2 / (2 s^2)): x [n, d], y [m, d] -> [n, m]."""
+    sq = (jnp.sum(jnp.square(x), -1)[:, None] + jnp.sum(jnp.square(y), -1)[None, :] - 2.0 * x @ y.T)
+    sq = jnp.maximum(sq, 0.0)
+    return sum(jnp.exp(-sq / (2.0 * s * s)) for s in sigmas)
+
+
+def mmd2_unbiased(x: jax.Array, y: jax.Array, sigmas=MMD_SIGMAS) -> jax.Array:
+    """The unbiased MMD^2 estimate (Gretton et al. 2012, eq. 3): x [n, d], y [m, d] -> [].
+
+    MMD^2_u = sum_{i != j} k(x_i, x_j) / (n (n - 1)) + sum_{i != j} k(y_i, y_j) / (m (m - 1))
+              - 2 sum_{i, j} k(x_i, y_j) / (n m)
+    """
+    n, m = x.shape[0], y.shape[0]
+    kxx, kyy, kxy = rbf_kernel_sum(x, x, sigmas), rbf_kernel_sum(y, y, sigmas), rbf_kernel_sum(x, y, sigmas)
+    off = lambda k: jnp.sum(k) - jnp.sum(jnp.diagonal(k))
+    return off(kxx) / (n * (n - 1)) + off(kyy) / (m * (m - 1)) - 2.0 * jnp.mean(kxy)
+
+
+def critic_weight_decay(critic: dict, config: AdaptConfig) -> jax.Array:
+    return config.critic_weight_decay * 0.5 * (jnp.sum(jnp.square(critic["w1"])) + jnp.sum(jnp.square(critic["w2"])))
+
+
+def critic_loss(critic: dict, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
+    """What the critic minimizes: sum_e -(L_WD_e - gp_weight * GP_e) + L2. Returns (total, (l_wd [E], gp [E]))."""
+    l_wd = wasserstein_loss(critic_apply(critic, h_real), critic_apply(critic, h_sim))
+    gp = gradient_penalty(lambda h: critic_apply(critic, h), h_real, h_sim, key)
+    return jnp.sum(config.gp_weight * gp - l_wd) + critic_weight_decay(critic, config), (l_wd, gp)
+
+
+def critic_step(state: AdaptState, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
+    """One Adam step of the critic on fixed features h [E, B, F]. Returns (state, loss per member [E])."""
+    (_, (l_wd, gp)), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic, h_real, h_sim, key, config)
+    updates, opt_state = _critic_optimizer(config).update(grads, state.critic_opt, state.critic)
+    state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=opt_state)
+    return state, config.gp_weight * gp - l_wd
+
+
+def mmd_members(h_real: jax.Array, h_sim: jax.Array, sigmas) -> jax.Array:
+    """Per-member unbiased MMD^2: h [E, B, F] -> [E]."""
+    return jax.vmap(lambda a, b: mmd2_unbiased(a, b, sigmas))(h_real, h_sim)
+
+
+def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> jax.Array:
+    """What the MMD variant's extractors minimize: sqrt(max(sum_e MMD^2_e, floor))."""
+    return jnp.sqrt(jnp.maximum(jnp.sum(mmd_members(h_real, h_sim, config.mmd_sigmas)), config.mmd_floor))
+
+
+# ----------------------------------------------------------------------------------------------
+# One adaptation
+# ----------------------------------------------------------------------------------------------
+
+ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
+
+
+def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
+          steps, key: jax.Array, config: AdaptConfig, variant: Variant):
+    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, features, metrics).
+
+    sample_real / sample_sim: ``key -> x [E, B, in]``, standardized model inputs, a fresh minibatch
+    per member per call. ``features`` is the new ``ModelParams.features`` (the ``sim`` extractor;
+    unchanged for ``monitor``). metrics (``ADAPT_METRICS``): the critic's W1 estimate (mean over
+    members of L_WD) and the mean per-member MMD^2 between real and simulated features on one
+    fresh batch after the last iteration, the extractor steps taken, the last critic loss and the
+    last extractor loss (mean over members; NaN where the variant has none).
+    """
+    wgan = variant.loss in ("wgan", "monitor")
+    ext_opt = _extractor_optimizer(config, variant)
+    feats = dynamics.features
+    sg = jax.lax.stop_gradient
+
+    def critic_steps(state, real, sim, key):
+        def body(j, c):
+            state, _ = c
+            k_r, k_s, k_gp = jax.random.split(jax.random.fold_in(key, j), 3)
+            h_r, h_s = sg(feats(real, sample_real(k_r))), sg(feats(sim, sample_sim(k_s)))
+            state, loss = critic_step(state, h_r, h_s, k_gp, config)
+            return state, jnp.mean(loss)
+
+        return jax.lax.fori_loop(0, config.critic_steps, body, (state, jnp.zeros(())))
+
+    def extractor_loss(params, critic, x_r, x_s):
+        real, sim = params
+        if variant.extractors == "shared":
+            real = sim
+        elif variant.extractors == "frozen_real":
+            real = sg(real)
+        h_r, h_s = feats(real, x_r), feats(sim, x_s)
+        if variant.loss == "mmd":
+            return mmd_objective(h_r, h_s, config)
+        return jnp.sum(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
+
+    def iteration(i, c):
+        state, real, sim, _, _ = c
+        k_critic, k_r, k_s = jax.random.split(jax.random.fold_in(key, i), 3)
+        c_loss = jnp.full((), jnp.nan)
+        if wgan:
+            state, c_loss = critic_steps(state, real, sim, k_critic)
+        if variant.loss == "monitor":
+            return state, real, sim, c_loss, jnp.full((), jnp.nan)
+        x_r, x_s = sample_real(k_r), sample_sim(k_s)
+        e_loss, (g_real, g_sim) = jax.value_and_grad(extractor_loss)((real, sim), sg(state.critic), x_r, x_s)
+        up, sim_opt = ext_opt.update(g_sim, state.sim_opt, sim)
+        sim = optax.apply_updates(sim, up)
+        if variant.extractors == "two":
+            up, real_opt = ext_opt.update(g_real, state.real_opt, real)
+            real = optax.apply_updates(real, up)
+            state = state.replace(real_opt=real_opt)
+        elif variant.extractors == "shared":
+            real = sim
+        state = state.replace(sim_opt=sim_opt)
+        if variant.loss == "wgan":
+            e_loss = e_loss / model_params.features[-1]["w"].shape[0]  # report the mean over members
+        return state, real, sim, c_loss, e_loss
+
+    nan = jnp.full((), jnp.nan)
+    start = model_params.features
+    key, k_eval = jax.random.split(key)
+    state, real, sim, c_loss, e_loss = jax.lax.fori_loop(0, steps, iteration, (state, start, start, nan, nan))
+
+    k_r, k_s = jax.random.split(k_eval)
+    h_r, h_s = feats(real, sample_real(k_r)), feats(sim, sample_sim(k_s))
+    w1 = jnp.mean(wasserstein_loss(critic_apply(state.critic, h_r), critic_apply(state.critic, h_s))) if wgan else nan
+    metrics = dict(wasserstein=w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
+                   adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
+                   critic_loss=c_loss, extractor_loss=e_loss)
+    return state, (start if variant.loss == "monitor" else sim), metrics
