@@ -1,4 +1,4 @@
-"""Seconds per epoch by phase for MBPO at a paper preset (default: hopper), one seed, on this device.
+"""Seconds per epoch by phase for MBPO or AMPO at a paper preset (default: hopper), one seed, on this device.
 
 A full hopper epoch (1000 real steps x G3 = 20 SAC updates, 4 model trainings, 4 rollouts of F =
 100,000 samples) takes many minutes on 2 CPU cores, so each phase is timed alone on a chunk, with the
@@ -12,12 +12,15 @@ same functions the compiled epoch runs (``make_train(...).parts``), and extrapol
   takes is data-dependent and is the ``model_passes`` column of a run's metrics.csv);
 - rollouts: one F-sample rollout at k = 1 and at k = ``--k`` (per-step cost = their difference);
 - eval: ``eval_episodes`` vmapped episodes run for the full ``eval_max_steps`` (a trained policy's
-  case; the random policy falls early).
+  case; the random policy falls early);
+- adaptation (``--algo`` ampo*, or mbpo's monitoring critic): ``--adapt-steps`` iterations after the
+  rollout, extrapolated to G2 iterations per model training (its epoch-0 value; 0 after the stop
+  epoch). AMPO's time per epoch over MBPO's is then (MBPO's phases + adaptation) / MBPO's phases.
 
 Each timed call is compiled first (compile time reported apart) and run ``--repeats`` times (the
 best is kept). Prints a markdown table and writes JSON with ``--out``.
 
-Usage: python experiments/mbpo_phases.py [--env hopper] [--preset paper] [--out FILE]
+Usage: python experiments/mbpo_phases.py [--env hopper] [--algo mbpo] [--preset paper] [--out FILE]
 """
 
 from __future__ import annotations
@@ -59,7 +62,9 @@ def timed(fn, *args, repeats):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="hopper")
+    p.add_argument("--algo", default="mbpo", choices=C.MODEL_BASED)
     p.add_argument("--preset", default="paper")
+    p.add_argument("--adapt-steps", type=int, default=20, help="adaptation iterations timed (G2 is extrapolated)")
     p.add_argument("--env-steps", type=int, default=1000)
     p.add_argument("--sac-steps", type=int, default=10, help="real steps whose G3 updates are timed")
     p.add_argument("--k", type=int, default=5, help="the longer rollout timed (per-step cost)")
@@ -68,7 +73,7 @@ def main():
     p.add_argument("--out", default=None)
     args = p.parse_args()
 
-    cfg = C.resolve(args.env, "mbpo", args.preset, {"model.max_passes": str(args.model_passes)})
+    cfg = C.resolve(args.env, args.algo, args.preset, {"model.max_passes": str(args.model_passes)})
     env = envs.make(cfg.env)
     program = loop.make_train(cfg, env)
     parts, lc, sc = program.parts, cfg.loop, cfg.sac
@@ -97,6 +102,17 @@ def main():
                  f"{per_step:.3f} s per extra model step; at k = {k_max}: {s1 + per_step * (k_max - 1):.2f} s"))
     ts = ts_rolled
     window = loop.model_window(cfg, 1)
+    chunks = loop.chunks_per_epoch(cfg)
+
+    if cfg.adaptation_phase:
+        g2 = int(loop.schedule_value(cfg.adapt.schedule, 0))
+        adapt = lambda ts, key: parts["adapt"](ts, jnp.int32(args.adapt_steps), window, key)[:2]
+        c, s, _ = timed(adapt, ts, jax.random.PRNGKey(5), repeats=args.repeats)
+        what = "monitoring critic" if cfg.algo == "mbpo" else f"{cfg.algo} adaptation"
+        rows.append((f"{what}, {args.adapt_steps} of G2 = {g2} iterations", c, s, chunks * g2 / args.adapt_steps,
+                     f"{s / args.adapt_steps * 1000:.1f} ms per iteration ({cfg.adapt.critic_steps} critic steps"
+                     f"{'' if cfg.algo == 'mbpo' else ' + 1 extractor step'}, batch {cfg.adapt.batch_size} per "
+                     f"member); runs while epoch <= {cfg.adapt.stop_epoch}"))
 
     def env_chunk(ts):
         def body(ts, _):
@@ -131,7 +147,7 @@ def main():
     rows.append((f"eval, {lc.eval_episodes} x {lc.eval_max_steps} steps", c, s, 1, "full-length episodes"))
 
     total = sum(s * n for _, _, s, n, _ in rows)
-    lines = [f"MBPO {cfg.env}, {cfg.preset} preset, 1 seed, {jax.devices()[0].device_kind}; load before: "
+    lines = [f"{cfg.algo} {cfg.env}, {cfg.preset} preset, 1 seed, {jax.devices()[0].device_kind}; load before: "
              f"{load_before}; after: {load()}", "",
              "| phase | compile s | s per call | calls per epoch | s per epoch | share | note |",
              "|---|---|---|---|---|---|---|"]
@@ -141,6 +157,11 @@ def main():
                  f"steps) took {explore_s:.1f} s incl. compile |")
     at_kmax = total + rows[1][3] * per_step * (k_max - 1)
     lines.append(f"| epoch at k = {k_max} | | | | {at_kmax:.1f} | | |")
+    if cfg.adaptation_phase:
+        extra = rows[2][2] * rows[2][3]
+        lines.append(f"| epoch at k = 1 without the adaptation phase | | | | {total - extra:.1f} | | "
+                     f"with it / without: {total / (total - extra):.2f}x at k = 1, "
+                     f"{at_kmax / (at_kmax - extra):.2f}x at k = {k_max} |")
     print("\n".join(lines))
     if args.out:
         with open(args.out, "w") as f:

@@ -248,14 +248,26 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     sg = jax.lax.stop_gradient
 
     def critic_steps(state, real, sim, key):
-        def body(j, c):
-            state, _ = c
-            k_r, k_s, k_gp = jax.random.split(jax.random.fold_in(key, j), 3)
-            h_r, h_s = sg(feats(real, sample_real(k_r))), sg(feats(sim, sample_sim(k_s)))
-            state, loss = critic_step(state, h_r, h_s, k_gp, config)
+        """``critic_steps`` critic updates, each on its own fresh minibatches. The extractors do not
+        move during them, so all the steps' features come from one pass per domain over the
+        stacked minibatches (one larger matmul per layer runs faster than several small ones)."""
+        n = config.critic_steps
+        k_r, k_s, k_gp = jax.random.split(key, 3)
+
+        def stacked_features(params, sampler, k):
+            x = jax.vmap(sampler)(jax.random.split(k, n))  # [n, E, B, in]
+            E, B = x.shape[1], x.shape[2]
+            h = feats(params, jnp.swapaxes(x, 0, 1).reshape(E, n * B, -1))  # [E, n B, F]
+            return sg(jnp.swapaxes(h.reshape(E, n, B, -1), 0, 1))  # [n, E, B, F]
+
+        def body(state, inputs):
+            h_r, h_s, k = inputs
+            state, loss = critic_step(state, h_r, h_s, k, config)
             return state, jnp.mean(loss)
 
-        return jax.lax.fori_loop(0, config.critic_steps, body, (state, jnp.zeros(())))
+        h_r, h_s = stacked_features(real, sample_real, k_r), stacked_features(sim, sample_sim, k_s)
+        state, losses = jax.lax.scan(body, state, (h_r, h_s, jax.random.split(k_gp, n)))
+        return state, losses[-1]
 
     def extractor_loss(params, critic, x_r, x_s):
         real, sim = params
