@@ -233,11 +233,12 @@ ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_
 
 def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
           steps, key: jax.Array, config: AdaptConfig, variant: Variant):
-    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, features, metrics).
+    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, (real, sim), metrics).
 
     sample_real / sample_sim: ``key -> x [E, B, in]``, standardized model inputs, a fresh minibatch
-    per member per call. ``features`` is the new ``ModelParams.features`` (the ``sim`` extractor;
-    unchanged for ``monitor``). metrics (``ADAPT_METRICS``): the critic's W1 estimate (mean over
+    per member per call. ``real`` and ``sim`` are the two extractors after adaptation (both start as
+    ``model_params.features``); ``sim`` becomes the model's new features. ``frozen_real`` leaves
+    ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither. metrics (``ADAPT_METRICS``): the critic's W1 estimate (mean over
     members of L_WD) and the mean per-member MMD^2 between real and simulated features on one
     fresh batch after the last iteration, the extractor steps taken, the last critic loss and the
     last extractor loss (mean over members; NaN where the variant has none).
@@ -314,4 +315,4 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     metrics = dict(wasserstein=w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
                    adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
                    critic_loss=c_loss, extractor_loss=e_loss)
-    return state, (start if variant.loss == "monitor" else sim), metrics
+    return state, (real, sim), metrics

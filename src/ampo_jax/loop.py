@@ -270,8 +270,8 @@ def make_train(config: Config, env: MjxEnv) -> Program:
             empty = buffers.recent_size(ts.model_buffer, window) == 0
             return inputs(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, sim))
 
-        state, features, stats = adaptation.adapt(ts.adapt, ts.model.params, sample_real, sample_sim,
-                                                  steps, key, ac, variant)
+        state, (_, features), stats = adaptation.adapt(ts.adapt, ts.model.params, sample_real, sample_sim,
+                                                       steps, key, ac, variant)
         model = ts.model.replace(params=ts.model.params.replace(features=features))
         ok = _finite((features, state.critic))
         return ts.replace(model=model, adapt=state), stats, ok

@@ -1,0 +1,201 @@
+"""AMPO's adaptation: the estimators against references, the critic against a known W1, and what each
+variant may and may not change."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from ampo_jax import adaptation as A
+from ampo_jax import dynamics as D
+
+
+def brute_force_mmd2(x, y, sigmas):
+    """The unbiased MMD^2 by explicit double loops in NumPy (float64)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    k = lambda a, b: sum(np.exp(-np.sum((a - b) ** 2) / (2 * s * s)) for s in sigmas)
+    n, m = len(x), len(y)
+    kxx = sum(k(x[i], x[j]) for i in range(n) for j in range(n) if i != j) / (n * (n - 1))
+    kyy = sum(k(y[i], y[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    kxy = sum(k(x[i], y[j]) for i in range(n) for j in range(m)) / (n * m)
+    return kxx + kyy - 2 * kxy
+
+
+def test_mmd2_unbiased_matches_brute_force_double_loop():
+    kx, ky = jax.random.split(jax.random.PRNGKey(0))
+    x = jax.random.normal(kx, (12, 3))
+    y = jax.random.normal(ky, (9, 3)) * 0.7 + 0.4
+    for sigmas in (A.MMD_SIGMAS, (0.5,), (1.0, 2.0)):
+        got = float(A.mmd2_unbiased(x, y, sigmas))
+        np.testing.assert_allclose(got, brute_force_mmd2(x, y, sigmas), rtol=1e-4, atol=1e-6)
+
+
+def test_mmd2_near_zero_for_one_distribution_and_grows_with_shift():
+    kx, ky = jax.random.split(jax.random.PRNGKey(1))
+    x = jax.random.normal(kx, (400, 2))
+    noise = jax.random.normal(ky, (400, 2))
+    values = [float(A.mmd2_unbiased(x, noise + shift, (1.0, 5.0))) for shift in (0.0, 0.25, 0.5, 1.0, 2.0)]
+    assert abs(values[0]) < 0.01  # unbiased: fluctuates around 0, may be slightly negative
+    assert all(b > a for a, b in zip(values, values[1:])), values
+    assert values[-1] > 50 * abs(values[0])
+
+
+def test_gradient_penalty_zero_for_unit_norm_linear_critic_and_exact_otherwise():
+    E, B, F = 3, 16, 5
+    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(2), 4)
+    w = jax.random.normal(k1, (E, F))
+    w = w / jnp.linalg.norm(w, axis=-1, keepdims=True)  # each member's critic h -> w_e . h, |w_e| = 1
+    h_real, h_sim = jax.random.normal(k2, (E, B, F)), jax.random.normal(k3, (E, B, F)) + 3.0
+    linear = lambda scale: (lambda h: scale * jnp.einsum("ebf,ef->eb", h, w))
+    np.testing.assert_allclose(A.gradient_penalty(linear(1.0), h_real, h_sim, k4), 0.0, atol=1e-5)
+    # gradient norm 2 everywhere: (2 - 1)^2 = 1 for every sample
+    np.testing.assert_allclose(A.gradient_penalty(linear(2.0), h_real, h_sim, k4), 1.0, rtol=1e-5)
+
+
+def test_critic_estimates_w1_between_shifted_gaussians_within_10_percent():
+    """Three members, each its own pair of 1-d Gaussians N(d, 1) vs N(0, 1) with d = 0.5, 1, 2:
+    W1 = d. Each member's critic must find its own d."""
+    d = jnp.array([0.5, 1.0, 2.0])
+    cfg = A.AdaptConfig(learning_rate=1e-3)
+    critic = A.critic_init(jax.random.PRNGKey(3), 3, 1, 100)
+    state = A.AdaptState(critic=critic, critic_opt=optax.adam(cfg.learning_rate).init(critic), real_opt=(), sim_opt=())
+
+    def sample(key, n):
+        k_r, k_s = jax.random.split(key)
+        return (jax.random.normal(k_r, (3, n, 1)) + d[:, None, None], jax.random.normal(k_s, (3, n, 1)))
+
+    @jax.jit
+    def train(state, key):
+        def body(state, k):
+            k_data, k_gp = jax.random.split(k)
+            h_r, h_s = sample(k_data, 256)
+            return A.critic_step(state, h_r, h_s, k_gp, cfg)[0], None
+        return jax.lax.scan(body, state, jax.random.split(key, 3000))[0]
+
+    state = train(state, jax.random.PRNGKey(4))
+    h_r, h_s = sample(jax.random.PRNGKey(5), 20000)
+    w1 = A.wasserstein_loss(A.critic_apply(state.critic, h_r), A.critic_apply(state.critic, h_s))
+    np.testing.assert_allclose(w1, d, rtol=0.10)
+
+
+# ----------------------------------------------------------------------------------------------
+# adapt(): the extractors, on a small model and synthetic shifted inputs
+# ----------------------------------------------------------------------------------------------
+
+DC = D.DynamicsConfig(hidden_sizes=(16, 16), weight_decays=(0.0, 0.0, 0.0), ensemble_size=3, num_elites=2)
+CFG = A.AdaptConfig(batch_size=64, critic_hidden=32, learning_rate=1e-3, mmd_learning_rate=1e-3)
+
+
+def _samplers(shift):
+    def sample_real(key):
+        return jax.random.normal(key, (3, 64, 5))
+
+    def sample_sim(key):
+        return jax.random.normal(key, (3, 64, 5)) + shift
+
+    return sample_real, sample_sim
+
+
+@functools.lru_cache(maxsize=None)
+def _adapted(loss, extractors, steps):
+    model = D.init(jax.random.PRNGKey(6), 3, 2, DC)
+    variant = A.Variant(loss, extractors)
+    state = A.init(jax.random.PRNGKey(7), model.params, CFG, variant)
+    sample_real, sample_sim = _samplers(2.0)
+    run = jax.jit(lambda state, key: A.adapt(state, model.params, sample_real, sample_sim, steps, key, CFG, variant))
+    return model, state, run(state, jax.random.PRNGKey(8))
+
+
+def _same(a, b):
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def fresh_critic_estimates(real, sim, steps=300):
+    """(W1, MMD^2) between real inputs through extractor ``real`` and simulated inputs through
+    ``sim``, the W1 from a critic trained from scratch for ``steps`` x critic_steps steps on these
+    fixed extractors (so that before/after comparisons do not depend on the adaptation's critic)."""
+    sample_real, sample_sim = _samplers(2.0)
+    critic = A.critic_init(jax.random.PRNGKey(9), 3, DC.hidden_sizes[-1], CFG.critic_hidden)
+    state = A.AdaptState(critic=critic, critic_opt=optax.adam(CFG.learning_rate).init(critic), real_opt=(), sim_opt=())
+    h_real = lambda k: D.features(real, sample_real(k))
+    h_sim = lambda k: D.features(sim, sample_sim(k))
+
+    @jax.jit
+    def train(state):
+        def body(state, k):
+            k_r, k_s, k_gp = jax.random.split(k, 3)
+            return A.critic_step(state, h_real(k_r), h_sim(k_s), k_gp, CFG)[0], None
+        return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(10), steps * CFG.critic_steps))[0]
+
+    state = train(state)
+    k_r, k_s = jax.random.split(jax.random.PRNGKey(11))
+    hr, hs = h_real(k_r), h_sim(k_s)
+    w1 = float(jnp.mean(A.wasserstein_loss(A.critic_apply(state.critic, hr), A.critic_apply(state.critic, hs))))
+    return w1, float(jnp.mean(A.mmd_members(hr, hs, CFG.mmd_sigmas)))
+
+
+@pytest.mark.parametrize("extractors", ["two", "frozen_real"])
+def test_wgan_adaptation_lowers_w1_between_shifted_inputs(extractors):
+    """Inputs shifted by 2 in every dim: a fresh critic's W1 estimate between the features falls
+    from 0.43 to 0.20 (two extractors) or 0.16 (real one frozen) after 300 adaptation iterations."""
+    model, _, (_, (real, sim), m) = _adapted("wgan", extractors, 300)
+    start = model.params.features
+    w1_before, _ = fresh_critic_estimates(start, start)
+    w1_after, _ = fresh_critic_estimates(real, sim)
+    assert w1_before > 0.3
+    assert w1_after < 0.6 * w1_before, (w1_before, w1_after)
+    assert float(m["adapt_steps"]) == 300 and np.isfinite(float(m["critic_loss"]))
+
+
+def test_mmd_adaptation_lowers_mmd():
+    """The same shifted inputs: MMD^2 between the features falls from 0.38 to 0.003."""
+    model, _, (_, (real, sim), m) = _adapted("mmd", "two", 300)
+    start = model.params.features
+    _, mmd_before = fresh_critic_estimates(start, start, steps=1)
+    _, mmd_after = fresh_critic_estimates(real, sim, steps=1)
+    assert mmd_before > 0.3
+    assert mmd_after < 0.1 * mmd_before, (mmd_before, mmd_after)
+    assert np.isnan(float(m["wasserstein"])) and np.isnan(float(m["critic_loss"]))
+    assert np.isfinite(float(m["extractor_loss"]))
+
+
+@pytest.mark.parametrize("loss,extractors", [("wgan", "two"), ("wgan", "shared"), ("wgan", "frozen_real"),
+                                             ("mmd", "two"), ("monitor", "two")])
+def test_variants_move_only_the_extractors_they_own(loss, extractors):
+    model, state, (new_state, (real, sim), m) = _adapted(loss, extractors, 20)
+    start = model.params.features
+    if loss == "monitor":
+        assert _same(real, start) and _same(sim, start)
+        assert float(m["adapt_steps"]) == 0 and np.isnan(float(m["extractor_loss"]))
+    else:
+        assert not _same(sim, start)
+        assert float(m["adapt_steps"]) == 20
+    if extractors == "frozen_real":
+        assert _same(real, start)
+    elif extractors == "shared":
+        assert _same(real, sim)
+    elif loss != "monitor":
+        assert not _same(real, start) and not _same(real, sim)
+    critic_moved = not _same(new_state.critic, state.critic)
+    assert critic_moved == (loss != "mmd")  # the MMD variant has no critic to train
+
+
+def test_zero_steps_changes_nothing():
+    model, state, (new_state, (real, sim), m) = _adapted("wgan", "two", 0)
+    assert _same(real, model.params.features) and _same(sim, model.params.features)
+    assert _same(new_state.critic, state.critic)
+    assert float(m["adapt_steps"]) == 0
+
+
+def test_adapt_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="adapt.steps"):
+        A.AdaptConfig(steps=(1, 2))
+    with pytest.raises(ValueError, match="adapt.steps"):
+        A.AdaptConfig(steps=(30, 0, 100, 1000))
+    with pytest.raises(ValueError, match="adapt.batch_size"):
+        A.AdaptConfig(batch_size=1)
+    assert A.AdaptConfig(steps=(7,)).schedule == (0, 1, 7, 7)
+    assert A.AdaptConfig(steps=(0, 30, 100, 1000)).schedule == (0, 30, 100, 1000)
