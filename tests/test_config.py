@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from ampo_jax import config as C
+from ampo_jax import loop
 
 
 def test_paper_preset_takes_the_paper_table_values():
@@ -65,10 +66,36 @@ def test_model_based_presets_follow_the_ampo_and_mbpo_tables():
         1, 10, 2, 8)
 
 
+def test_adaptation_presets_follow_the_ampo_table_and_the_mmd_overrides():
+    ip = C.resolve("inverted_pendulum", "ampo", "paper").adapt
+    assert (ip.steps, ip.stop_epoch, ip.batch_size) == ((6,), 6, 64)
+    hopper = C.resolve("hopper", "ampo", "paper")
+    assert (hopper.adapt.steps, hopper.adapt.stop_epoch, hopper.adapt.batch_size) == ((400,), 40, 256)
+    assert (hopper.adapt.critic_steps, hopper.adapt.gp_weight, hopper.adapt.learning_rate) == (5, 10.0, 1e-4)
+    cheetah = C.resolve("halfcheetah", "ampo-nostop", "paper").adapt
+    assert cheetah.schedule == (0, 30, 100, 1000) and cheetah.stop_epoch == 30
+    assert [int(loop.schedule_value(cheetah.schedule, e)) for e in (0, 15, 30, 100)] == [100, 550, 1000, 1000]
+    assert C.resolve("walker2d", "ampo-sw", "paper").adapt.steps == (1000,)
+    assert C.resolve("ant", "ampo-adda", "paper").adapt.stop_epoch == 60
+    mmd = C.resolve("hopper", "ampo-mmd", "paper")
+    assert (mmd.adapt.steps, mmd.adapt.stop_epoch, mmd.mbpo.rollout_schedule) == ((1000,), 45, (5, 45, 1, 15))
+    ant = C.resolve("ant", "ampo-mmd", "paper")
+    assert (ant.mbpo.model_train_freq, ant.mbpo.real_ratio, ant.adapt.steps) == (200, 0.1, (2000,))
+    # mbpo's monitoring critic uses the same numbers; sac has no adaptation phase
+    assert C.resolve("hopper", "mbpo", "paper").adapt == hopper.adapt
+    assert C.resolve("hopper", "mbpo", "paper").adaptation_phase
+    assert not C.resolve("hopper", "mbpo", "paper", {"adapt.monitor": "false"}).adaptation_phase
+    assert not C.resolve("hopper", "sac", "paper").adaptation_phase
+    assert C.resolve("hopper", "ampo", "paper", {"adapt.steps": "0,30,100,1000"}).adapt.schedule == (0, 30, 100, 1000)
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(env="hoper", algo="sac"), "unknown env 'hoper'; valid: inverted_pendulum"),
-    (dict(env="hopper", algo="ppo"), "unknown algo 'ppo'; valid: sac, mbpo"),
-    (dict(env="hopper", algo="ampo"), "algo 'ampo' is not implemented yet"),
+    (dict(env="hopper", algo="ppo"), "unknown algo 'ppo'; valid: sac, mbpo, ampo, ampo-mmd, ampo-sw, ampo-adda, "
+                                     "ampo-nostop"),
+    (dict(env="hopper", algo="ampo", overrides={"adapt.steps": "1,2"}), "adapt.steps must be one count >= 0 or"),
+    (dict(env="hopper", algo="ampo", overrides={"adapt.batch_size": "1"}), "adapt.batch_size must be >= 2"),
+    (dict(env="hopper", algo="ampo", overrides={"adapt.stop_epoch": "-2"}), "adapt.stop_epoch must be >= 0, got -2"),
     (dict(env="hopper", algo="mbpo", overrides={"mbpo.model_train_freq": "300"}),
      "loop.epoch_length (1000) must be a multiple of mbpo.model_train_freq (300)"),
     (dict(env="hopper", algo="mbpo", overrides={"mbpo.rollout_schedule": "5,1,1,20"}),

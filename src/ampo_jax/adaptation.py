@@ -207,11 +207,12 @@ def critic_loss(critic: dict, h_real: jax.Array, h_sim: jax.Array, key: jax.Arra
 
 
 def critic_step(state: AdaptState, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
-    """One Adam step of the critic on fixed features h [E, B, F]. Returns (state, loss per member [E])."""
+    """One Adam step of the critic on fixed features h [E, B, F]. Returns (state, (loss [E], l_wd [E])):
+    the critic's loss and its W1 estimate on this minibatch, both at the parameters before the step."""
     (_, (l_wd, gp)), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic, h_real, h_sim, key, config)
     updates, opt_state = _critic_optimizer(config).update(grads, state.critic_opt, state.critic)
     state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=opt_state)
-    return state, config.gp_weight * gp - l_wd
+    return state, (config.gp_weight * gp - l_wd, l_wd)
 
 
 def mmd_members(h_real: jax.Array, h_sim: jax.Array, sigmas) -> jax.Array:
@@ -238,10 +239,13 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     sample_real / sample_sim: ``key -> x [E, B, in]``, standardized model inputs, a fresh minibatch
     per member per call. ``real`` and ``sim`` are the two extractors after adaptation (both start as
     ``model_params.features``); ``sim`` becomes the model's new features. ``frozen_real`` leaves
-    ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither. metrics (``ADAPT_METRICS``): the critic's W1 estimate (mean over
-    members of L_WD) and the mean per-member MMD^2 between real and simulated features on one
-    fresh batch after the last iteration, the extractor steps taken, the last critic loss and the
-    last extractor loss (mean over members; NaN where the variant has none).
+    ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither.
+    metrics (``ADAPT_METRICS``), means over members, NaN where the variant has none:
+    ``wasserstein``, the critic's W1 estimate L_WD at its last step (on that step's minibatch, with
+    the critic just trained: WGAN-GP's usual estimate; evaluated after the extractor's last step
+    instead it reads low or negative, since that step minimizes exactly this number); ``mmd``,
+    MMD^2 between the real and simulated features of one fresh batch after the last iteration;
+    ``adapt_steps``, the extractor steps taken; the last critic loss and extractor loss.
     """
     wgan = variant.loss in ("wgan", "monitor")
     ext_opt = _extractor_optimizer(config, variant)
@@ -263,12 +267,12 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
 
         def body(state, inputs):
             h_r, h_s, k = inputs
-            state, loss = critic_step(state, h_r, h_s, k, config)
-            return state, jnp.mean(loss)
+            state, (loss, l_wd) = critic_step(state, h_r, h_s, k, config)
+            return state, (jnp.mean(loss), jnp.mean(l_wd))
 
         h_r, h_s = stacked_features(real, sample_real, k_r), stacked_features(sim, sample_sim, k_s)
-        state, losses = jax.lax.scan(body, state, (h_r, h_s, jax.random.split(k_gp, n)))
-        return state, losses[-1]
+        state, (losses, w1) = jax.lax.scan(body, state, (h_r, h_s, jax.random.split(k_gp, n)))
+        return state, losses[-1], w1[-1]
 
     def extractor_loss(params, critic, x_r, x_s):
         real, sim = params
@@ -282,13 +286,13 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
         return jnp.sum(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
 
     def iteration(i, c):
-        state, real, sim, _, _ = c
+        state, real, sim, _, _, _ = c
         k_critic, k_r, k_s = jax.random.split(jax.random.fold_in(key, i), 3)
-        c_loss = jnp.full((), jnp.nan)
+        c_loss = w1 = jnp.full((), jnp.nan)
         if wgan:
-            state, c_loss = critic_steps(state, real, sim, k_critic)
+            state, c_loss, w1 = critic_steps(state, real, sim, k_critic)
         if variant.loss == "monitor":
-            return state, real, sim, c_loss, jnp.full((), jnp.nan)
+            return state, real, sim, c_loss, jnp.full((), jnp.nan), w1
         x_r, x_s = sample_real(k_r), sample_sim(k_s)
         e_loss, (g_real, g_sim) = jax.value_and_grad(extractor_loss)((real, sim), sg(state.critic), x_r, x_s)
         up, sim_opt = ext_opt.update(g_sim, state.sim_opt, sim)
@@ -302,16 +306,16 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
         state = state.replace(sim_opt=sim_opt)
         if variant.loss == "wgan":
             e_loss = e_loss / model_params.features[-1]["w"].shape[0]  # report the mean over members
-        return state, real, sim, c_loss, e_loss
+        return state, real, sim, c_loss, e_loss, w1
 
     nan = jnp.full((), jnp.nan)
     start = model_params.features
     key, k_eval = jax.random.split(key)
-    state, real, sim, c_loss, e_loss = jax.lax.fori_loop(0, steps, iteration, (state, start, start, nan, nan))
+    state, real, sim, c_loss, e_loss, w1 = jax.lax.fori_loop(
+        0, steps, iteration, (state, start, start, nan, nan, nan))
 
     k_r, k_s = jax.random.split(k_eval)
     h_r, h_s = feats(real, sample_real(k_r)), feats(sim, sample_sim(k_s))
-    w1 = jnp.mean(wasserstein_loss(critic_apply(state.critic, h_r), critic_apply(state.critic, h_s))) if wgan else nan
     metrics = dict(wasserstein=w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
                    adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
                    critic_loss=c_loss, extractor_loss=e_loss)

@@ -1,0 +1,104 @@
+"""AMPO in the compiled epoch: adaptation on/off by the stop epoch in one compiled program, what it
+may change (the features, never the decoder), mbpo's monitoring critic, the CLI end to end."""
+
+import csv
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ampo_jax import cli, loop
+from ampo_jax import config as C
+from ampo_jax import envs
+
+
+def _same(a, b):
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def _run_epochs(algo, epochs, overrides=None):
+    """One seed of the smoke preset (adaptation in epoch 0 only: stop_epoch 0, G2 2, 2 chunks):
+    the state before each epoch, the metrics of each, and the compiled program."""
+    cfg = C.resolve("inverted_pendulum", algo, "smoke", overrides)
+    trainer = loop.Trainer(cfg, envs.make(cfg.env))
+    ts = trainer.start()
+    states, metrics = [], []
+    for e in range(epochs):
+        states.append(jax.tree.map(np.asarray, ts))
+        ts, m = trainer.run_epoch(ts, e)
+        metrics.append(jax.tree.map(lambda x: float(x[0]), m))
+    states.append(jax.tree.map(np.asarray, ts))
+    return cfg, trainer, states, metrics
+
+
+@pytest.fixture(scope="module")
+def ampo_run():
+    return _run_epochs("ampo", 2)
+
+
+def test_adaptation_runs_up_to_the_stop_epoch_and_not_after_in_one_compiled_program(ampo_run):
+    cfg, trainer, states, metrics = ampo_run
+    chunks = loop.chunks_per_epoch(cfg)
+    assert cfg.adapt.stop_epoch == 0 and chunks == 2
+    on, off = metrics
+    assert on["adapt_steps"] == cfg.adapt.steps[0] * chunks
+    assert np.isfinite(on["wasserstein"]) and np.isfinite(on["mmd"]) and np.isfinite(on["critic_loss"])
+    assert not _same(states[1].adapt.critic, states[0].adapt.critic)
+    # epoch 1 > stop_epoch: no adaptation at all, the critic and the optimizer states stay as they were
+    assert off["adapt_steps"] == 0 and np.isnan(off["wasserstein"]) and np.isnan(off["extractor_loss"])
+    assert _same(states[2].adapt, states[1].adapt)
+    assert trainer.epoch._cache_size() == 1
+
+
+def test_adaptation_never_stops_for_ampo_nostop():
+    cfg, _, states, metrics = _run_epochs("ampo-nostop", 2)
+    assert [m["adapt_steps"] for m in metrics] == [4.0, 4.0]
+    assert np.isfinite(metrics[1]["wasserstein"])
+    assert not _same(states[2].adapt.critic, states[1].adapt.critic)
+
+
+def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(ampo_run):
+    cfg, _, states, _ = ampo_run
+    program = loop.make_train(cfg, envs.make(cfg.env))
+    ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])  # seed 0 after an epoch: both buffers filled
+    window = loop.model_window(cfg, 1)
+    adapted, stats, ok = jax.jit(program.parts["adapt"])(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
+    before, after = ts.model.params, adapted.model.params
+    assert bool(ok) and float(stats["adapt_steps"]) == 5
+    assert _same(after.decoder, before.decoder)  # output layer and both log-variance bounds
+    assert set(after.decoder) == {"w", "b", "max_logvar", "min_logvar"}
+    for old, new in zip(before.features, after.features):
+        assert not np.array_equal(old["w"], new["w"])  # every hidden layer moved
+    assert _same(adapted.model.normalizer, ts.model.normalizer) and _same(adapted.model.elites, ts.model.elites)
+    assert _same(adapted.buffer, ts.buffer) and _same(adapted.agent, ts.agent)
+
+
+def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training():
+    """mbpo trains a critic alongside for the W1 metric; the agent, the model and the data are the
+    same bit for bit as with the monitor off."""
+    _, _, watched, m_watched = _run_epochs("mbpo", 1)
+    _, _, plain, m_plain = _run_epochs("mbpo", 1, {"adapt.monitor": "false"})
+    assert np.isfinite(m_watched[0]["wasserstein"]) and m_watched[0]["adapt_steps"] == 0
+    assert "wasserstein" not in m_plain[0] and plain[1].adapt is None
+    for field in ("agent", "model", "buffer", "model_buffer", "env_state", "key"):
+        assert _same(getattr(watched[1], field), getattr(plain[1], field)), field
+    assert m_watched[0]["eval_return"] == m_plain[0]["eval_return"]
+
+
+def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
+    out = str(tmp_path / "mmd")
+    argv = ["train", "--env", "inverted_pendulum", "--algo", "ampo-mmd", "--preset", "smoke", "--seeds", "2",
+            "--out", out]
+    assert cli.main(argv) == 0
+    with open(os.path.join(out, "metrics.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
+    for r in rows:
+        assert set(loop.ADAPT_METRICS) <= set(r)
+        assert r["wasserstein"] == "" and r["critic_loss"] == ""  # the MMD variant trains no critic
+        if r["epoch"] == "0":
+            assert float(r["adapt_steps"]) == 4 and float(r["mmd"]) > -0.01 and float(r["extractor_loss"]) > 0
+        else:
+            assert float(r["adapt_steps"]) == 0 and r["mmd"] == "" and r["extractor_loss"] == ""
