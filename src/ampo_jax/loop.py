@@ -9,7 +9,10 @@
   model on all real data (early stopping) and rolling the current policy out in it from F real start
   states for k = schedule(epoch) steps into the model buffer. Each real step is followed by
   G3 = ``loop.updates_per_step`` SAC updates, on real minibatches (SAC) or on batches of
-  ``real_ratio`` real and the rest model transitions (MBPO). Then ``loop.eval_episodes``
+  ``real_ratio`` real and the rest model transitions (MBPO). AMPO and its variants adapt the model's
+  feature extractor after each rollout while ``epoch <= adapt.stop_epoch`` (``adaptation.adapt``;
+  a ``lax.cond`` on the unbatched epoch index, G2 a traced loop count); mbpo trains a monitoring
+  critic there instead (W1 metric only, on its own RNG stream). Then ``loop.eval_episodes``
   deterministic episodes on vmapped eval envs. ``epoch_index`` is an unbatched argument
   (``in_axes=None`` under the seed vmap), so the rollout length derived from it is shared by all
   seeds and the rollout loop runs exactly k steps.
