@@ -178,19 +178,23 @@ def make_train(config: Config, env: MjxEnv) -> Program:
 
         return jax.lax.scan(body, ts, None, lc.init_steps)[0] if lc.init_steps else ts
 
+    def sample_model_pool(ts: TrainState, window, k_model, k_fill, n):
+        """n transitions from the model pool (the newest ``window`` rollout samples); an empty pool
+        (every rollout ended at once) is replaced by real data rather than sampled as zeros."""
+        simulated = buffers.sample_recent(ts.model_buffer, k_model, n, window)
+        fill = buffers.sample(ts.buffer, k_fill, n)
+        empty = buffers.recent_size(ts.model_buffer, window) == 0
+        return jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated)
+
     def sac_batch(ts: TrainState, window, key) -> sac.Batch:
-        """A SAC minibatch: ``n_real`` real transitions, then ``n_model`` from the model pool (the
-        newest ``window`` rollout samples). An empty pool (every rollout ended at once) is replaced
-        by real data rather than sampled as zeros."""
+        """A SAC minibatch: ``n_real`` real transitions, then ``n_model`` from the model pool
+        (``sample_model_pool``)."""
         k_real, k_model, k_fill = jax.random.split(key, 3)
         parts = []
         if n_real:
             parts.append(buffers.sample(ts.buffer, k_real, n_real))
         if n_model:
-            simulated = buffers.sample_recent(ts.model_buffer, k_model, n_model, window)
-            fill = buffers.sample(ts.buffer, k_fill, n_model)
-            empty = buffers.recent_size(ts.model_buffer, window) == 0
-            parts.append(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated))
+            parts.append(sample_model_pool(ts, window, k_model, k_fill, n_model))
         b = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
         return sac.Batch(obs=b.obs, act=b.act, reward=b.reward, next_obs=b.next_obs, terminated=b.terminated)
 
@@ -256,7 +260,7 @@ def make_train(config: Config, env: MjxEnv) -> Program:
         """G2 = ``steps`` adaptation iterations (``adaptation.adapt``) on per-member minibatches of real
         inputs (the real buffer) and simulated inputs (the newest ``window`` model samples, the pool
         SAC draws from), both standardized with the model's normalizer; the adapted extractor
-        becomes the model's features. An empty pool is replaced by real data."""
+        becomes the model's features."""
         E, bs = dc.ensemble_size, ac.batch_size
 
         def inputs(b):
@@ -267,11 +271,7 @@ def make_train(config: Config, env: MjxEnv) -> Program:
             return inputs(buffers.sample(ts.buffer, k, E * bs))
 
         def sample_sim(k):
-            k_sim, k_fill = jax.random.split(k)
-            sim = buffers.sample_recent(ts.model_buffer, k_sim, E * bs, window)
-            fill = buffers.sample(ts.buffer, k_fill, E * bs)
-            empty = buffers.recent_size(ts.model_buffer, window) == 0
-            return inputs(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, sim))
+            return inputs(sample_model_pool(ts, window, *jax.random.split(k), E * bs))
 
         state, (_, features), stats = adaptation.adapt(ts.adapt, ts.model.params, sample_real, sample_sim,
                                                        steps, key, ac, variant)
