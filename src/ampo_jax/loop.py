@@ -343,12 +343,12 @@ def make_train(config: Config, env: MjxEnv) -> Program:
 
         return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
 
-    def trained_model(ts: TrainState, sums):
+    def trained_model(ts: TrainState, trained):
         """The model as the epoch's last training left it, before any adaptation: the one whose
         rollouts SAC learns from, so its compounding error is the one comparable with MBPO's."""
         if not adapt_phase:
             return ts
-        return ts.replace(model=ts.model.replace(params=ts.model.params.replace(features=sums["trained"])))
+        return ts.replace(model=ts.model.replace(params=ts.model.params.replace(features=trained)))
 
     def epoch(ts: TrainState, epoch_index: jax.Array):
         k = schedule_value(mc.rollout_schedule, epoch_index) if model_based else jnp.zeros((), jnp.int32)
@@ -358,7 +358,7 @@ def make_train(config: Config, env: MjxEnv) -> Program:
             g2 = schedule_value(ac.schedule, epoch_index)
 
         def chunk(carry, _):
-            ts, sums = carry
+            ts, sums, trained = carry
             stats = {}
             if model_based:
                 key, k_model, k_roll = jax.random.split(ts.key, 3)
@@ -367,20 +367,19 @@ def make_train(config: Config, env: MjxEnv) -> Program:
                 stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
                 sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
             if adapt_phase:
-                sums = dict(sums, trained=ts.model.params.features)  # the model the rollouts used
+                trained = ts.model.params.features  # the model the rollouts used
                 # its own key stream: mbpo's monitoring critic leaves the training trajectory unchanged
                 ts, adapt_stats, adapt_ok = adaptation_switch(ts, active, g2, window, jax.random.fold_in(k_roll, 1))
                 stats.update({f"adapt_{n}": v for n, v in adapt_stats.items()})
                 sums = dict(sums, adapt_ok=sums["adapt_ok"] & adapt_ok)
             (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window), (ts, sums), None, chunk_len)
-            return (ts, sums), stats
+            return (ts, sums, trained), stats
 
         zero, yes = jnp.zeros(()), jnp.asarray(True)
         sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
                     sac_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
-        if adapt_phase:
-            sums["trained"] = ts.model.params.features
-        (ts, sums), chunk_stats = jax.lax.scan(chunk, (ts, sums), None, n_chunks)
+        trained = ts.model.params.features if adapt_phase else None
+        (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), None, n_chunks)
         key, eval_key = jax.random.split(ts.key)
         returns = evaluate(ts.agent, eval_key)
         sac_means = sums["sac"] / lc.epoch_length
@@ -405,7 +404,7 @@ def make_train(config: Config, env: MjxEnv) -> Program:
                 rollout_length=k.astype(jnp.float32),
                 model_buffer_size=buffers.recent_size(ts.model_buffer, window).astype(jnp.float32),
                 rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0),
-                compounding_error=recent_compounding_error(trained_model(ts, sums)),
+                compounding_error=recent_compounding_error(trained_model(ts, trained)),
             )
         if adapt_phase:
             # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
