@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ampo_jax import config as config_lib
@@ -10,6 +11,7 @@ from ampo_jax.envs import ENV_NAMES
 
 EXIT_USAGE = 2
 EXIT_NONFINITE = 3  # the NaN guard stopped the run
+EXIT_INTERRUPTED = 130  # SIGINT stopped the run after a checkpointed epoch (the shell's 128 + SIGINT)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -40,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train seeds of one algorithm on one env, side by side in one compiled program",
         formatter_class=lambda prog: argparse.RawDescriptionHelpFormatter(prog, max_help_position=32),
         epilog=_set_keys_help())
-    train.add_argument("--env", required=True, metavar="ENV", help=f"one of: {', '.join(ENV_NAMES)}")
+    train.add_argument("--env", metavar="ENV", help=f"one of: {', '.join(ENV_NAMES)} (required unless --resume)")
     train.add_argument("--algo", default="sac", metavar="ALGO",
                        help=f"one of: {', '.join(config_lib.ALGOS)} (default: sac)")
     train.add_argument("--seeds", type=int, default=1, help="seeds trained side by side (default: 1)")
@@ -55,37 +57,122 @@ def build_parser() -> argparse.ArgumentParser:
                        help="override a config field by dotted name, e.g. sac.lr=1e-4 (repeatable)")
     train.add_argument("--overwrite", action="store_true",
                        help="replace DIR if it holds an earlier run (default: refuse a non-empty DIR)")
+    train.add_argument("--resume", action="store_true",
+                       help="continue the run in DIR from its last checkpoint: alone (its config.json "
+                       "says the rest) or with the run's original arguments")
+    train.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
+                       help="checkpoint every N epochs, the last one and on SIGINT; 0: only the last "
+                       "and on SIGINT (default: 1)")
+    train.add_argument("--progress", default="auto", choices=("auto", "on", "off"),
+                       help="live progress lines inside long epochs (phase, env steps, ETA); a program "
+                       "with them is not kept in JAX's compilation cache. auto: on unless --preset smoke "
+                       "(default: auto)")
+
+    sweep = sub.add_parser("sweep", help="train every cell (env x algo x variant) of a sweep file; "
+                           "finished cells are skipped, started ones resume")
+    sweep.add_argument("file", metavar="FILE", help="a sweep file (TOML), e.g. experiments/main.toml")
+    sweep.add_argument("--out", required=True, metavar="DIR", help="the sweep's folder: one run folder per cell")
+    sweep.add_argument("--size", default="full", choices=("full", "smoke"),
+                       help="full: the file's paper-scale cells; smoke: its [smoke] table (default: full)")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="print the plan (cells, status, memory, estimated time) and train nothing")
+    sweep.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
+                       help="checkpoint every N epochs (default: 1)")
+    sweep.add_argument("--progress", default="auto", choices=("auto", "on", "off"),
+                       help="live progress lines inside long epochs (default: auto, as for train)")
+
+    plot = sub.add_parser("plot", help="PNG figures (learning curves, model losses, compounding error, "
+                          "W1, time ratio) from run and sweep folders")
+    plot.add_argument("paths", nargs="+", metavar="DIR", help="run folders and sweep folders")
+    plot.add_argument("--out", default=None, metavar="DIR",
+                      help="where the PNGs go (default: DIR/figures of the first DIR)")
     return parser
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return _train(parser, args, argv)  # "train" is the only command so far
+    return {"train": _train, "sweep": _sweep, "plot": _plot}[args.command](parser, args, argv)
+
+
+def show_progress(choice: str, cfg: config_lib.Config) -> bool:
+    return choice == "on" or (choice == "auto" and cfg.preset != "smoke")
 
 
 def _train(parser, args, argv) -> int:
-    from ampo_jax import run
+    from ampo_jax import checkpoint, run
 
     try:
         if args.seeds is not None and args.seeds < 1:
             raise config_lib.ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
         if args.epochs is not None and args.epochs < 1:
             raise config_lib.ConfigError(f"--epochs must be a positive integer, got {args.epochs}")
-        cfg = config_lib.resolve(args.env, args.algo, args.preset, config_lib.parse_overrides(args.overrides),
-                                 seeds=args.seeds, seed=args.seed, epochs=args.epochs)
-        run.check_out_dir(args.out, args.overwrite)
-    except (config_lib.ConfigError, run.RunDirError) as err:
+        if args.checkpoint_every < 0:
+            raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+        if args.resume and args.overwrite:
+            raise config_lib.ConfigError("--resume continues DIR and --overwrite replaces it: pass one of them")
+        if args.env is None and not args.resume:
+            raise config_lib.ConfigError("the following arguments are required: --env")
+        if args.env is None:
+            cfg = run.load_run_config(args.out)
+        else:
+            cfg = config_lib.resolve(args.env, args.algo, args.preset, config_lib.parse_overrides(args.overrides),
+                                     seeds=args.seeds, seed=args.seed, epochs=args.epochs)
+        if args.resume:
+            run.check_resumable(cfg, args.out)
+        else:
+            run.check_out_dir(args.out, args.overwrite)
+    except (config_lib.ConfigError, run.RunDirError, checkpoint.CheckpointError) as err:
         parser.error(str(err))
     try:
-        run.train(cfg, args.out, overwrite=args.overwrite,
+        run.train(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
+                  checkpoint_every=args.checkpoint_every, progress=show_progress(args.progress, cfg),
                   command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
-    except run.MemoryLimitError as err:  # raised before anything is written
+    except (run.MemoryLimitError, checkpoint.CheckpointError) as err:  # raised before anything is written
         parser.error(str(err))
     except run.NonFiniteError as err:
         sys.stderr.write(f"ampo: error: {err}\n")
         return EXIT_NONFINITE
+    except run.Interrupted as err:
+        sys.stderr.write(f"ampo: {err}\n")
+        return EXIT_INTERRUPTED
     return 0
+
+
+def _sweep(parser, args, argv) -> int:
+    from ampo_jax import checkpoint, run, sweep
+
+    try:
+        if args.checkpoint_every < 0:
+            raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+        _, cells = sweep.load(args.file, args.size)
+        if args.dry_run:
+            print(sweep.format_plan(sweep.plan(cells, args.out)))
+            return 0
+        progress = None if args.progress == "auto" else args.progress == "on"
+        sweep.run_sweep(args.file, args.out, size=args.size, progress=progress,
+                        checkpoint_every=args.checkpoint_every)
+    except (config_lib.ConfigError, sweep.SweepError, run.RunDirError, run.MemoryLimitError,
+            checkpoint.CheckpointError) as err:
+        parser.error(str(err))
+    except run.NonFiniteError as err:
+        sys.stderr.write(f"ampo: error: {err}\n")
+        return EXIT_NONFINITE
+    except run.Interrupted as err:
+        sys.stderr.write(f"ampo: sweep stopped: {err}; the same command resumes the sweep\n")
+        return EXIT_INTERRUPTED
+    return 0
+
+
+def _plot(parser, args, argv) -> int:
+    from ampo_jax import plot
+
+    out = args.out or os.path.join(args.paths[0], "figures")
+    try:
+        written = plot.plot(args.paths, out)
+    except plot.PlotError as err:
+        parser.error(str(err))
+    return 0 if written else 1
 
 
 if __name__ == "__main__":

@@ -319,3 +319,27 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
 
 def to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
+
+
+def from_dict(values: Mapping[str, Any]) -> Config:
+    """The inverse of ``to_dict`` (also of its JSON round trip, which turns tuples into lists); a
+    value of the wrong type or a field this code does not know is a ``ConfigError``."""
+
+    def build(cls, data: Mapping[str, Any], prefix: str):
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise ConfigError(f"config field {prefix}{unknown[0]} is not known to this version of ampo_jax")
+        kwargs = {}
+        for name, value in data.items():
+            default = getattr(cls(), name)
+            if dataclasses.is_dataclass(default):
+                value = build(type(default), value, prefix + name + ".")
+            elif isinstance(default, tuple):
+                value = tuple(value)
+            kwargs[name] = value
+        return cls(**kwargs)
+
+    cfg = build(Config, values, "")
+    validate(cfg)
+    return cfg

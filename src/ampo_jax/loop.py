@@ -124,7 +124,15 @@ class Program(NamedTuple):
     parts: dict
 
 
-def make_train(config: Config, env: MjxEnv) -> Program:
+# Live progress points inside the epoch: each chunk's start (model training, rollouts, adaptation)
+# and every PROGRESS_STEPS real steps of its env steps and SAC updates.
+PHASE_MODEL, PHASE_SAC = 0, 1
+PROGRESS_STEPS = 50
+
+
+def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None) -> Program:
+    """``progress``, if given, is called on the host at the epoch's progress points with
+    (epoch index, real steps done in the epoch, PHASE_MODEL or PHASE_SAC)."""
     lc, sc, mc, dc = config.loop, config.sac, config.mbpo, config.model
     model_based = config.model_based
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
@@ -317,8 +325,15 @@ def make_train(config: Config, env: MjxEnv) -> Program:
         _, _, returns, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), states, returns, alive))
         return returns
 
-    def real_step(window, carry, _):
+    def report(epoch_index, steps_done, phase):
+        """Live progress: the host's ``progress(epoch, real steps done in the epoch, phase)``. Its
+        arguments are unbatched, so it runs once for all seeds; the results do not depend on it."""
+        jax.debug.callback(progress, epoch_index, steps_done, phase)
+
+    def real_step(window, epoch_index, offset, carry, i):
         ts, sums = carry
+        if progress is not None:
+            jax.lax.cond(i % PROGRESS_STEPS == 0, lambda: report(epoch_index, offset + i, PHASE_SAC), lambda: None)
         key, k_act, k_update = jax.random.split(ts.key, 3)
         action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
         ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
@@ -357,10 +372,12 @@ def make_train(config: Config, env: MjxEnv) -> Program:
             active = epoch_index <= ac.stop_epoch if variant.stops else jnp.asarray(True)
             g2 = schedule_value(ac.schedule, epoch_index)
 
-        def chunk(carry, _):
+        def chunk(carry, c):
             ts, sums, trained = carry
             stats = {}
             if model_based:
+                if progress is not None:
+                    report(epoch_index, c * chunk_len, PHASE_MODEL)
                 key, k_model, k_roll = jax.random.split(ts.key, 3)
                 ts, model_stats, model_ok = train_model(ts.replace(key=key), k_model)
                 ts, roll_stats, roll_ok = rollout(ts, k, k_roll)
@@ -372,14 +389,15 @@ def make_train(config: Config, env: MjxEnv) -> Program:
                 ts, adapt_stats, adapt_ok = adaptation_switch(ts, active, g2, window, jax.random.fold_in(k_roll, 1))
                 stats.update({f"adapt_{n}": v for n, v in adapt_stats.items()})
                 sums = dict(sums, adapt_ok=sums["adapt_ok"] & adapt_ok)
-            (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window), (ts, sums), None, chunk_len)
+            (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window, epoch_index, c * chunk_len),
+                                         (ts, sums), jnp.arange(chunk_len))
             return (ts, sums, trained), stats
 
         zero, yes = jnp.zeros(()), jnp.asarray(True)
         sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
                     sac_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
         trained = ts.model.params.features if adapt_phase else None
-        (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), None, n_chunks)
+        (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), jnp.arange(n_chunks))
         key, eval_key = jax.random.split(ts.key)
         returns = evaluate(ts.agent, eval_key)
         sac_means = sums["sac"] / lc.epoch_length
@@ -463,9 +481,9 @@ def seed_keys(base_seed: int, num_seeds: int) -> jax.Array:
 class Trainer:
     """The host side: the vmapped-over-seeds, jitted-once functions of one run."""
 
-    def __init__(self, config: Config, env: MjxEnv):
+    def __init__(self, config: Config, env: MjxEnv, progress: Optional[Callable] = None):
         self.config = config
-        init, explore, epoch, _ = make_train(config, env)
+        init, explore, epoch, _ = make_train(config, env, progress)
         self.init = jax.jit(jax.vmap(init))
         self.explore = jax.jit(jax.vmap(explore), donate_argnums=0)
         self.epoch = jax.jit(jax.vmap(epoch, in_axes=(0, None)), donate_argnums=0)
@@ -473,6 +491,10 @@ class Trainer:
     def start(self) -> Any:
         ts = self.init(seed_keys(self.config.seed, self.config.seeds))
         return self.explore(ts)
+
+    def state_shapes(self) -> Any:
+        """The shapes and dtypes of ``start()``'s state, computed without running it."""
+        return jax.eval_shape(self.start)
 
     def run_epoch(self, ts, epoch_index: int):
         return self.epoch(ts, jnp.asarray(epoch_index, jnp.int32))

@@ -1,0 +1,332 @@
+"""Sweeps: every cell (env x algo x variant) of a study, from one TOML file and one command.
+
+A sweep file (``experiments/*.toml``)::
+
+    description = "what the study shows"
+    envs = ["hopper", "walker2d"]
+    algos = ["ampo", "mbpo"]
+    seeds = 5                   # trained side by side in one vmapped program per cell
+    seed = 0                    # optional: the first seed
+    preset = "paper"            # optional: paper (default), mbpo or smoke
+    epochs = 100                # optional: the preset's otherwise
+    set = {"adapt.monitor" = false}           # optional: --set overrides for every cell
+    env_set.hopper = {"loop.updates_per_step" = 10}  # optional: per env
+
+    [[variants]]                # optional: one cell per variant (and env and algo)
+    name = "G2=200"
+    set = {"adapt.steps" = 200}
+    algos = ["ampo"]            # optional: the variant applies to these algos only
+
+    [smoke]                     # the `--size smoke` version: replaces any of the keys above
+    envs = ["inverted_pendulum"]
+    seeds = 2
+    preset = "smoke"
+
+``run_sweep`` trains the cells one after another into ``OUT/<cell>/`` (ordinary run folders, with the
+cell's name and label in config.json). A complete cell is skipped, a started one resumes from its
+checkpoint (and is refused if the file now gives it another config). ``OUT/summary.csv`` and
+``OUT/summary.md`` hold the final and best eval return per cell (mean +- std over seeds), rewritten
+after every cell; ``OUT/plan.json`` the plan. A SIGINT stops the cell in progress after its epoch,
+checkpointed: the same command resumes the sweep.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import re
+import tomllib
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from ampo_jax import config as config_lib
+from ampo_jax import adaptation, envs, loop, run, sac
+
+SIZES = ("full", "smoke")
+_KEYS = {"description", "envs", "algos", "seeds", "seed", "preset", "epochs", "set", "env_set", "variants",
+         "smoke"}
+_VARIANT_KEYS = {"name", "set", "algos", "envs"}
+
+
+class SweepError(ValueError):
+    """A bad sweep file or output folder; one line for the user."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    name: str  # its folder in the sweep's output
+    label: str  # its curve in the figures: the algo, and the variant if there is one
+    variant: str
+    config: config_lib.Config
+
+
+def _override_text(value: Any) -> str:
+    """A TOML value as the text ``--set`` parses: lists become comma-separated numbers."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return ",".join(str(v) for v in value)
+    return str(value)
+
+
+def _overrides(path: str, where: str, table: Any) -> dict:
+    if not isinstance(table, dict):
+        raise SweepError(f"{path}: {where} must be a table of config fields, got {table!r}")
+    return {key: _override_text(value) for key, value in table.items()}
+
+
+def _name_list(path: str, key: str, value: Any, allowed) -> list:
+    if not isinstance(value, list) or not value:
+        raise SweepError(f"{path}: {key} must be a non-empty list, got {value!r}")
+    for item in value:
+        if item not in allowed:
+            raise SweepError(f"{path}: unknown {key[:-1]} {item!r} in {key}; valid: {', '.join(allowed)}")
+    return value
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", text).strip("_")
+
+
+def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
+    """The sweep file's settings at ``size`` and its cells, every config resolved and validated."""
+    if size not in SIZES:
+        raise SweepError(f"unknown size {size!r}; valid: {', '.join(SIZES)}")
+    try:
+        with open(path, "rb") as f:
+            spec = tomllib.load(f)
+    except OSError as err:
+        raise SweepError(f"cannot read sweep file {path!r}: {err.strerror}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SweepError(f"{path}: not valid TOML ({err})") from None
+    unknown = sorted(set(spec) - _KEYS)
+    if unknown:
+        raise SweepError(f"{path}: unknown key {unknown[0]!r}; valid: {', '.join(sorted(_KEYS))}")
+    smoke = spec.pop("smoke", {})
+    if size == "smoke":
+        if not smoke:
+            raise SweepError(f"{path} has no [smoke] table, so it has no smoke size")
+        bad = sorted(set(smoke) - (_KEYS - {"smoke"}))
+        if bad:
+            raise SweepError(f"{path}: unknown key {bad[0]!r} in [smoke]")
+        spec.update(smoke)
+    for key in ("envs", "algos"):
+        if key not in spec:
+            raise SweepError(f"{path}: {key} is required")
+    env_names = _name_list(path, "envs", spec["envs"], envs.ENV_NAMES)
+    algos = _name_list(path, "algos", spec["algos"], config_lib.ALGOS)
+    common = _overrides(path, "set", spec.get("set", {}))
+    env_set = spec.get("env_set", {})
+    for env in env_set:
+        if env not in envs.ENV_NAMES:
+            raise SweepError(f"{path}: unknown env {env!r} in env_set; valid: {', '.join(envs.ENV_NAMES)}")
+    variants = spec.get("variants", [{"name": ""}])
+    for v in variants:
+        bad = sorted(set(v) - _VARIANT_KEYS)
+        if bad or "name" not in v:
+            raise SweepError(f"{path}: a [[variants]] entry needs a name and may hold only "
+                             f"{', '.join(sorted(_VARIANT_KEYS))}; got {sorted(v)}")
+    cells, names = [], set()
+    for env in env_names:
+        for algo in algos:
+            for v in variants:
+                if algo not in v.get("algos", algos) or env not in v.get("envs", env_names):
+                    continue
+                overrides = dict(common, **_overrides(path, f"env_set.{env}", env_set.get(env, {})),
+                                 **_overrides(path, f"the set of variant {v['name']!r}", v.get("set", {})))
+                label = f"{algo} {v['name']}".strip()
+                name = _slug(f"{env}-{algo}" + (f"-{v['name']}" if v["name"] else ""))
+                try:
+                    cfg = config_lib.resolve(env, algo, spec.get("preset", "paper"), overrides,
+                                             seeds=spec.get("seeds", 1), seed=spec.get("seed", 0),
+                                             epochs=spec.get("epochs"))
+                except config_lib.ConfigError as err:
+                    raise SweepError(f"{path}: cell {name}: {err}") from None
+                if name in names:
+                    raise SweepError(f"{path}: two cells are both named {name!r}; give the variants distinct names")
+                names.add(name)
+                cells.append(Cell(name=name, label=label, variant=v["name"], config=cfg))
+    if not cells:
+        raise SweepError(f"{path}: no cells (every variant's algos/envs exclude every env x algo)")
+    return dict(spec, size=size), cells
+
+
+# Rates measured on the 2-core CPU these presets were tuned on (docs/sac_speed.md, docs/mbpo.md,
+# docs/ampo.md, docs/env_speed.md): the SAC update's GFLOP/s, the model's (training, rollouts), and
+# seconds per adaptation iteration at hopper's sizes (7 members, batch 256, 5 critic steps).
+_SAC_GFLOPS = 52.0
+_MODEL_GFLOPS = 40.0
+_ADAPT_ITER_S_HOPPER = 0.2456
+_ENV_STEPS_PER_S = {"inverted_pendulum": 26175, "swimmer": 1624, "hopper": 5857, "walker2d": 2963,
+                    "ant": 2263, "halfcheetah": 2159, "humanoid": 1328}
+_COMPILE_S = 60.0
+
+
+def _mlp_params(sizes) -> int:
+    return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs: Optional[int] = None) -> float:
+    """A rough (about 2x either way) wall-clock estimate of ``epochs`` epochs of ``cfg`` on a
+    2-core CPU, from FLOP counts at the measured rates above, plus a compile. Model training is
+    counted at 30 passes (hopper's measured 16-92, capped by model.max_passes)."""
+    epochs = cfg.epochs if epochs is None else epochs
+    lc, seeds = cfg.loop, cfg.seeds
+    per_epoch = lc.epoch_length * (1.0 / _ENV_STEPS_PER_S[cfg.env]
+                                   + lc.updates_per_step * sac.flops_per_update(obs_dim, act_dim, cfg.sac) / (_SAC_GFLOPS * 1e9))
+    per_epoch += lc.eval_max_steps * lc.eval_episodes ** 0.5 / _ENV_STEPS_PER_S[cfg.env]
+    total = per_epoch * epochs
+    if cfg.model_based:
+        d_in, d_out = obs_dim + act_dim, 2 * (obs_dim + 1)
+        model = _mlp_params((d_in, *cfg.model.hidden_sizes, d_out))
+        policy = _mlp_params((obs_dim, *cfg.sac.hidden_sizes, 2 * act_dim))
+        chunks = loop.chunks_per_epoch(cfg)
+        mean_rows = lc.init_steps + lc.epoch_length * epochs / 2
+        train = min(cfg.model.max_passes, 30) * mean_rows * cfg.model.ensemble_size * 6 * model
+        ks = [int(loop.schedule_value(cfg.mbpo.rollout_schedule, e)) for e in range(epochs)]
+        rollouts = cfg.mbpo.rollout_batch_size * sum(ks) * 2 * (model + policy)
+        total += (train * epochs + rollouts) * chunks / (_MODEL_GFLOPS * 1e9)
+        if cfg.adaptation_phase:
+            stop = cfg.adapt.stop_epoch if adaptation.VARIANTS[cfg.algo].stops else epochs - 1
+            steps = sum(int(loop.schedule_value(cfg.adapt.schedule, e)) for e in range(min(epochs, stop + 1)))
+            hopper = _mlp_params((14, 200, 200, 200, 200))
+            scale = (cfg.adapt.batch_size / 256) * (cfg.model.ensemble_size / 7) * (
+                _mlp_params((d_in, *cfg.model.hidden_sizes)) / hopper)
+            total += steps * chunks * _ADAPT_ITER_S_HOPPER * scale
+    return _COMPILE_S + total * seeds
+
+
+def status(cell_dir: str) -> tuple[str, int]:
+    """(``new`` | ``resume`` | ``done`` | ``stopped``, epochs done) of a cell's folder."""
+    summary = run.read_summary(cell_dir)
+    if summary and summary.get("complete"):
+        return "done", summary["epochs_done"]
+    if summary and summary.get("stopped") and "non-finite" in summary["stopped"]:
+        return "stopped", summary["epochs_done"]
+    if os.path.isfile(os.path.join(cell_dir, "config.json")):
+        return "resume", summary["epochs_done"] if summary else 0
+    return "new", 0
+
+
+def plan(cells: list[Cell], out_dir: str) -> list[dict]:
+    """Each cell's status, memory and estimated remaining time."""
+    rows = []
+    for cell in cells:
+        cfg = cell.config
+        env = envs.make(cfg.env)
+        state, done = status(os.path.join(out_dir, cell.name))
+        memory = loop.memory_estimate(cfg, env)["total"] * cfg.seeds
+        left = 0.0 if state in ("done", "stopped") else estimate_seconds(
+            cfg, env.spec.obs_dim, env.spec.act_dim, cfg.epochs - done)
+        rows.append(dict(cell=cell.name, env=cfg.env, algo=cfg.algo, variant=cell.variant, seeds=cfg.seeds,
+                         epochs=cfg.epochs, status=state if state != "resume" else f"resume after epoch {done}",
+                         memory_bytes=memory, estimated_s=round(left, 1)))
+    return rows
+
+
+def format_plan(rows: list[dict]) -> str:
+    cols = ("cell", "algo", "variant", "seeds", "epochs", "status", "memory", "estimated")
+    table = [[r["cell"], r["algo"], r["variant"] or "-", str(r["seeds"]), str(r["epochs"]), r["status"],
+              run._mib(r["memory_bytes"]), run._fmt_time(r["estimated_s"])] for r in rows]
+    widths = [max(len(c), *(len(t[i]) for t in table)) for i, c in enumerate(cols)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths))]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(t, widths)) for t in table]
+    total = sum(r["estimated_s"] for r in rows)
+    lines.append(f"{len(rows)} cells, estimated {run._fmt_time(total)} left on a 2-core CPU (rough, about 2x "
+                 "either way; a GPU is faster)")
+    return "\n".join(lines)
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return (float(np.mean(values)), float(np.std(values))) if values else (math.nan, math.nan)
+
+
+def cell_returns(cell_dir: str) -> Optional[dict]:
+    """Final (the last epoch's) and best (each seed's best epoch) eval return, mean and std over
+    the seeds, from a cell's metrics.csv; None if it has no epoch yet."""
+    path = os.path.join(cell_dir, "metrics.csv")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    by_seed: dict[str, list[tuple[int, float]]] = {}
+    for r in rows:
+        by_seed.setdefault(r["seed"], []).append((int(r["epoch"]), float(r["eval_return"])))
+    final = [max(v)[1] for v in by_seed.values()]
+    best = [max(ret for _, ret in v) for v in by_seed.values()]
+    return dict(epochs_done=max(e for v in by_seed.values() for e, _ in v) + 1,
+                final=_mean_std(final), best=_mean_std(best))
+
+
+def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
+    """``summary.csv`` and ``summary.md``: one row per cell (written by rename: never half a file)."""
+    rows = []
+    for cell in cells:
+        got = cell_returns(os.path.join(out_dir, cell.name))
+        state, _ = status(os.path.join(out_dir, cell.name))
+        nan2 = (math.nan, math.nan)
+        final, best = (got["final"], got["best"]) if got else (nan2, nan2)
+        rows.append(dict(cell=cell.name, env=cell.config.env, algo=cell.config.algo, variant=cell.variant,
+                         seeds=cell.config.seeds, epochs=cell.config.epochs,
+                         epochs_done=got["epochs_done"] if got else 0, status=state,
+                         final_mean=round(final[0], 2), final_std=round(final[1], 2),
+                         best_mean=round(best[0], 2), best_std=round(best[1], 2)))
+    run._write_rows(os.path.join(out_dir, "summary.csv"), list(rows[0]), rows)
+
+    def pm(mean, std):
+        return "-" if math.isnan(mean) else f"{mean:.1f} +- {std:.1f}"
+
+    lines = ["| cell | env | algo | variant | seeds | epochs done | final eval return | best eval return |",
+             "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['cell']} | {r['env']} | {r['algo']} | {r['variant'] or '-'} | {r['seeds']} | "
+              f"{r['epochs_done']}/{r['epochs']} | {pm(r['final_mean'], r['final_std'])} | "
+              f"{pm(r['best_mean'], r['best_std'])} |" for r in rows]
+    tmp = os.path.join(out_dir, "summary.md.tmp")
+    with open(tmp, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(tmp, os.path.join(out_dir, "summary.md"))
+    return rows
+
+
+def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: Optional[bool] = None,
+              checkpoint_every: int = 1, log: Callable[[str], None] = print) -> list[dict]:
+    """Train every cell not yet complete; returns the summary rows. Raises ``run.Interrupted`` if a
+    SIGINT stopped a cell, ``run.NonFiniteError`` (after all other cells) if one went non-finite."""
+    spec, cells = load(path, size)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise SweepError(f"--out {out_dir!r} exists and is not a directory")
+    os.makedirs(out_dir, exist_ok=True)
+    rows = plan(cells, out_dir)
+    with open(os.path.join(out_dir, "plan.json"), "w") as f:
+        json.dump({"file": os.path.abspath(path), "size": size, "description": spec.get("description", ""),
+                   "cells": rows}, f, indent=1)
+    log(format_plan(rows))
+    failed = []
+    for i, cell in enumerate(cells):
+        cell_dir = os.path.join(out_dir, cell.name)
+        state, _ = status(cell_dir)
+        if state in ("done", "stopped"):
+            log(f"[{i + 1}/{len(cells)}] {cell.name}: {state}, skipped")
+            continue
+        log(f"[{i + 1}/{len(cells)}] {cell.name}: {'resuming' if state == 'resume' else 'starting'}")
+        show = cell.config.preset != "smoke" if progress is None else progress
+        try:
+            run.train(cell.config, cell_dir, resume=state == "resume", checkpoint_every=checkpoint_every,
+                      progress=show, log=log, command=["ampo", "sweep", path, "--out", out_dir, "--size", size],
+                      sweep={"file": os.path.abspath(path), "cell": cell.name, "label": cell.label,
+                             "variant": cell.variant})
+        except run.NonFiniteError as err:
+            failed.append(f"{cell.name}: {err}")
+        finally:
+            write_summary(cells, out_dir)
+    summary = write_summary(cells, out_dir)
+    log(f"summary: {os.path.join(out_dir, 'summary.md')}")
+    if failed:
+        raise run.NonFiniteError("; ".join(failed))
+    return summary

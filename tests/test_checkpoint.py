@@ -1,0 +1,165 @@
+"""Checkpoint and resume: an interrupted run, resumed to the end, writes the same metrics.csv as one
+that never stopped; a checkpoint from another config or other code is refused."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from ampo_jax import checkpoint, cli, config, envs, loop, run
+
+# AMPO carries the most state (model, both buffers, critic and its optimizers); epoch 0 adapts and
+# the later ones do not, so a resume crosses the adaptation switch.
+ARGS = ["--env", "inverted_pendulum", "--algo", "ampo", "--preset", "smoke", "--seeds", "2", "--epochs", "4"]
+CFG = config.resolve("inverted_pendulum", "ampo", "smoke", seeds=2, epochs=4)
+
+
+def text(run_dir, name="metrics.csv"):
+    with open(os.path.join(run_dir, name)) as f:
+        return f.read()
+
+
+class Crash(Exception):
+    pass
+
+
+def crash_after(epoch_line):
+    """A log that stops the process, as a kill would, right after ``epoch_line`` is printed."""
+
+    def log(line):
+        if line.startswith(epoch_line):
+            raise Crash(line)
+
+    return log
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ckpt") / "whole")
+    run.train(CFG, out, log=lambda line: None)
+    return out
+
+
+def test_uninterrupted_run_leaves_one_checkpoint_of_the_last_epoch(uninterrupted):
+    assert os.listdir(os.path.join(uninterrupted, checkpoint.CHECKPOINT_DIR)) == ["4"]
+    summary = run.read_summary(uninterrupted)
+    assert summary["complete"] and summary["epochs_done"] == 4 and summary["sessions"] == 1
+    assert len(text(uninterrupted).splitlines()) == 1 + 4 * 2
+    assert len(text(uninterrupted, "times.csv").splitlines()) == 1 + 4
+
+
+def test_checkpoint_restores_every_leaf_of_the_state(tmp_path):
+    trainer = loop.Trainer(CFG, envs.make(CFG.env))
+    ts = trainer.start()
+    ts, _ = trainer.run_epoch(ts, 0)  # the model, both buffers and the critic are all non-trivial now
+    ckpt = checkpoint.Checkpointer(str(tmp_path))
+    ckpt.save(1, ts, {"rows": []})
+    back = ckpt.restore(1, trainer.state_shapes())
+    assert jax.tree.structure(back) == jax.tree.structure(ts)
+    for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(back)):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_resume_after_a_crash_between_epochs_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+    out = str(tmp_path / "crashed")
+    with pytest.raises(Crash):
+        run.train(CFG, out, log=crash_after("epoch 2/4"))  # epoch 2's rows are written, its checkpoint is not
+    assert len(text(out).splitlines()) == 1 + 2 * 2
+    assert os.listdir(os.path.join(out, checkpoint.CHECKPOINT_DIR)) == ["1"]
+    run.train(CFG, out, resume=True, log=lambda line: None)
+    assert text(out) == text(uninterrupted)
+    summary = run.read_summary(out)
+    assert summary["complete"] and summary["sessions"] == 2
+    assert [int(r.split(",")[0]) for r in text(out, "times.csv").splitlines()[1:]] == [0, 1, 2, 3]
+
+
+def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted(uninterrupted, tmp_path):
+    out = str(tmp_path / "sigint")
+    sent = []
+
+    def log(line):  # a progress line from inside epoch 2's program, between its two chunks
+        if line.startswith("  epoch 2/4") and "env steps 75" in line and not sent:
+            sent.append(line)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(run.Interrupted, match="after epoch 2 of 4"):
+        run.train(CFG, out, log=log, progress=True, progress_every_s=0.0)
+    assert sent
+    assert sorted(os.listdir(os.path.join(out, checkpoint.CHECKPOINT_DIR))) == ["2"]
+    assert len(text(out).splitlines()) == 1 + 2 * 2
+    summary = run.read_summary(out)
+    assert not summary["complete"] and "--resume" in summary["stopped"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert cli.main(["train", "--resume", "--out", out]) == 0  # alone: config.json says the rest
+    assert text(out) == text(uninterrupted)
+
+
+def test_killed_mid_epoch_then_resumed_with_the_original_arguments_equals_uninterrupted(uninterrupted, tmp_path):
+    out = str(tmp_path / "killed")
+    cmd = [sys.executable, "-m", "ampo_jax", "train", *ARGS, "--out", out]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = os.path.join(out, "metrics.csv")
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.exists(metrics) and len(text(out).splitlines()) >= 1 + 2:  # epoch 1 done
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert len(text(out).splitlines()) < 1 + 4 * 2, "the run finished before it could be killed"
+    assert cli.main(["train", *ARGS, "--out", out, "--resume"]) == 0
+    assert text(out) == text(uninterrupted)
+
+
+def test_resuming_a_complete_run_changes_nothing(uninterrupted, capsys):
+    before = text(uninterrupted)
+    assert cli.main(["train", "--resume", "--out", uninterrupted]) == 0
+    assert "already complete" in capsys.readouterr().out
+    assert text(uninterrupted) == before
+
+
+def test_resume_with_another_config_is_refused(uninterrupted, capsys):
+    before = text(uninterrupted)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["train", *ARGS, "--set", "sac.actor_lr=1e-4", "--out", uninterrupted, "--resume"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert "another config" in err and "sac.actor_lr: 0.0003 -> 0.0001" in err
+    assert text(uninterrupted) == before
+
+
+def test_a_checkpoint_from_other_code_is_refused_and_not_loaded(tmp_path, monkeypatch, capsys):
+    out = str(tmp_path / "old")
+    with pytest.raises(Crash):
+        run.train(CFG, out, log=crash_after("epoch 1/4"))
+    before = text(out)
+    monkeypatch.setattr(checkpoint, "source_hash", lambda: "0123456789abcdef")
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["train", "--resume", "--out", out])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "other code" in err and "source" in err and "0123456789abcdef" in err
+    assert text(out) == before
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--resume", "--overwrite"], "pass one of them"),
+    (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0, got -1"),
+])
+def test_bad_resume_arguments_are_one_line_errors(args, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["train", *ARGS, "--out", str(tmp_path / "x"), *args])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_resume_of_a_folder_without_a_run_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["train", "--resume", "--out", str(tmp_path)])
+    assert exit_.value.code == 2 and "no ampo run to resume" in capsys.readouterr().err
