@@ -20,9 +20,11 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
-# The main job: SAC on inverted_pendulum, 3 seeds side by side, 15,000 env steps (README, "Results").
+# The main job: a smoke sweep of AMPO vs MBPO on inverted_pendulum, 3 seeds per cell, then its
+# figures (README, "The two commands"). Finished cells are skipped, so a second call only redraws.
 run: $(STAMP)
-	$(BIN)/ampo train --env inverted_pendulum --algo sac --seeds 3 --epochs 60 --out runs/sac_inverted_pendulum --overwrite
+	$(BIN)/ampo sweep experiments/main.toml --size smoke --out runs/main_smoke
+	$(BIN)/ampo plot runs/main_smoke
 
 # Every env built, stepped with random actions and timed at batch 1 and 128 (the README's env table).
 env-speed: $(STAMP)

@@ -32,7 +32,7 @@ def test_help_lists_every_option_with_its_default(capsys):
     assert exit_.value.code == 0
     text = capsys.readouterr().out
     for option in ("--env", "--algo", "--seeds", "--seed", "--epochs", "--preset", "--out", "--set",
-                   "--overwrite"):
+                   "--overwrite", "--resume", "--checkpoint-every", "--progress"):
         assert option in text
     assert "default: 1" in text and "default: paper" in text
     assert "sac.actor_lr = 0.0003" in text and "loop.epoch_length = 1000" in text
@@ -40,7 +40,7 @@ def test_help_lists_every_option_with_its_default(capsys):
 
 def test_smoke_run_writes_the_run_directory(two_seed_run):
     files = set(os.listdir(two_seed_run))
-    assert {"config.json", "metrics.csv", "summary.json", "tb"} <= files
+    assert {"config.json", "metrics.csv", "times.csv", "summary.json", "tb", "checkpoints"} <= files
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(os.path.join(two_seed_run, "tb")))
     meta = json.load(open(os.path.join(two_seed_run, "config.json")))
     assert meta["config"]["env"] == "inverted_pendulum" and meta["config"]["seeds"] == 2
@@ -63,19 +63,16 @@ def test_two_seed_run_seed_1_equals_one_seed_run_of_seed_1(two_seed_run, tmp_pat
     single = read_metrics(out)
     paired = [r for r in read_metrics(two_seed_run) if r["seed"] == "1"]
     assert len(single) == len(paired) == 2
-    skip = {"epoch_time_s", "wall_time_s"}
     for a, b in zip(single, paired):
         for name in a:
-            if name not in skip:
-                np.testing.assert_allclose(float(a[name]), float(b[name]), rtol=1e-5, atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(float(a[name]), float(b[name]), rtol=1e-5, atol=1e-6, err_msg=name)
 
 
 def test_same_command_twice_gives_identical_metrics(two_seed_run, tmp_path):
     out = str(tmp_path / "again")
     assert cli.main(SMOKE + ["--seeds", "2", "--out", out]) == 0
-    skip = {"epoch_time_s", "wall_time_s"}
-    for a, b in zip(read_metrics(out), read_metrics(two_seed_run)):
-        assert {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
+    with open(os.path.join(out, "metrics.csv")) as a, open(os.path.join(two_seed_run, "metrics.csv")) as b:
+        assert a.read() == b.read()  # wall-clock times are in times.csv
 
 
 def test_non_empty_out_dir_is_refused_unless_overwrite(two_seed_run, capsys):
@@ -124,3 +121,18 @@ def test_console_entry_point_reports_bad_input_without_traceback(tmp_path):
         "ampo: error: unknown env 'nope'; valid: inverted_pendulum, swimmer, hopper, walker2d, ant, "
         "halfcheetah, humanoid"]
     assert not out.exists()
+
+
+def test_plot_of_a_real_run_folder_writes_its_learning_curves(two_seed_run, tmp_path):
+    out = tmp_path / "figs"
+    assert cli.main(["plot", two_seed_run, "--out", str(out)]) == 0
+    png = (out / "learning_curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert sorted(os.listdir(out)) == ["learning_curves.png"]  # SAC: no model figures
+
+
+def test_plot_of_a_folder_without_runs_is_a_one_line_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["plot", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and str(tmp_path) in err and len(err.strip().splitlines()) == 1

@@ -53,6 +53,7 @@ class Run:
     label: str
     metrics: dict
     times: Optional[dict]
+    monitor: bool = False  # an mbpo run that trained its monitoring critic (it costs epoch time)
 
     @property
     def model_based(self) -> bool:
@@ -97,7 +98,8 @@ def load_run(run_dir: str) -> Run:
     except (ValueError, KeyError, TypeError) as e:
         raise PlotError(f"{path}: expected JSON with config.env and config.algo ({e!r})") from None
     label = (saved.get("sweep") or {}).get("label") or algo
-    return Run(run_dir, env, algo, label, read_metrics(run_dir), read_times(run_dir))
+    monitor = algo == "mbpo" and bool((cfg.get("adapt") or {}).get("monitor", False))
+    return Run(run_dir, env, algo, label, read_metrics(run_dir), read_times(run_dir), monitor)
 
 
 def is_run_dir(path: str) -> bool:
@@ -332,7 +334,9 @@ def time_ratio_figure(groups, colors):
         ax.bar_label(bars, labels=[f"{by_label[l]:.2f}x" for l in labels], padding=2)
         ax.axhline(1.0, color="black", lw=0.8, ls=":")
         ax.set_ylim(0, 1.15 * max(by_label.values()))
-        ax.set_title(env)
+        monitored = any(r.monitor for rs in groups[env].values() for r in rs)
+        ax.set_title(f"{env}\n(MBPO with its W1 monitor on)" if monitored else env,
+                     fontsize=None if not monitored else 10)
         ax.tick_params(axis="x", labelrotation=30 if len(labels) > 3 else 0)
         if i % MAX_COLUMNS == 0:
             ax.set_ylabel("epoch time / MBPO's")

@@ -1,0 +1,169 @@
+"""Sweeps: cells from a TOML file, run once each, skipped when complete, resumed when started."""
+
+import csv
+import dataclasses
+import glob
+import os
+
+import numpy as np
+import pytest
+
+from ampo_jax import cli, run, sweep
+
+SWEEP = """
+description = "two SAC cells"
+envs = ["inverted_pendulum"]
+algos = ["sac"]
+seeds = 2
+preset = "smoke"
+epochs = 2
+
+[[variants]]
+name = "lr=3e-4"
+
+[[variants]]
+name = "lr=1e-3"
+set = {"sac.lr" = 1e-3}
+"""
+
+
+def write(tmp_path, text, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def read_rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_cells_are_env_x_algo_x_variant_with_their_overrides(tmp_path):
+    path = write(tmp_path, """
+envs = ["hopper", "walker2d"]
+algos = ["ampo", "mbpo"]
+seeds = 3
+set = {"adapt.monitor" = false}
+env_set.hopper = {"mbpo.rollout_schedule" = [0, 1, 1, 1]}
+[[variants]]
+name = "G2=100"
+set = {"adapt.steps" = 100}
+algos = ["ampo"]
+[[variants]]
+name = ""
+algos = ["mbpo"]
+[smoke]
+envs = ["inverted_pendulum"]
+preset = "smoke"
+""")
+    spec, cells = sweep.load(path)
+    assert [c.name for c in cells] == ["hopper-ampo-G2=100", "hopper-mbpo", "walker2d-ampo-G2=100", "walker2d-mbpo"]
+    assert [c.label for c in cells] == ["ampo G2=100", "mbpo", "ampo G2=100", "mbpo"]
+    hopper_ampo, _, walker_ampo, walker_mbpo = (c.config for c in cells)
+    assert hopper_ampo.adapt.steps == (100,) and hopper_ampo.mbpo.rollout_schedule == (0, 1, 1, 1)
+    assert walker_ampo.mbpo.rollout_schedule == (0, 1, 1, 1)  # walker2d's paper value is k = 1 too
+    assert walker_mbpo.adapt.steps == (1000,) and not walker_mbpo.adapt.monitor
+    assert all(c.config.seeds == 3 and c.config.preset == "paper" for c in cells)
+    _, smoke = sweep.load(path, "smoke")
+    assert [c.name for c in smoke] == ["inverted_pendulum-ampo-G2=100", "inverted_pendulum-mbpo"]
+    assert smoke[0].config.preset == "smoke" and smoke[0].config.loop.epoch_length == 50
+
+
+def test_every_experiment_file_loads_at_both_sizes():
+    files = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "*.toml")))
+    assert len(files) == 8
+    for path in files:
+        for size in sweep.SIZES:
+            _, cells = sweep.load(path, size)
+            assert cells and len({c.name for c in cells}) == len(cells)
+            if size == "smoke":
+                assert all(c.config.env == "inverted_pendulum" for c in cells)
+
+
+@pytest.mark.parametrize("text, message", [
+    ('envs = ["hoper"]\nalgos = ["sac"]', "unknown env 'hoper' in envs"),
+    ('envs = ["hopper"]\nalgos = ["ppo"]', "unknown algo 'ppo' in algos"),
+    ('envs = ["hopper"]', "algos is required"),
+    ('envs = ["hopper"]\nalgos = ["sac"]\nseed_count = 2', "unknown key 'seed_count'"),
+    ('envs = ["hopper"]\nalgos = ["sac"]\nset = {"sac.lrr" = 1}', "cell hopper-sac: --set sac.lrr: no such config field"),
+    ('envs = ["hopper"]\nalgos = ["sac"]\n[[variants]]\nname = "a"\n[[variants]]\nname = "a"', "both named"),
+    ('envs = ["hopper"\n', "not valid TOML"),
+])
+def test_bad_sweep_files_are_one_line_errors(tmp_path, capsys, text, message):
+    path = write(tmp_path, text)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", path, "--out", str(tmp_path / "out"), "--dry-run"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_smoke_size_needs_a_smoke_table(tmp_path):
+    with pytest.raises(sweep.SweepError, match="no \\[smoke\\] table"):
+        sweep.load(write(tmp_path, 'envs = ["hopper"]\nalgos = ["sac"]'), "smoke")
+
+
+def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert cli.main(["sweep", write(tmp_path, SWEEP), "--out", str(out), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "inverted_pendulum-sac-lr=3e-4" in text and "inverted_pendulum-sac-lr=1e-3" in text
+    assert "MiB" in text and "2 cells, estimated" in text and text.count(" new ") == 2
+    assert not out.exists()
+
+
+def test_estimate_scales_with_seeds_and_epochs():
+    _, cells = sweep.load(os.path.join(os.path.dirname(__file__), "..", "experiments", "main.toml"))
+    hopper = next(c.config for c in cells if c.name == "hopper-mbpo")
+    one = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=1), 11, 3, 10) - sweep._COMPILE_S
+    two = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=2), 11, 3, 10) - sweep._COMPILE_S
+    assert two == pytest.approx(2 * one) and one > 0
+    sac_cell = next(c.config for c in cells if c.name == "hopper-sac")
+    sac_s = sweep.estimate_seconds(dataclasses.replace(sac_cell, seeds=1), 11, 3, 10) - sweep._COMPILE_S
+    # 10 epochs of 1000 SAC updates at the measured 91 updates/s, plus env steps and evaluation
+    assert 10 * 1000 / 91 * 0.8 < sac_s < 10 * 1000 / 91 * 1.4
+    assert one > 20 * sac_s  # G3 = 20 and the model on top
+
+
+def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
+    path, out = write(tmp_path, SWEEP), str(tmp_path / "out")
+    assert cli.main(["sweep", path, "--out", out]) == 0
+    cells = ["inverted_pendulum-sac-lr=3e-4", "inverted_pendulum-sac-lr=1e-3"]
+    for name in cells:
+        assert run.read_summary(os.path.join(out, name))["complete"]
+    summary = read_rows(os.path.join(out, "summary.csv"))
+    assert [r["cell"] for r in summary] == cells
+    for r in summary:  # the summary equals the cell's own metrics, by hand
+        rows = read_rows(os.path.join(out, r["cell"], "metrics.csv"))
+        last = [float(x["eval_return"]) for x in rows if x["epoch"] == "1"]
+        best = [max(float(x["eval_return"]) for x in rows if x["seed"] == s) for s in ("0", "1")]
+        assert float(r["final_mean"]) == pytest.approx(np.mean(last), abs=0.01)
+        assert float(r["final_std"]) == pytest.approx(np.std(last), abs=0.01)
+        assert float(r["best_mean"]) == pytest.approx(np.mean(best), abs=0.01)
+        assert r["epochs_done"] == "2" and r["status"] == "done"
+    assert "| inverted_pendulum-sac-lr=1e-3 | inverted_pendulum | sac | lr=1e-3 | 2 | 2/2 |" in open(
+        os.path.join(out, "summary.md")).read()
+    meta = run.load_run_config(os.path.join(out, cells[1]))
+    assert meta.sac.actor_lr == 1e-3 and meta.sac.critic_lr == 1e-3
+
+    # a second call skips the finished cells; a started cell (its run crashed) resumes
+    before = {name: open(os.path.join(out, name, "metrics.csv")).read() for name in cells}
+    capsys.readouterr()
+    assert cli.main(["sweep", path, "--out", out]) == 0
+    assert capsys.readouterr().out.count("done, skipped") == 2
+    for name in cells:
+        assert open(os.path.join(out, name, "metrics.csv")).read() == before[name]
+
+    os.remove(os.path.join(out, cells[1], "summary.json"))  # as if killed in its last epoch
+    assert cli.main(["sweep", path, "--out", out]) == 0
+    text = capsys.readouterr().out
+    assert "done, skipped" in text and f"{cells[1]}: resuming" in text
+    assert open(os.path.join(out, cells[1], "metrics.csv")).read() == before[cells[1]]
+
+    # the file now gives the started cell another config: refused, the cell untouched
+    os.remove(os.path.join(out, cells[1], "summary.json"))
+    changed = write(tmp_path, SWEEP.replace("sac.lr\" = 1e-3", "sac.lr\" = 2e-3"), "changed.toml")
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", changed, "--out", out])
+    assert exit_.value.code == 2 and "another config" in capsys.readouterr().err
+    assert open(os.path.join(out, cells[1], "metrics.csv")).read() == before[cells[1]]
