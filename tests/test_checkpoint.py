@@ -80,25 +80,51 @@ def test_resume_after_a_crash_between_epochs_equals_the_uninterrupted_run(uninte
     assert [int(r.split(",")[0]) for r in text(out, "times.csv").splitlines()[1:]] == [0, 1, 2, 3]
 
 
-def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted(uninterrupted, tmp_path):
+def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted(uninterrupted, tmp_path, monkeypatch):
     out = str(tmp_path / "sigint")
-    sent = []
+    device_get, sent = jax.device_get, []
 
-    def log(line):  # a progress line from inside epoch 2's program, between its two chunks
-        if line.startswith("  epoch 2/4") and "env steps 75" in line and not sent:
-            sent.append(line)
-            os.kill(os.getpid(), signal.SIGINT)
+    def send_sigint_while_epoch_2_runs(tree):
+        if isinstance(tree, dict) and "eval_return" in tree:  # the epoch's metrics: the host waits for them
+            sent.append(all(x.is_ready() for x in jax.tree.leaves(tree)))
+            if len(sent) == 2:
+                os.kill(os.getpid(), signal.SIGINT)
+        return device_get(tree)
 
-    with pytest.raises(run.Interrupted, match="after epoch 2 of 4"):
-        run.train(CFG, out, log=log, progress=True, progress_every_s=0.0)
-    assert sent
+    monkeypatch.setattr(jax, "device_get", send_sigint_while_epoch_2_runs)
+    # as in a terminal (a test runner started in the background may have SIGINT ignored, and a run
+    # then leaves it ignored)
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(run.Interrupted, match="after epoch 2 of 4"):
+            run.train(CFG, out, log=lambda line: None)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    finally:
+        signal.signal(signal.SIGINT, handler)
+    assert sent == [False, False]  # both epochs' programs were still running when the host waited
     assert sorted(os.listdir(os.path.join(out, checkpoint.CHECKPOINT_DIR))) == ["2"]
     assert len(text(out).splitlines()) == 1 + 2 * 2
     summary = run.read_summary(out)
     assert not summary["complete"] and "--resume" in summary["stopped"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    monkeypatch.undo()
     assert cli.main(["train", "--resume", "--out", out]) == 0  # alone: config.json says the rest
     assert text(out) == text(uninterrupted)
+
+
+def test_live_progress_reports_each_chunk_phase_from_inside_the_epoch(tmp_path):
+    cfg = config.resolve("inverted_pendulum", "mbpo", "smoke", seeds=1, epochs=2)
+    lines = []
+    run.train(cfg, str(tmp_path / "live"), log=lines.append, progress=True, progress_every_s=0.0)
+    live = [line for line in lines if line.startswith("  epoch")]
+    # two chunks of 25 steps per 50-step epoch: the model phase, then the real steps, of each
+    assert [line.split(" | ")[0:2] for line in live[4:]] == [
+        ["  epoch 2/2: model training, rollouts, adaptation", "env steps 50"],
+        ["  epoch 2/2: env steps, SAC updates", "env steps 50"],
+        ["  epoch 2/2: model training, rollouts, adaptation", "env steps 75"],
+        ["  epoch 2/2: env steps, SAC updates", "env steps 75"]]
+    assert "epoch ETA" in live[-1] and "run ETA" in live[-1]
+    assert "ETA" not in live[4]  # the epoch's first point: nothing to extrapolate from yet
+    assert json.load(open(tmp_path / "live" / "config.json"))["progress"] is True
 
 
 def test_killed_mid_epoch_then_resumed_with_the_original_arguments_equals_uninterrupted(uninterrupted, tmp_path):

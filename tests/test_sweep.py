@@ -19,11 +19,11 @@ preset = "smoke"
 epochs = 2
 
 [[variants]]
-name = "lr=3e-4"
+name = "seeds0-1"
 
 [[variants]]
-name = "lr=1e-3"
-set = {"sac.lr" = 1e-3}
+name = "seeds5-6"
+set = {"seed" = 5}
 """
 
 
@@ -107,7 +107,7 @@ def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "out"
     assert cli.main(["sweep", write(tmp_path, SWEEP), "--out", str(out), "--dry-run"]) == 0
     text = capsys.readouterr().out
-    assert "inverted_pendulum-sac-lr=3e-4" in text and "inverted_pendulum-sac-lr=1e-3" in text
+    assert "inverted_pendulum-sac-seeds0-1" in text and "inverted_pendulum-sac-seeds5-6" in text
     assert "MiB" in text and "2 cells, estimated" in text and text.count(" new ") == 2
     assert not out.exists()
 
@@ -128,7 +128,7 @@ def test_estimate_scales_with_seeds_and_epochs():
 def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
     path, out = write(tmp_path, SWEEP), str(tmp_path / "out")
     assert cli.main(["sweep", path, "--out", out]) == 0
-    cells = ["inverted_pendulum-sac-lr=3e-4", "inverted_pendulum-sac-lr=1e-3"]
+    cells = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]
     for name in cells:
         assert run.read_summary(os.path.join(out, name))["complete"]
     summary = read_rows(os.path.join(out, "summary.csv"))
@@ -136,15 +136,15 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
     for r in summary:  # the summary equals the cell's own metrics, by hand
         rows = read_rows(os.path.join(out, r["cell"], "metrics.csv"))
         last = [float(x["eval_return"]) for x in rows if x["epoch"] == "1"]
-        best = [max(float(x["eval_return"]) for x in rows if x["seed"] == s) for s in ("0", "1")]
+        best = [max(float(x["eval_return"]) for x in rows if x["seed"] == s) for s in {x["seed"] for x in rows}]
         assert float(r["final_mean"]) == pytest.approx(np.mean(last), abs=0.01)
         assert float(r["final_std"]) == pytest.approx(np.std(last), abs=0.01)
         assert float(r["best_mean"]) == pytest.approx(np.mean(best), abs=0.01)
         assert r["epochs_done"] == "2" and r["status"] == "done"
-    assert "| inverted_pendulum-sac-lr=1e-3 | inverted_pendulum | sac | lr=1e-3 | 2 | 2/2 |" in open(
+    assert "| inverted_pendulum-sac-seeds5-6 | inverted_pendulum | sac | seeds5-6 | 2 | 2/2 |" in open(
         os.path.join(out, "summary.md")).read()
-    meta = run.load_run_config(os.path.join(out, cells[1]))
-    assert meta.sac.actor_lr == 1e-3 and meta.sac.critic_lr == 1e-3
+    assert run.load_run_config(os.path.join(out, cells[1])).seed == 5
+    assert {r["seed"] for r in read_rows(os.path.join(out, cells[1], "metrics.csv"))} == {"5", "6"}
 
     # a second call skips the finished cells; a started cell (its run crashed) resumes
     before = {name: open(os.path.join(out, name, "metrics.csv")).read() for name in cells}
@@ -162,7 +162,7 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
 
     # the file now gives the started cell another config: refused, the cell untouched
     os.remove(os.path.join(out, cells[1], "summary.json"))
-    changed = write(tmp_path, SWEEP.replace("sac.lr\" = 1e-3", "sac.lr\" = 2e-3"), "changed.toml")
+    changed = write(tmp_path, SWEEP.replace("\"seed\" = 5", "\"sac.lr\" = 2e-3"), "changed.toml")
     with pytest.raises(SystemExit) as exit_:
         cli.main(["sweep", changed, "--out", out])
     assert exit_.value.code == 2 and "another config" in capsys.readouterr().err

@@ -124,15 +124,15 @@ class Program(NamedTuple):
     parts: dict
 
 
-# Live progress points inside the epoch: each chunk's start (model training, rollouts, adaptation)
-# and every PROGRESS_STEPS real steps of its env steps and SAC updates.
+# Live progress points inside a model-based epoch, at chunk boundaries: each chunk's start (model
+# training, rollouts, adaptation) and the start of its real steps (env steps, SAC updates).
 PHASE_MODEL, PHASE_SAC = 0, 1
-PROGRESS_STEPS = 50
 
 
 def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None) -> Program:
     """``progress``, if given, is called on the host at the epoch's progress points with
-    (epoch index, real steps done in the epoch, PHASE_MODEL or PHASE_SAC)."""
+    (epoch index, real steps done in the epoch, PHASE_MODEL or PHASE_SAC); a model-free epoch (one
+    chunk, no model phase) has none."""
     lc, sc, mc, dc = config.loop, config.sac, config.mbpo, config.model
     model_based = config.model_based
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
@@ -330,10 +330,8 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         arguments are unbatched, so it runs once for all seeds; the results do not depend on it."""
         jax.debug.callback(progress, epoch_index, steps_done, phase)
 
-    def real_step(window, epoch_index, offset, carry, i):
+    def real_step(window, carry, _):
         ts, sums = carry
-        if progress is not None:
-            jax.lax.cond(i % PROGRESS_STEPS == 0, lambda: report(epoch_index, offset + i, PHASE_SAC), lambda: None)
         key, k_act, k_update = jax.random.split(ts.key, 3)
         action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
         ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
@@ -389,8 +387,9 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
                 ts, adapt_stats, adapt_ok = adaptation_switch(ts, active, g2, window, jax.random.fold_in(k_roll, 1))
                 stats.update({f"adapt_{n}": v for n, v in adapt_stats.items()})
                 sums = dict(sums, adapt_ok=sums["adapt_ok"] & adapt_ok)
-            (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window, epoch_index, c * chunk_len),
-                                         (ts, sums), jnp.arange(chunk_len))
+            if model_based and progress is not None:
+                report(epoch_index, c * chunk_len, PHASE_SAC)
+            (ts, sums), _ = jax.lax.scan(functools.partial(real_step, window), (ts, sums), None, chunk_len)
             return (ts, sums, trained), stats
 
         zero, yes = jnp.zeros(()), jnp.asarray(True)

@@ -170,7 +170,8 @@ class _StopOnInterrupt:
                  "abort at once)")
 
     def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
+        # a process started with SIGINT ignored (a background job, nohup) keeps ignoring it
+        if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
             self._previous = signal.signal(signal.SIGINT, self._handle)
         return self
 
@@ -219,16 +220,25 @@ def _write_rows(path: str, columns, rows) -> None:
     os.replace(tmp, path)
 
 
-def load_run_config(out_dir: str) -> config_lib.Config:
-    """The resolved config a run folder was started with (``config.json``)."""
+def _run_meta(out_dir: str) -> dict:
     path = os.path.join(out_dir, "config.json")
     if not os.path.isfile(path):
         raise RunDirError(f"--out {out_dir!r} holds no ampo run to resume (no config.json)")
     try:
         with open(path) as f:
-            return config_lib.from_dict(json.load(f)["config"])
+            return json.load(f)
+    except ValueError as err:
+        raise RunDirError(f"{path}: not valid JSON ({err})") from None
+
+
+def load_run_config(out_dir: str) -> config_lib.Config:
+    """The resolved config a run folder was started with (``config.json``)."""
+    try:
+        return config_lib.from_dict(_run_meta(out_dir)["config"])
     except (ValueError, KeyError, TypeError) as err:
-        raise RunDirError(f"{path}: not a config this version of ampo_jax can resume ({err})") from None
+        if isinstance(err, RunDirError):
+            raise
+        raise RunDirError(f"{out_dir}/config.json: not a config this version of ampo_jax can resume ({err})") from None
 
 
 def read_summary(out_dir: str) -> Optional[dict]:
@@ -260,11 +270,14 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     SIGINT stopped (0: only that one). ``resume`` continues ``out_dir`` from its newest checkpoint
     (from the start if it has none). ``sweep`` (the cell's name and label) goes into config.json.
     ``progress`` prints live progress lines from inside long epochs (``_Progress``); JAX does not
-    store a program with host callbacks in its persistent compilation cache, so it costs a compile."""
+    store a program with host callbacks in its persistent compilation cache, so it costs a compile.
+    The callbacks may change how XLA fuses the epoch, hence float rounding, so a resumed run keeps
+    the setting it was started with (in config.json) and its metrics.csv stays exact."""
     if checkpoint_every < 0:
         raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {checkpoint_every}")
     if resume:
         check_resumable(cfg, out_dir)
+        progress = bool(_run_meta(out_dir).get("progress", progress))
         summary = read_summary(out_dir)
         if summary and summary.get("complete"):
             log(f"{out_dir}: the run is already complete ({cfg.epochs} epochs); nothing to resume")
@@ -278,7 +291,8 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
             shutil.rmtree(out_dir)
         os.makedirs(out_dir, exist_ok=True)
         meta = {"config": config_lib.to_dict(cfg), "versions": versions(), "device": device_info(),
-                "command": command or sys.argv, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+                "command": command or sys.argv, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+                "progress": progress}
         with open(os.path.join(out_dir, "config.json"), "w") as f:
             json.dump(dict(meta, sweep=sweep) if sweep else meta, f, indent=1)
 
