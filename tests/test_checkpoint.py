@@ -176,7 +176,7 @@ def test_a_checkpoint_from_other_code_is_refused_and_not_loaded(tmp_path, monkey
 
 @pytest.mark.parametrize("args, message", [
     (["--resume", "--overwrite"], "pass one of them"),
-    (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0, got -1"),
+    (["--checkpoint-every", "-1"], "--checkpoint-every: must be >= 0, got -1"),
 ])
 def test_bad_resume_arguments_are_one_line_errors(args, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:

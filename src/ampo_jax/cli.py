@@ -33,6 +33,16 @@ def _set_keys_help() -> str:
     return "\n".join(lines)
 
 
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ampo", description="AMPO, MBPO and SAC in JAX with MJX environments.",
                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -60,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--resume", action="store_true",
                        help="continue the run in DIR from its last checkpoint: alone (its config.json "
                        "says the rest) or with the run's original arguments")
-    train.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
+    train.add_argument("--checkpoint-every", type=_non_negative, default=1, metavar="N",
                        help="checkpoint every N epochs, the last one and on SIGINT; 0: only the last "
                        "and on SIGINT (default: 1)")
     train.add_argument("--progress", default="auto", choices=("auto", "on", "off"),
@@ -76,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="full: the file's paper-scale cells; smoke: its [smoke] table (default: full)")
     sweep.add_argument("--dry-run", action="store_true",
                        help="print the plan (cells, status, memory, estimated time) and train nothing")
-    sweep.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
+    sweep.add_argument("--checkpoint-every", type=_non_negative, default=1, metavar="N",
                        help="checkpoint every N epochs (default: 1)")
     sweep.add_argument("--progress", default="auto", choices=("auto", "on", "off"),
                        help="live progress lines inside long epochs (default: auto, as for train)")
@@ -95,10 +105,6 @@ def main(argv=None) -> int:
     return {"train": _train, "sweep": _sweep, "plot": _plot}[args.command](parser, args, argv)
 
 
-def show_progress(choice: str, cfg: config_lib.Config) -> bool:
-    return choice == "on" or (choice == "auto" and cfg.preset != "smoke")
-
-
 def _train(parser, args, argv) -> int:
     from ampo_jax import checkpoint, run
 
@@ -107,8 +113,6 @@ def _train(parser, args, argv) -> int:
             raise config_lib.ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
         if args.epochs is not None and args.epochs < 1:
             raise config_lib.ConfigError(f"--epochs must be a positive integer, got {args.epochs}")
-        if args.checkpoint_every < 0:
-            raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
         if args.resume and args.overwrite:
             raise config_lib.ConfigError("--resume continues DIR and --overwrite replaces it: pass one of them")
         if args.env is None and not args.resume:
@@ -126,7 +130,7 @@ def _train(parser, args, argv) -> int:
         parser.error(str(err))
     try:
         run.train(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
-                  checkpoint_every=args.checkpoint_every, progress=show_progress(args.progress, cfg),
+                  checkpoint_every=args.checkpoint_every, progress=run.wants_progress(args.progress, cfg),
                   command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
     except (run.MemoryLimitError, checkpoint.CheckpointError) as err:  # raised before anything is written
         parser.error(str(err))
@@ -143,14 +147,11 @@ def _sweep(parser, args, argv) -> int:
     from ampo_jax import checkpoint, run, sweep
 
     try:
-        if args.checkpoint_every < 0:
-            raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
         _, cells = sweep.load(args.file, args.size)
         if args.dry_run:
             print(sweep.format_plan(sweep.plan(cells, args.out)))
             return 0
-        progress = None if args.progress == "auto" else args.progress == "on"
-        sweep.run_sweep(args.file, args.out, size=args.size, progress=progress,
+        sweep.run_sweep(args.file, args.out, size=args.size, progress=args.progress,
                         checkpoint_every=args.checkpoint_every)
     except (config_lib.ConfigError, sweep.SweepError, run.RunDirError, run.MemoryLimitError,
             checkpoint.CheckpointError) as err:

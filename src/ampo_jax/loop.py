@@ -327,7 +327,8 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
 
     def report(epoch_index, steps_done, phase):
         """Live progress: the host's ``progress(epoch, real steps done in the epoch, phase)``. Its
-        arguments are unbatched, so it runs once for all seeds; the results do not depend on it."""
+        arguments are unbatched, so it runs once for all seeds. It reads no training state, but its
+        presence can change how XLA fuses the epoch and so the float rounding (``run.train``)."""
         jax.debug.callback(progress, epoch_index, steps_done, phase)
 
     def real_step(window, carry, _):

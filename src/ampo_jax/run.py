@@ -210,6 +210,12 @@ class _Progress:
         self.log(f"  epoch {epoch + 1}/{epochs}: {what} | env steps {epoch * length + steps_done}{eta}")
 
 
+def wants_progress(choice: str, cfg: config_lib.Config) -> bool:
+    """``--progress`` on, off, or auto: on unless the smoke preset (its epochs take a second, and a
+    program with callbacks is never taken from the compilation cache)."""
+    return choice == "on" or (choice == "auto" and cfg.preset != "smoke")
+
+
 def _write_rows(path: str, columns, rows) -> None:
     """Replace ``path`` by a CSV of ``rows`` in one rename (resuming rewrites the rows kept so far)."""
     tmp = path + ".tmp"

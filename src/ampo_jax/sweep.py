@@ -294,7 +294,7 @@ def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
     return rows
 
 
-def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: Optional[bool] = None,
+def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "auto",
               checkpoint_every: int = 1, log: Callable[[str], None] = print) -> list[dict]:
     """Train every cell not yet complete; returns the summary rows. Raises ``run.Interrupted`` if a
     SIGINT stopped a cell, ``run.NonFiniteError`` (after all other cells) if one went non-finite."""
@@ -315,10 +315,10 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: Optional
             log(f"[{i + 1}/{len(cells)}] {cell.name}: {state}, skipped")
             continue
         log(f"[{i + 1}/{len(cells)}] {cell.name}: {'resuming' if state == 'resume' else 'starting'}")
-        show = cell.config.preset != "smoke" if progress is None else progress
         try:
             run.train(cell.config, cell_dir, resume=state == "resume", checkpoint_every=checkpoint_every,
-                      progress=show, log=log, command=["ampo", "sweep", path, "--out", out_dir, "--size", size],
+                      progress=run.wants_progress(progress, cell.config), log=log,
+                      command=["ampo", "sweep", path, "--out", out_dir, "--size", size],
                       sweep={"file": os.path.abspath(path), "cell": cell.name, "label": cell.label,
                              "variant": cell.variant})
         except run.NonFiniteError as err:
