@@ -118,9 +118,9 @@ def test_live_progress_reports_each_chunk_phase_from_inside_the_epoch(tmp_path):
     live = [line for line in lines if line.startswith("  epoch")]
     # two chunks of 25 steps per 50-step epoch: the model phase, then the real steps, of each
     assert [line.split(" | ")[0:2] for line in live[4:]] == [
-        ["  epoch 2/2: model training, rollouts, adaptation", "env steps 50"],
+        ["  epoch 2/2: model training, rollouts, W1 critic", "env steps 50"],
         ["  epoch 2/2: env steps, SAC updates", "env steps 50"],
-        ["  epoch 2/2: model training, rollouts, adaptation", "env steps 75"],
+        ["  epoch 2/2: model training, rollouts, W1 critic", "env steps 75"],
         ["  epoch 2/2: env steps, SAC updates", "env steps 75"]]
     assert "epoch ETA" in live[-1] and "run ETA" in live[-1]
     assert "ETA" not in live[4]  # the epoch's first point: nothing to extrapolate from yet

@@ -122,17 +122,12 @@ def _train(parser, args, argv) -> int:
         else:
             cfg = config_lib.resolve(args.env, args.algo, args.preset, config_lib.parse_overrides(args.overrides),
                                      seeds=args.seeds, seed=args.seed, epochs=args.epochs)
-        if args.resume:
-            run.check_resumable(cfg, args.out)
-        else:
-            run.check_out_dir(args.out, args.overwrite)
-    except (config_lib.ConfigError, run.RunDirError, checkpoint.CheckpointError) as err:
-        parser.error(str(err))
-    try:
         run.train(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
                   checkpoint_every=args.checkpoint_every, progress=run.wants_progress(args.progress, cfg),
                   command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
-    except (run.MemoryLimitError, checkpoint.CheckpointError) as err:  # raised before anything is written
+    # train raises these before it writes anything: a folder it may not use, a resume it refuses, a
+    # run that cannot fit in memory
+    except (config_lib.ConfigError, run.RunDirError, checkpoint.CheckpointError, run.MemoryLimitError) as err:
         parser.error(str(err))
     except run.NonFiniteError as err:
         sys.stderr.write(f"ampo: error: {err}\n")

@@ -200,7 +200,8 @@ class _Progress:
         self.last = now
         epoch, steps_done = int(epoch), int(steps_done)
         length, epochs = self.cfg.loop.epoch_length, self.cfg.epochs
-        what = "model training, rollouts" + (", adaptation" if self.cfg.adaptation_phase else "")
+        critic = ", adaptation" if self.cfg.adapts else ", W1 critic" if self.cfg.adaptation_phase else ""
+        what = "model training, rollouts" + critic
         what = what if int(phase) == loop.PHASE_MODEL else "env steps, SAC updates"
         done = steps_done / length
         epoch_eta = (now - self.epoch_start) * (1 - done) / done if done > 0 else math.nan
