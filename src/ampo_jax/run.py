@@ -350,7 +350,9 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     metrics_path, times_path = os.path.join(out_dir, "metrics.csv"), os.path.join(out_dir, "times.csv")
     _write_rows(metrics_path, columns, rows)
     _write_rows(times_path, TIME_COLUMNS, times)
-    writer = SummaryWriter(os.path.join(out_dir, "tb"))
+    # a resumed run writes a new event file; TensorBoard hides the old file's points from the first
+    # replayed epoch on (epochs after the checkpoint that an interrupted session had logged)
+    writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=(done + 1) * lc.epoch_length if resume else None)
     stopped = None
     metrics = None
     epoch_times = [t["epoch_time_s"] for t in times]
