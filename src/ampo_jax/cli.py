@@ -105,10 +105,28 @@ def main(argv=None) -> int:
     return {"train": _train, "sweep": _sweep, "plot": _plot}[args.command](parser, args, argv)
 
 
+def _carry_out(parser, action, usage_errors: tuple, interrupted: str = "ampo: {}") -> int:
+    """Run ``action``: a usage error (raised before anything is written) is one line and exit 2,
+    the NaN guard's stop exit 3, a SIGINT stop exit 130."""
+    from ampo_jax import run
+
+    try:
+        action()
+    except usage_errors as err:
+        parser.error(str(err))
+    except run.NonFiniteError as err:
+        sys.stderr.write(f"ampo: error: {err}\n")
+        return EXIT_NONFINITE
+    except run.Interrupted as err:
+        sys.stderr.write(interrupted.format(err) + "\n")
+        return EXIT_INTERRUPTED
+    return 0
+
+
 def _train(parser, args, argv) -> int:
     from ampo_jax import checkpoint, run
 
-    try:
+    def action():
         if args.seeds is not None and args.seeds < 1:
             raise config_lib.ConfigError(f"--seeds must be a positive integer, got {args.seeds}")
         if args.epochs is not None and args.epochs < 1:
@@ -125,39 +143,27 @@ def _train(parser, args, argv) -> int:
         run.train(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
                   checkpoint_every=args.checkpoint_every, progress=run.wants_progress(args.progress, cfg),
                   command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
+
     # train raises these before it writes anything: a folder it may not use, a resume it refuses, a
     # run that cannot fit in memory
-    except (config_lib.ConfigError, run.RunDirError, checkpoint.CheckpointError, run.MemoryLimitError) as err:
-        parser.error(str(err))
-    except run.NonFiniteError as err:
-        sys.stderr.write(f"ampo: error: {err}\n")
-        return EXIT_NONFINITE
-    except run.Interrupted as err:
-        sys.stderr.write(f"ampo: {err}\n")
-        return EXIT_INTERRUPTED
-    return 0
+    return _carry_out(parser, action, (config_lib.ConfigError, run.RunDirError, checkpoint.CheckpointError,
+                                       run.MemoryLimitError))
 
 
 def _sweep(parser, args, argv) -> int:
     from ampo_jax import checkpoint, run, sweep
 
-    try:
-        _, cells = sweep.load(args.file, args.size)
+    def action():
         if args.dry_run:
+            _, cells = sweep.load(args.file, args.size)
             print(sweep.format_plan(sweep.plan(cells, args.out)))
-            return 0
-        sweep.run_sweep(args.file, args.out, size=args.size, progress=args.progress,
-                        checkpoint_every=args.checkpoint_every)
-    except (config_lib.ConfigError, sweep.SweepError, run.RunDirError, run.MemoryLimitError,
-            checkpoint.CheckpointError) as err:
-        parser.error(str(err))
-    except run.NonFiniteError as err:
-        sys.stderr.write(f"ampo: error: {err}\n")
-        return EXIT_NONFINITE
-    except run.Interrupted as err:
-        sys.stderr.write(f"ampo: sweep stopped: {err}; the same command resumes the sweep\n")
-        return EXIT_INTERRUPTED
-    return 0
+        else:
+            sweep.run_sweep(args.file, args.out, size=args.size, progress=args.progress,
+                            checkpoint_every=args.checkpoint_every)
+
+    return _carry_out(parser, action, (config_lib.ConfigError, sweep.SweepError, run.RunDirError,
+                                       run.MemoryLimitError, checkpoint.CheckpointError),
+                      interrupted="ampo: sweep stopped: {}; the same command resumes the sweep")
 
 
 def _plot(parser, args, argv) -> int:
