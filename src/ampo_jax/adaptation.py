@@ -232,21 +232,12 @@ def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> j
 ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
 
 
-def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
-          steps, key: jax.Array, config: AdaptConfig, variant: Variant):
-    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, (real, sim), metrics).
-
-    sample_real / sample_sim: ``key -> x [E, B, in]``, standardized model inputs, a fresh minibatch
-    per member per call. ``real`` and ``sim`` are the two extractors after adaptation (both start as
-    ``model_params.features``); ``sim`` becomes the model's new features. ``frozen_real`` leaves
-    ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither.
-    metrics (``ADAPT_METRICS``), means over members, NaN where the variant has none:
-    ``wasserstein``, the critic's W1 estimate L_WD at its last step (on that step's minibatch, with
-    the critic just trained: WGAN-GP's usual estimate; evaluated after the extractor's last step
-    instead it reads low or negative, since that step minimizes exactly this number); ``mmd``,
-    MMD^2 between the real and simulated features of one fresh batch after the last iteration;
-    ``adapt_steps``, the extractor steps taken; the last critic loss and extractor loss.
-    """
+def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
+                   key: jax.Array, config: AdaptConfig, variant: Variant) -> Callable:
+    """One adaptation iteration as ``iteration(i, carry) -> carry`` (``adapt``'s loop body, also timed
+    alone by ``ampo bench``): ``critic_steps`` critic updates (WGAN variants), then one extractor step.
+    carry = (state, real, sim, critic_loss, extractor_loss, w1); iteration i draws from
+    ``fold_in(key, i)``."""
     wgan = variant.loss in ("wgan", "monitor")
     ext_opt = _extractor_optimizer(config, variant)
     feats = dynamics.features
@@ -308,14 +299,33 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
             e_loss = e_loss / model_params.features[-1]["w"].shape[0]  # report the mean over members
         return state, real, sim, c_loss, e_loss, w1
 
+    return iteration
+
+
+def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
+          steps, key: jax.Array, config: AdaptConfig, variant: Variant):
+    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, (real, sim), metrics).
+
+    sample_real / sample_sim: ``key -> x [E, B, in]``, standardized model inputs, a fresh minibatch
+    per member per call. ``real`` and ``sim`` are the two extractors after adaptation (both start as
+    ``model_params.features``); ``sim`` becomes the model's new features. ``frozen_real`` leaves
+    ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither.
+    metrics (``ADAPT_METRICS``), means over members, NaN where the variant has none:
+    ``wasserstein``, the critic's W1 estimate L_WD at its last step (on that step's minibatch, with
+    the critic just trained: WGAN-GP's usual estimate; evaluated after the extractor's last step
+    instead it reads low or negative, since that step minimizes exactly this number); ``mmd``,
+    MMD^2 between the real and simulated features of one fresh batch after the last iteration;
+    ``adapt_steps``, the extractor steps taken; the last critic loss and extractor loss.
+    """
     nan = jnp.full((), jnp.nan)
     start = model_params.features
     key, k_eval = jax.random.split(key)
+    iteration = make_iteration(model_params, sample_real, sample_sim, key, config, variant)
     state, real, sim, c_loss, e_loss, w1 = jax.lax.fori_loop(
         0, steps, iteration, (state, start, start, nan, nan, nan))
 
     k_r, k_s = jax.random.split(k_eval)
-    h_r, h_s = feats(real, sample_real(k_r)), feats(sim, sample_sim(k_s))
+    h_r, h_s = dynamics.features(real, sample_real(k_r)), dynamics.features(sim, sample_sim(k_s))
     metrics = dict(wasserstein=w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
                    adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
                    critic_loss=c_loss, extractor_loss=e_loss)

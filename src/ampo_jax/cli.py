@@ -96,13 +96,24 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("paths", nargs="+", metavar="DIR", help="run folders and sweep folders")
     plot.add_argument("--out", default=None, metavar="DIR",
                       help="where the PNGs go (default: DIR/figures of the first DIR)")
+    bench = sub.add_parser("bench", help="throughput per phase (eager, per-step jit, compiled), seeds scaling, "
+                           "FLOPs against the matmul limit, compile times; writes bench.json and bench.md")
+    bench.add_argument("--out", required=True, metavar="DIR", help="folder for bench.json and bench.md")
+    bench.add_argument("--quick", action="store_true",
+                       help="fewer units per mode and seeds 1, 2 only (a few minutes on 2 cores; for CI)")
+    bench.add_argument("--env", default="hopper", metavar="ENV",
+                       help=f"env of the paper-preset phases, one of: {', '.join(ENV_NAMES)} (default: hopper)")
+    bench.add_argument("--epoch-env", default=None, metavar="ENV",
+                       help="env of the smoke-size epoch (per-step vs compiled, seeds scaling, compile "
+                       "times) (default: --env; inverted_pendulum with --quick, the fastest to compile)")
+    bench.add_argument("--overwrite", action="store_true", help="replace DIR's bench.json and bench.md")
     return parser
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return {"train": _train, "sweep": _sweep, "plot": _plot}[args.command](parser, args, argv)
+    return {"train": _train, "sweep": _sweep, "plot": _plot, "bench": _bench}[args.command](parser, args, argv)
 
 
 def _carry_out(parser, action, usage_errors: tuple, interrupted: str = "ampo: {}") -> int:
@@ -175,6 +186,17 @@ def _plot(parser, args, argv) -> int:
     except plot.PlotError as err:
         parser.error(str(err))
     return 0 if written else 1
+
+
+def _bench(parser, args, argv) -> int:
+    from ampo_jax import bench
+
+    try:
+        bench.run_bench(args.out, quick=args.quick, env_name=args.env, epoch_env=args.epoch_env,
+                        overwrite=args.overwrite)
+    except bench.BenchError as err:
+        parser.error(str(err))
+    return 0
 
 
 if __name__ == "__main__":

@@ -315,6 +315,19 @@ def shuffle_order(key: jax.Array, num_members: int, capacity: int, n) -> jax.Arr
     return (at + c[:, None]) % n
 
 
+def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows: jax.Array, b, n_train,
+                   config: DynamicsConfig = DynamicsConfig()):
+    """One Adam step of all members: member e's minibatch ``b`` is rows ``rows[e, b*bs : (b+1)*bs]`` of
+    the standardized inputs ``x [N, in]`` and targets ``y [N, out]``; positions >= ``n_train`` (the
+    last, partial minibatch) are masked out. Returns (params, opt_state, nll [E])."""
+    bs, N = config.batch_size, x.shape[0]
+    p = b * bs + jnp.arange(bs)
+    rows_b = rows[:, jnp.minimum(p, N - 1)]  # [E, bs]
+    (_, nll), grads = jax.value_and_grad(model_loss, has_aux=True)(params, x[rows_b], y[rows_b], p < n_train, config)
+    updates, opt_state = _optimizer(config).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, nll
+
+
 def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig = DynamicsConfig()):
     """Train on the first ``size`` rows of ``data`` until holdout early stopping (MBPO's procedure).
 
@@ -374,16 +387,11 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
     # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
     train_rows = perm[n_hold + bootstrap_indices(k_boot, E, N, n_train)]  # [E, N], all valid rows
     num_batches = (n_train + bs - 1) // bs
-    opt = _optimizer(config)
-    grad_fn = jax.value_and_grad(model_loss, has_aux=True)
 
-    def minibatch_step(b, carry):
+    def step(b, carry):
         params, opt_state, nll_sum, rows = carry
-        p = b * bs + jnp.arange(bs)
-        rows_b = rows[:, jnp.minimum(p, N - 1)]  # [E, bs]
-        (_, nll), grads = grad_fn(params, x_all[rows_b], y_all[rows_b], p < n_train, config)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, nll_sum + nll, rows
+        params, opt_state, nll = minibatch_step(params, opt_state, x_all, y_all, rows, b, n_train, config)
+        return params, opt_state, nll_sum + nll, rows
 
     def one_pass(c):
         key, k_shuf = jax.random.split(c["key"])
@@ -391,7 +399,7 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig 
         order = shuffle_order(k_shuf, E, N, n_train)
         rows = jnp.take_along_axis(train_rows, order, axis=-1)
         params, opt_state, nll_sum, _ = jax.lax.fori_loop(
-            0, num_batches, minibatch_step, (c["params"], c["opt_state"], jnp.zeros((E,)), rows))
+            0, num_batches, step, (c["params"], c["opt_state"], jnp.zeros((E,)), rows))
         mse = _holdout_mse(params, xh, yh, n_hold)
         improved = mse < (1.0 - config.improvement_threshold) * c["ref_mse"]
         better = mse < c["best_mse"]

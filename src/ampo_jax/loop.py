@@ -226,6 +226,35 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         ok = _finite((stats["train_loss"], stats["val_loss"], model.params))
         return ts.replace(model=model), stats, ok
 
+    def rollout_start(ts: TrainState, key):
+        """A rollout's carry: F start states drawn from the real buffer, all alive, the model buffer,
+        the key and zero counts (stored, terminal, non-finite)."""
+        k_start, key = jax.random.split(key)
+        start = jax.random.randint(k_start, (mc.rollout_batch_size,), 0, jnp.maximum(ts.buffer.size, 1))
+        zero = jnp.zeros((), jnp.int32)
+        return (ts.buffer.data.obs[start], jnp.ones((mc.rollout_batch_size,), bool), ts.model_buffer, key,
+                zero, zero, zero)
+
+    def rollout_step(ts: TrainState, c):
+        """One model step of all F samples (``rollout``'s loop body): the stochastic policy acts, each
+        sample goes through one random elite, live samples are stored, terminated ones dropped."""
+        obs, alive, mbuf, key, stored, terminal, bad = c
+        key, k_act, k_model = jax.random.split(key, 3)
+        act = sac.act(ts.agent, obs, k_act, config=sc)
+        next_obs, reward = dynamics.step(ts.model, obs, act, k_model)
+        finite = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
+        term = env.termination_fn(next_obs)
+        keep = alive & finite
+        mbuf = buffers.add_masked(
+            mbuf, Transition(obs=obs, act=act, reward=reward, next_obs=next_obs,
+                             terminated=term.astype(jnp.float32)), keep)
+        stored = stored + jnp.sum(keep)
+        terminal = terminal + jnp.sum(keep & term)
+        bad = bad + jnp.sum(alive & ~finite)
+        alive = keep & ~term
+        obs = jnp.where(alive[:, None], next_obs, obs)
+        return obs, alive, mbuf, key, stored, terminal, bad
+
     def rollout(ts: TrainState, k, key):
         """k-step branched rollouts of the stochastic policy in the model from F real start states.
 
@@ -235,40 +264,14 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         samples: a sample that has terminated never enters the buffer again. A sample whose
         prediction is not finite is dropped too, and counted (the NaN guard's ``rollout`` phase).
         """
-        F = mc.rollout_batch_size
-        k_start, key = jax.random.split(key)
-        start = jax.random.randint(k_start, (F,), 0, jnp.maximum(ts.buffer.size, 1))
-        obs = ts.buffer.data.obs[start]
-
-        def body(i, c):
-            obs, alive, mbuf, key, stored, terminal, bad = c
-            key, k_act, k_model = jax.random.split(key, 3)
-            act = sac.act(ts.agent, obs, k_act, config=sc)
-            next_obs, reward = dynamics.step(ts.model, obs, act, k_model)
-            finite = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
-            term = env.termination_fn(next_obs)
-            keep = alive & finite
-            mbuf = buffers.add_masked(
-                mbuf, Transition(obs=obs, act=act, reward=reward, next_obs=next_obs,
-                                 terminated=term.astype(jnp.float32)), keep)
-            stored = stored + jnp.sum(keep)
-            terminal = terminal + jnp.sum(keep & term)
-            bad = bad + jnp.sum(alive & ~finite)
-            alive = keep & ~term
-            obs = jnp.where(alive[:, None], next_obs, obs)
-            return obs, alive, mbuf, key, stored, terminal, bad
-
-        zero = jnp.zeros((), jnp.int32)
-        carry = (obs, jnp.ones((F,), bool), ts.model_buffer, key, zero, zero, zero)
-        _, _, mbuf, _, stored, terminal, bad = jax.lax.fori_loop(0, k, body, carry)
+        carry = jax.lax.fori_loop(0, k, lambda i, c: rollout_step(ts, c), rollout_start(ts, key))
+        _, _, mbuf, _, stored, terminal, bad = carry
         stats = dict(stored=stored.astype(jnp.float32), terminal=terminal.astype(jnp.float32))
         return ts.replace(model_buffer=mbuf), stats, bad == 0
 
-    def adapt(ts: TrainState, steps, window, key):
-        """G2 = ``steps`` adaptation iterations (``adaptation.adapt``) on per-member minibatches of real
-        inputs (the real buffer) and simulated inputs (the newest ``window`` model samples, the pool
-        SAC draws from), both standardized with the model's normalizer; the adapted extractor
-        becomes the model's features."""
+    def adapt_samplers(ts: TrainState, window):
+        """(sample_real, sample_sim): ``key -> [E, batch, in]`` standardized model inputs per member,
+        from the real buffer and from the model pool (the newest ``window`` samples) respectively."""
         E, bs = dc.ensemble_size, ac.batch_size
 
         def inputs(b):
@@ -281,7 +284,14 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         def sample_sim(k):
             return inputs(sample_model_pool(ts, window, *jax.random.split(k), E * bs))
 
-        state, (_, features), stats = adaptation.adapt(ts.adapt, ts.model.params, sample_real, sample_sim,
+        return sample_real, sample_sim
+
+    def adapt(ts: TrainState, steps, window, key):
+        """G2 = ``steps`` adaptation iterations (``adaptation.adapt``) on per-member minibatches of real
+        inputs (the real buffer) and simulated inputs (the newest ``window`` model samples, the pool
+        SAC draws from), both standardized with the model's normalizer; the adapted extractor
+        becomes the model's features."""
+        state, (_, features), stats = adaptation.adapt(ts.adapt, ts.model.params, *adapt_samplers(ts, window),
                                                        steps, key, ac, variant)
         model = ts.model.replace(params=ts.model.params.replace(features=features))
         ok = _finite((features, state.critic))
@@ -431,7 +441,8 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         return ts.replace(key=key), metrics
 
     parts = dict(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, train_model=train_model,
-                 rollout=rollout, adapt=adapt, evaluate=evaluate, compounding_error=recent_compounding_error)
+                 rollout=rollout, rollout_start=rollout_start, rollout_step=rollout_step, adapt=adapt,
+                 adapt_samplers=adapt_samplers, evaluate=evaluate, compounding_error=recent_compounding_error)
     return Program(init=init, explore=explore, epoch=epoch, parts=parts)
 
 
