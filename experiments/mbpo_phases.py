@@ -27,23 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ampo_jax import config as C
 from ampo_jax import envs, loop, sac
-
-
-def load() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+from ampo_jax.bench import load
 
 
 def timed(fn, *args, repeats):

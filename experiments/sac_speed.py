@@ -19,11 +19,9 @@ The persistent compilation cache is turned off here so compile times are real.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import platform
-import subprocess
 import time
 
 os.environ.setdefault("AMPO_JAX_CACHE_DIR", "off")
@@ -33,22 +31,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ampo_jax import sac  # noqa: E402
+from ampo_jax.bench import load, matmul_gflops  # noqa: E402
+from ampo_jax.bench import xla_flops as flops  # noqa: E402
 
 OBS, ACT = 11, 3  # hopper
-
-
-def load() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return " ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
-def flops(compiled) -> float:
-    ca = compiled.cost_analysis()
-    if isinstance(ca, (list, tuple)):
-        ca = ca[0]
-    return float(ca["flops"])
 
 
 def random_batches(key, n, batch):
@@ -61,28 +47,6 @@ def random_batches(key, n, batch):
         next_obs=jax.random.normal(ks[3], (n, batch, OBS)),
         terminated=(jax.random.uniform(ks[4], (n, batch)) < 0.01).astype(jnp.float32),
     )
-
-
-def matmul_gflops(n: int, chain: int, repeats: int) -> dict:
-    """GFLOP/s of ``chain`` dependent [n, n] @ [n, n] float32 matmuls in one jitted program."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (n, n)) / np.sqrt(n)
-    w = jax.random.normal(jax.random.PRNGKey(1), (n, n)) / np.sqrt(n)
-
-    def f(x, w):
-        for _ in range(chain):
-            x = x @ w
-        return x
-
-    c = jax.jit(f).lower(x, w).compile()
-    jax.block_until_ready(c(x, w))  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(c(x, w))
-        ts.append(time.perf_counter() - t)
-    fl = 2.0 * n**3 * chain
-    return dict(n=n, chain=chain, gflop=fl / 1e9, xla_gflop=flops(c) / 1e9, s=float(np.median(ts)),
-                s_all=ts, gflops=fl / 1e9 / float(np.median(ts)))
 
 
 def main():
