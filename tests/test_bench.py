@@ -150,7 +150,7 @@ def test_quick_bench_writes_valid_json_and_a_table(tmp_path):
         assert row["per_step_s"] > 0 and row["compiled_s"] > 0 and row["flops"] > 0
         assert row["eager_s"] is None  # --quick leaves eager out
     assert [r["seeds"] for r in result["epochs"]["seeds"]] == [1, 2]
-    assert all(r["peak_rss_bytes"] > 0 for r in result["epochs"]["seeds"])
+    assert all(r["peak_rss_with_compile_bytes"] >= (r["peak_rss_bytes"] or 0) > 0 for r in result["epochs"]["seeds"])
     assert result["epochs"]["compile_cold_s"] > 0 and result["epochs"]["per_step_epoch_s"] > 0
     assert result["machine"]["versions"]["jax"] == jax.__version__
     assert len(result["targets"]) == 5  # no 4-seed point in --quick

@@ -508,6 +508,8 @@ def worker(spec: dict) -> dict:
         for name in ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
                      "alias_size_in_bytes", "generated_code_size_in_bytes"):
             xla_mem[name] = int(getattr(mem, name, 0))
+    compile_peak = peak_rss()
+    reset = reset_peak_rss()  # from here VmHWM is the peak of running the epochs (compiling took more)
     ts, _ = _ready(compiled(ts, index))  # warm-up
     times = []
     for _ in range(spec["repeats"]):
@@ -516,7 +518,8 @@ def worker(spec: dict) -> dict:
         times.append(time.perf_counter() - t)
     result = dict(seeds=spec["seeds"], lower_s=lower_s, compile_s=compile_s, cached=cached, start_s=start_s,
                   epoch_s=float(np.median(times)), epoch_s_all=times, xla_memory=xla_mem,
-                  state_bytes=loop._nbytes(ts), peak_rss_bytes=peak_rss())
+                  state_bytes=loop._nbytes(ts), peak_rss_bytes=peak_rss() if reset else None,
+                  peak_rss_with_compile_bytes=max(compile_peak, peak_rss()))
     device = jax.devices()[0]
     if device.platform != "cpu":
         result["device_peak_bytes"] = int((device.memory_stats() or {}).get("peak_bytes_in_use", 0))
@@ -539,6 +542,16 @@ def peak_rss() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
+def reset_peak_rss() -> bool:
+    """Start this process's VmHWM afresh (Linux: ``5`` into /proc/self/clear_refs); False if unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def _run_worker(spec: dict, cache_dir: str, log: Callable[[str], None]) -> dict:
     env = dict(os.environ, AMPO_JAX_CACHE_DIR=cache_dir)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -549,7 +562,8 @@ def _run_worker(spec: dict, cache_dir: str, log: Callable[[str], None]) -> dict:
         raise RuntimeError(f"bench worker {spec} failed (exit {proc.returncode}): {tail[0]}")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     log(f"  {spec['seeds']} seed(s): compile {result['compile_s']:.1f} s, epoch {result['epoch_s']:.3f} s, "
-        f"peak RSS {result['peak_rss_bytes'] / 2**20:.0f} MiB")
+        f"peak RSS {_fmt_mib(result['peak_rss_bytes'])} running, {_fmt_mib(result['peak_rss_with_compile_bytes'])} "
+        "with the compile")
     return result
 
 
@@ -630,8 +644,8 @@ def markdown(result: dict) -> str:
     m, ph = result["machine"], result["phases"]
     limit = result["matmul"]["large"]["gflops"]
     lines = [f"# ampo bench{' --quick' if result['quick'] else ''}", "",
-             f"{m['date']}; {m['device']['device_kind']} ({m['device']['platform']}), {m['cpu']}, "
-             f"{m['cpu_count']} CPUs; jax {m['versions']['jax']}, mujoco {m['versions']['mujoco']}, "
+             f"{m['date']}; JAX device {m['device']['device_kind']} ({m['device']['platform']}); CPU {m['cpu']}, "
+             f"{m['cpu_count']} cores; jax {m['versions']['jax']}, mujoco {m['versions']['mujoco']}, "
              f"python {m['versions']['python']}. Load average before: {result['load_before']}; after: "
              f"{result['load_after']}. Took {result['wall_s']:.0f} s.", "",
              f"Hardware limit: a {result['matmul']['large']['n']}-wide float32 matmul chain ran at "
@@ -670,15 +684,25 @@ def markdown(result: dict) -> str:
               f"the XLA compile **cold {ep['compile_cold_s']:.1f} s, from the persistent cache "
               f"{ep['compile_cached_s']:.2f} s**; the per-step epoch's first call, its units compiling: "
               f"{ep['per_step_first_epoch_s']:.1f} s", "",
-              "| seeds | s per epoch | vs 1 seed | s per seed | compile s | peak RSS MiB | XLA temp MiB | state MiB |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| seeds | s per epoch | vs 1 seed | s per seed | compile s | peak RSS running | peak RSS with the compile "
+              "| XLA temp MiB | state MiB |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for r in ep["seeds"]:
         lines.append(f"| {r['seeds']} | {r['epoch_s']:.3f} | {r['epoch_over_one_seed']:.2f}x | {r['per_seed_s']:.3f} "
-                     f"| {r['compile_s']:.1f} | {r['peak_rss_bytes'] / 2**20:.0f} "
+                     f"| {r['compile_s']:.1f} | {_fmt_mib(r['peak_rss_bytes'])} "
+                     f"| {_fmt_mib(r['peak_rss_with_compile_bytes'])} "
                      f"| {r['xla_memory'].get('temp_size_in_bytes', 0) / 2**20:.1f} | {r['state_bytes'] / 2**20:.1f} |")
+    lines.append("")
+    lines.append("Peak RSS running: the process's peak while it runs the epochs (reset after the compile); with "
+                 "the compile: over the whole process, XLA's compiler included. XLA temp: the epoch program's "
+                 "scratch memory by XLA's memory analysis; state: the training state of all seeds.")
     lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t['target']} | {t['value']} | {'yes' if t['met'] else 'no'} |" for t in result["targets"]]
     return "\n".join(lines) + "\n"
+
+
+def _fmt_mib(n: int | None) -> str:
+    return "n/a" if n is None else f"{n / 2**20:.0f} MiB"
 
 
 def _fmt_x(ratio: float | None) -> str:
@@ -719,7 +743,7 @@ def run_bench(out_dir: str, quick: bool = False, env_name: str = "hopper", epoch
     log(f"matmul limit: {result['matmul']['large']['gflops']:.1f} GFLOP/s (2048 wide), "
         f"{result['matmul']['small']['gflops']:.1f} GFLOP/s (256 wide)")
     result["phases"] = bench_phases(env_name, quick, repeats, log)
-    result["epochs"] = bench_epochs(epoch_env, (1, 2) if quick else (1, 2, 4, 8), repeats, log)
+    result["epochs"] = bench_epochs(epoch_env, (1, 2) if quick else (1, 2, 4, 8), 3 if quick else 10, log)
     result["load_after"] = load()
     result["wall_s"] = time.perf_counter() - t0
     result["targets"] = targets(result)
