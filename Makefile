@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow run env-speed clean
+.PHONY: install test test-slow run bench env-speed clean
 
 install: $(STAMP)
 
@@ -25,6 +25,11 @@ test-slow: $(STAMP)
 run: $(STAMP)
 	$(BIN)/ampo sweep experiments/main.toml --size smoke --out runs/main_smoke
 	$(BIN)/ampo plot runs/main_smoke
+
+# Throughput per phase (eager / per-step jit / compiled), seeds scaling, compile times
+# (docs/benchmarks.md); about 15 min on 2 cores. Time it alone. `ampo bench --quick` takes about 4.
+bench: $(STAMP)
+	$(BIN)/ampo bench --out runs/bench --overwrite
 
 # Every env built, stepped with random actions and timed at batch 1 and 128 (the README's env table).
 env-speed: $(STAMP)

@@ -693,9 +693,11 @@ def markdown(result: dict) -> str:
                      f"| {_fmt_mib(r['peak_rss_with_compile_bytes'])} "
                      f"| {r['xla_memory'].get('temp_size_in_bytes', 0) / 2**20:.1f} | {r['state_bytes'] / 2**20:.1f} |")
     lines.append("")
-    lines.append("Peak RSS running: the process's peak while it runs the epochs (reset after the compile); with "
-                 "the compile: over the whole process, XLA's compiler included. XLA temp: the epoch program's "
-                 "scratch memory by XLA's memory analysis; state: the training state of all seeds.")
+    lines.append("Each row is its own process. Compile: the 1-seed row reads the persistent cache the cold run "
+                 "wrote; the others compile cold (each seed count is its own program). Peak RSS running: the "
+                 "process's peak while it runs the epochs (reset after the compile, so it still holds what the "
+                 "compile left allocated); with the compile: over the whole process. XLA temp: the epoch "
+                 "program's scratch memory by XLA's memory analysis; state: the training state of all seeds.")
     lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     lines += [f"| {t['target']} | {t['value']} | {'yes' if t['met'] else 'no'} |" for t in result["targets"]]
     return "\n".join(lines) + "\n"
