@@ -141,6 +141,10 @@ def test_the_epoch_compiles_once_while_k_and_the_fill_levels_change():
     assert ks == [1.0, 2.0, 3.0, 3.0]
     assert len(traces) == 1 and program._cache_size() == 1
     assert real == [150, 200, 250, 300] and sizes[0] < sizes[1] < sizes[2]
+    # the epoch's model trainings take the fill level from unbatched counts: it must be the buffer's
+    assert real == [int(loop.real_rows(cfg, e + 1, 0)) for e in range(4)]
+    chunk = cfg.mbpo.model_train_freq
+    assert int(loop.real_rows(cfg, 1, chunk)) == 150 + chunk
 
 
 def read_rows(path):

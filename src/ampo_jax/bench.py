@@ -393,18 +393,19 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
     chunk_len = lc.epoch_length // chunks
 
     @jax.jit
-    def model_setup(ts, key):
+    def model_setup(ts, key, size):  # the compiled epoch's trainings see the same fill level (real_rows)
         d = ts.buffer.data
-        n_hold = jnp.minimum((ts.buffer.size * dc.holdout_ratio).astype(jnp.int32), dc.max_holdout)
+        n_hold = jnp.minimum((size * dc.holdout_ratio).astype(jnp.int32), dc.max_holdout)
         x = dynamics.normalize(ts.model.normalizer, dynamics.model_inputs(d.obs, d.act))
         y = dynamics.model_targets(d.obs, d.reward, d.next_obs)
-        n_train = ts.buffer.size - n_hold
-        return x, y, dynamics.bootstrap_indices(key, dc.ensemble_size, x.shape[0], n_train), n_train
+        n_train = size - n_hold
+        rows = dynamics.bootstrap_indices(key, dc.ensemble_size, x.shape[0], n_train)
+        return x, y, rows, n_train, n_hold
 
     @jax.jit
-    def holdout(params, x, y):
+    def holdout(params, x, y, n_hold):
         H = min(dc.max_holdout, x.shape[0])
-        return dynamics._holdout_mse(params, x[:H], y[:H], jnp.int32(H))
+        return dynamics._holdout_mse(params, x[:H], y[:H], n_hold)
 
     model_step = jax.jit(lambda c, b, x, y, rows, n: dynamics.minibatch_step(*c, x, y, rows, b, n, dc)[:2],
                          donate_argnums=0)
@@ -438,14 +439,15 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
 
     def run(ts):
         key = jax.random.PRNGKey(1)
-        for _ in range(chunks):
-            x, y, rows, n_train = model_setup(ts, key)
+        for chunk in range(chunks):
+            size = loop.real_rows(cfg, epoch_index, chunk * chunk_len)
+            x, y, rows, n_train, n_hold = model_setup(ts, key, size)
             num_batches = int(-(-int(n_train) // dc.batch_size))
             c = (ts.model.params, ts.model.opt_state)
             for _ in range(dc.max_passes):  # patience = max_passes: every training runs its cap
                 for b in range(num_batches):
                     c = model_step(c, jnp.int32(b), x, y, rows, n_train)
-                holdout(c[0], x, y).block_until_ready()  # the host decides whether to stop
+                holdout(c[0], x, y, n_hold).block_until_ready()  # the host decides whether to stop
             ts = ts.replace(model=ts.model.replace(params=c[0], opt_state=c[1]))
             rc = _copy(parts["rollout_start"](ts, key))  # donated: must alias nothing
             static = ts.replace(model_buffer=None)
