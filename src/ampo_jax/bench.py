@@ -349,8 +349,9 @@ def _rollout_members_per_sample(ts, env, cfg) -> dict:
 
 def paper_epoch(cfg: config_lib.Config, phases: dict) -> dict:
     """A paper-preset epoch at k = 1 from the compiled per-unit times: G3 x epoch_length SAC updates,
-    epoch_length env steps, one rollout step per chunk; model training is given per pass (how many
-    passes a training takes is data-dependent), and the total is shown with ``passes`` passes."""
+    epoch_length env steps, one rollout step per chunk, and AMPO's G2 adaptation iterations per chunk
+    while it adapts. Model training is given per pass only: how many passes a training takes is
+    data-dependent."""
     lc = cfg.loop
     chunks = loop.chunks_per_epoch(cfg)
     sac_s = lc.epoch_length * lc.updates_per_step * phases["sac_update"]["compiled_s"]
