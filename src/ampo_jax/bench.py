@@ -34,7 +34,6 @@ own peak RSS and its own compilation cache. ``run_bench`` writes ``bench.json`` 
 from __future__ import annotations
 
 import datetime
-import functools
 import json
 import os
 import platform
@@ -167,6 +166,38 @@ FULL_COUNTS = dict(
     adapt_iteration=(2, 20, 40), model_passes=5)
 
 
+def make_units(cfg: config_lib.Config, parts: dict, window) -> dict:
+    """The bench's units, each ``unit(carry, i, *consts) -> carry`` (``i``: the unit's index, which
+    the unit folds into its key where it draws), shared by the phase timings and the per-step epoch.
+    They call the epoch's own functions (``make_train(...).parts``, ``dynamics.minibatch_step``,
+    ``adaptation.make_iteration``)."""
+    sc, dc, ac = cfg.sac, cfg.model, cfg.adapt
+    variant = adaptation.VARIANTS[cfg.algo] if cfg.adaptation_phase else None
+
+    def env_step(ts, i):
+        key, k_act = jax.random.split(ts.key)
+        action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
+        return parts["env_step"](ts.replace(key=key), action)[0]
+
+    def sac_update(ts, i):
+        k_sample, k_update = jax.random.split(jax.random.fold_in(ts.key, i))
+        agent, _ = sac.update(ts.agent, parts["sac_batch"](ts, window, k_sample), k_update, sc)
+        return ts.replace(agent=agent)
+
+    def model_step(c, b, x, y, rows, n_train):  # c = (params, opt_state); b: the minibatch of the pass
+        return dynamics.minibatch_step(*c, x, y, rows, b, n_train, dc)[:2]
+
+    def rollout_step(c, i, ts):  # c: the rollout carry (parts["rollout_start"]), model buffer included
+        return parts["rollout_step"](ts, c)
+
+    def adapt_iteration(c, i, ts, key):  # c: make_iteration's carry
+        it = adaptation.make_iteration(ts.model.params, *parts["adapt_samplers"](ts, window), key, ac, variant)
+        return it(i, c)
+
+    return dict(env_step=env_step, sac_update=sac_update, model_step=model_step, rollout_step=rollout_step,
+                adapt_iteration=adapt_iteration)
+
+
 def phase_config(env_name: str) -> config_lib.Config:
     """The paper preset of ``env_name`` for AMPO (every phase present), one seed."""
     return config_lib.resolve(env_name, "ampo", "paper", {}, seeds=1)
@@ -179,12 +210,12 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     sc, dc, ac = cfg.sac, cfg.model, cfg.adapt
     prog = loop.make_train(cfg, env)
     parts = prog.parts
-    variant = adaptation.VARIANTS[cfg.algo]
     t = time.perf_counter()
     ts = _ready(jax.jit(lambda k: prog.explore(prog.init(k)))(jax.random.PRNGKey(0)))
     log(f"phases: {env_name} paper preset, {cfg.loop.init_steps} exploration steps in {time.perf_counter() - t:.1f} s "
         "(incl. compile)")
     window = loop.model_window(cfg, 1)
+    units = make_units(cfg, parts, window)
     out = {}
     clock = [time.perf_counter()]
 
@@ -218,8 +249,7 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     order = dynamics.bootstrap_indices(jax.random.PRNGKey(5), dc.ensemble_size, x.shape[0], jnp.int32(n_train))
 
     def model_unit(c, i, x, y, order):
-        params, opt_state, _ = dynamics.minibatch_step(*c, x, y, order, i % per_pass, jnp.int32(n_train), dc)
-        return params, opt_state
+        return units["model_step"](c, i % per_pass, x, y, order, jnp.int32(n_train))
 
     def model_phase(c, x, y, order):  # the loop train runs inside each pass
         return jax.lax.fori_loop(0, n_c, lambda i, c: model_unit(c, i, x, y, order), c)
@@ -245,8 +275,7 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     # -- rollout step at batch F (first: it fills the model pool that SAC and adaptation sample) -----
     n_e, n_p, n_c = counts["rollout_step"]
 
-    def rollout_unit(c, i, ts):
-        return parts["rollout_step"](ts, c)
+    rollout_unit = units["rollout_step"]
 
     def rollout_phase(ts, k):
         return parts["rollout"](ts, k, jax.random.PRNGKey(2))[0]
@@ -268,10 +297,7 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     # -- real env step: policy action, MJX step, store --------------------------------------------
     n_e, n_p, n_c = counts["env_step"]
 
-    def env_unit(ts, i):
-        key, k_act = jax.random.split(ts.key)
-        action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
-        return parts["env_step"](ts.replace(key=key), action)[0]
+    env_unit = units["env_step"]
 
     def env_phase(ts):
         return jax.lax.scan(lambda ts, i: (env_unit(ts, i), None), ts, jnp.arange(n_c))[0]
@@ -287,10 +313,7 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     g3 = cfg.loop.updates_per_step
     real_steps = max(1, n_c // g3)
 
-    def sac_unit(ts, i):
-        k_sample, k_update = jax.random.split(jax.random.fold_in(ts.key, i))
-        agent, _ = sac.update(ts.agent, parts["sac_batch"](ts, window, k_sample), k_update, sc)
-        return ts.replace(agent=agent)
+    sac_unit = units["sac_update"]
 
     def sac_phase(ts):
         def body(agent, k):
@@ -309,9 +332,7 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     n_e, n_p, n_c = counts["adapt_iteration"]
     key = jax.random.PRNGKey(6)
 
-    def adapt_unit(c, i, ts):
-        it = adaptation.make_iteration(ts.model.params, *parts["adapt_samplers"](ts, window), key, ac, variant)
-        return it(i, c)
+    adapt_unit = units["adapt_iteration"]
 
     def adapt_phase(ts):
         return parts["adapt"](ts, jnp.int32(n_c), window, key)[0]
@@ -320,8 +341,8 @@ def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], 
     nan = jnp.full((), jnp.nan)
     feats = ts.model.params.features
     carry = (ts.adapt, feats, feats, nan, nan, nan)
-    ps_compile, ps_s, flops, carry = per_step_rate(adapt_unit, carry, (ts,), n_p)
-    eager_s, carry = eager_rate(adapt_unit, carry, (ts,), n_e)
+    ps_compile, ps_s, flops, carry = per_step_rate(adapt_unit, carry, (ts, key), n_p)
+    eager_s, carry = eager_rate(adapt_unit, carry, (ts, key), n_e)
     record("adapt_iteration", eager_s, ps_compile, ps_s, flops, c_compile, c_s,
            f"{ac.critic_steps} WGAN-GP critic steps + 1 extractor step, {dc.ensemble_size} members x batch "
            f"{ac.batch_size}; compiled = adapt's loop of {n_c} (its closing MMD check included)")
@@ -386,7 +407,6 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
     prog = loop.make_train(cfg, env)
     parts = prog.parts
     sc, dc, ac, lc, mc = cfg.sac, cfg.model, cfg.adapt, cfg.loop, cfg.mbpo
-    variant = adaptation.VARIANTS[cfg.algo]
     k = int(loop.schedule_value(mc.rollout_schedule, epoch_index))
     window = loop.model_window(cfg, k)
     g2 = int(loop.schedule_value(ac.schedule, epoch_index)) if epoch_index <= ac.stop_epoch else 0
@@ -408,26 +428,7 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
         H = min(dc.max_holdout, x.shape[0])
         return dynamics._holdout_mse(params, x[:H], y[:H], n_hold)
 
-    model_step = jax.jit(lambda c, b, x, y, rows, n: dynamics.minibatch_step(*c, x, y, rows, b, n, dc)[:2],
-                         donate_argnums=0)
-    roll_step = jax.jit(lambda c, ts: parts["rollout_step"](ts, c), donate_argnums=0)
-
-    def adapt_it(c, i, ts, key):
-        it = adaptation.make_iteration(ts.model.params, *parts["adapt_samplers"](ts, window), key, ac, variant)
-        return it(i, c)
-
-    adapt_step = jax.jit(adapt_it, donate_argnums=0)
-
-    @functools.partial(jax.jit, donate_argnums=0)
-    def env_step(ts):
-        key, k_act = jax.random.split(ts.key)
-        action = sac.act(ts.agent, ts.env_state.obs, k_act, config=sc)
-        return parts["env_step"](ts.replace(key=key), action)[0]
-
-    @jax.jit
-    def sac_step(ts, i):
-        k_sample, k_update = jax.random.split(jax.random.fold_in(ts.key, i))
-        return sac.update(ts.agent, parts["sac_batch"](ts, window, k_sample), k_update, sc)[0]
+    step = {name: jax.jit(unit, donate_argnums=0) for name, unit in make_units(cfg, parts, window).items()}
 
     @jax.jit
     def eval_start(key):
@@ -447,25 +448,25 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
             c = (ts.model.params, ts.model.opt_state)
             for _ in range(dc.max_passes):  # patience = max_passes: every training runs its cap
                 for b in range(num_batches):
-                    c = model_step(c, jnp.int32(b), x, y, rows, n_train)
+                    c = step["model_step"](c, jnp.int32(b), x, y, rows, n_train)
                 holdout(c[0], x, y, n_hold).block_until_ready()  # the host decides whether to stop
             ts = ts.replace(model=ts.model.replace(params=c[0], opt_state=c[1]))
             rc = _copy(parts["rollout_start"](ts, key))  # donated: must alias nothing
             static = ts.replace(model_buffer=None)
-            for _ in range(k):
-                rc = roll_step(rc, static)
+            for i in range(k):
+                rc = step["rollout_step"](rc, jnp.int32(i), static)
             ts = ts.replace(model_buffer=rc[2])
             if g2:
                 nan = jnp.full((), jnp.nan)
                 feats = ts.model.params.features
                 c = _copy((ts.adapt, feats, feats, nan, nan, nan))  # donated: must alias nothing
                 for i in range(g2):
-                    c = adapt_step(c, jnp.int32(i), ts, key)
+                    c = step["adapt_iteration"](c, jnp.int32(i), ts, key)
                 ts = ts.replace(adapt=c[0], model=ts.model.replace(params=ts.model.params.replace(features=c[2])))
-            for _ in range(chunk_len):
-                ts = env_step(ts)
+            for t in range(chunk_len):
+                ts = step["env_step"](ts, jnp.int32(t))
                 for i in range(lc.updates_per_step):
-                    ts = ts.replace(agent=sac_step(ts, jnp.int32(i)))
+                    ts = step["sac_update"](ts, jnp.int32(i))
         states, alive = eval_start(key), jnp.ones((lc.eval_episodes,), bool)
         for _ in range(lc.eval_max_steps):
             states, alive = eval_step(ts.agent, states, alive)
