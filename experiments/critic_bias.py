@@ -15,8 +15,11 @@ training state, and measures on that seed's real data:
 - model bias by age (model-based runs): the mean error of the model's mean next state per
   observation dimension, over the buffer in ``--age-bins`` consecutive row ranges (oldest first),
   with the dimensions the value gap is most sensitive to (mean |dQ/ds|).
+- what the policy does (``--episodes``, walkers): deterministic episodes in the real env, their
+  length and how far the body's root moved forward (``qpos[0]``) per episode. A hopper that stands
+  still for 1,000 steps collects the alive bonus, a return near 1,000, without moving forward.
 
-Usage: python experiments/critic_bias.py RUN [RUN ...] [--seed 0] [--span 1000] [--out FILE]
+Usage: python experiments/critic_bias.py RUN [RUN ...] [--seed 0] [--span 1000] [--episodes 5] [--out FILE]
 """
 
 from __future__ import annotations
@@ -50,25 +53,49 @@ def episode_returns(reward, terminated, chained, gamma):
     return ret, ends
 
 
+def policy_episodes(env, agent, config, key, episodes: int):
+    """Deterministic episodes of ``agent`` in ``env`` (vmapped), each until it ends or reaches the
+    eval time limit: (return [N], length [N], forward displacement of qpos[0] [N]). The step that ends
+    an episode adds its reward but no displacement (the env has auto-reset its physics by then)."""
+    max_steps = config.loop.eval_max_steps
+
+    def body(carry, _):
+        states, alive, ret, length, dx = carry
+        x0 = states.data.qpos[:, 0]
+        states = jax.vmap(env.step)(states, sac.act(agent, states.obs, deterministic=True, config=config.sac))
+        done = states.terminated | states.truncated
+        ret = ret + jnp.where(alive, states.reward, 0.0)
+        dx = dx + jnp.where(alive & ~done, states.data.qpos[:, 0] - x0, 0.0)
+        length = length + alive
+        return (states, alive & ~done, ret, length, dx), None
+
+    states = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    zero = jnp.zeros((episodes,))
+    carry = (states, jnp.ones((episodes,), bool), zero, zero, zero)
+    _, _, ret, length, dx = jax.jit(lambda c: jax.lax.scan(body, c, None, max_steps)[0])(carry)
+    return np.asarray(ret), np.asarray(length), np.asarray(dx)
+
+
 def load_seed(run_dir: str, seed: int):
     cfg = config_lib.from_dict(_run_meta(run_dir)["config"])
     if not 0 <= seed < cfg.seeds:
         raise SystemExit(f"critic_bias: --seed {seed} is not in this run's seeds 0..{cfg.seeds - 1}")
-    trainer = Trainer(cfg, envs.make(cfg.env))
+    env = envs.make(cfg.env)
+    trainer = Trainer(cfg, env)
     ckpt = checkpoint.Checkpointer(run_dir)
     epochs = ckpt.latest()
     if epochs is None:
         raise SystemExit(f"critic_bias: {run_dir} has no checkpoint")
     ts = ckpt.restore(epochs, trainer.state_shapes())
     ckpt.close()
-    return cfg, epochs, jax.tree.map(lambda x: x[seed], ts)
+    return cfg, env, epochs, jax.tree.map(lambda x: x[seed], ts)
 
 
-def analyse(run_dir: str, seed: int, span: int, age_bins: int) -> dict:
-    cfg, epochs, ts = load_seed(run_dir, seed)
+def analyse(run_dir: str, seed: int, span: int, age_bins: int, episodes: int) -> dict:
+    cfg, env, epochs, ts = load_seed(run_dir, seed)
     agent, buf = ts.agent, ts.buffer
     n = int(buf.size)
-    if n > buf.capacity or int(buf.ptr) != n:
+    if int(ts.env_steps) > buf.capacity:  # a full, never-wrapped buffer has ptr 0: count steps instead
         raise SystemExit(f"critic_bias: {run_dir}: the real buffer has wrapped; rows are not in time order")
     d = jax.tree.map(np.asarray, buf.data)
     rows = np.arange(max(n - span, 0), n)
@@ -85,6 +112,10 @@ def analyse(run_dir: str, seed: int, span: int, age_bins: int) -> dict:
                return_mean=float(ret[ends].mean()) if ends.any() else float("nan"),
                return_max=float(ret[ends].max()) if ends.any() else float("nan"))
     out["q_over_return"] = out["q_mean"] / out["return_mean"]
+    if episodes:
+        ret, length, dx = policy_episodes(env, agent, cfg, jax.random.PRNGKey(1000 + seed), episodes)
+        out.update(policy_return=float(ret.mean()), policy_length=float(length.mean()),
+                   policy_forward_m=float(dx.mean()))
     if ts.model is None:
         return out
 
@@ -116,6 +147,9 @@ def report(r: dict) -> str:
              f"complete episode): {r['q_mean']:.1f}; their discounted return: {r['return_mean']:.1f} "
              f"(max {r['return_max']:.1f}); Q / return {r['q_over_return']:.2f}; alpha {r['alpha']:.3f}, "
              f"mean log pi {r['mean_log_pi']:.2f}"]
+    if "policy_return" in r:
+        lines.append(f"  deterministic policy: return {r['policy_return']:.1f}, {r['policy_length']:.0f} steps, "
+                     f"root moved {r['policy_forward_m']:+.2f} m forward per episode")
     if "value_gap_mean" in r:
         top = np.argsort(r["q_sensitivity_per_dim"])[::-1][:3]
         p10, p50, p90 = r["value_gap_p10_p50_p90"]
@@ -136,9 +170,11 @@ def main():
     p.add_argument("--seed", type=int, default=0, help="which of the run's seeds (default: 0)")
     p.add_argument("--span", type=int, default=1000, help="newest real transitions compared (default: 1000)")
     p.add_argument("--age-bins", type=int, default=4, help="row ranges for the model's bias (default: 4)")
+    p.add_argument("--episodes", type=int, default=5,
+                   help="deterministic episodes in the real env, 0 for none (default: 5)")
     p.add_argument("--out", help="also write the results as JSON")
     args = p.parse_args()
-    results = [analyse(r, args.seed, args.span, args.age_bins) for r in args.runs]
+    results = [analyse(r, args.seed, args.span, args.age_bins, args.episodes) for r in args.runs]
     print("\n".join(report(r) for r in results))
     if args.out:
         with open(args.out, "w") as f:
