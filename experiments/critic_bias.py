@@ -76,6 +76,11 @@ def policy_episodes(env, agent, config, key, episodes: int):
     return np.asarray(ret), np.asarray(length), np.asarray(dx)
 
 
+def min_q(critic_params, obs, act):
+    """The twin-critic minimum, as SAC's targets and actor use it."""
+    return jnp.min(sac.critic_apply(critic_params, obs, act), axis=0)
+
+
 def load_seed(run_dir: str, seed: int):
     cfg = config_lib.from_dict(_run_meta(run_dir)["config"])
     if not 0 <= seed < cfg.seeds:
@@ -102,7 +107,7 @@ def analyse(run_dir: str, seed: int, span: int, age_bins: int, episodes: int) ->
     obs, act, nobs = d.obs[rows], d.act[rows], d.next_obs[rows]
     chained = np.all(d.obs[rows[1:]] == nobs[:-1], axis=1)
     ret, ends = episode_returns(d.reward[rows], d.terminated[rows] > 0, chained, cfg.sac.gamma)
-    q = np.asarray(jnp.min(sac.critic_apply(agent.critic, jnp.asarray(obs), jnp.asarray(act)), axis=0))
+    q = np.asarray(min_q(agent.critic, jnp.asarray(obs), jnp.asarray(act)))
     k_act = jax.random.PRNGKey(seed)
     _, log_pi = sac.sample_action(agent.actor, jnp.asarray(obs), k_act, cfg.sac)
     out = dict(run=run_dir, algo=cfg.algo, env=cfg.env, seed=seed, epochs_done=epochs, real_rows=n,
@@ -119,14 +124,11 @@ def analyse(run_dir: str, seed: int, span: int, age_bins: int, episodes: int) ->
     if ts.model is None:
         return out
 
-    def target_q(next_obs, next_act):
-        return np.asarray(jnp.min(sac.critic_apply(agent.target_critic, next_obs, next_act), axis=0))
-
     model_next, _ = dynamics.predict_mean(ts.model, jnp.asarray(obs), jnp.asarray(act))
     next_act = sac.act(agent, jnp.asarray(nobs), jax.random.fold_in(k_act, 1), config=cfg.sac)
-    gap = target_q(model_next, next_act) - target_q(jnp.asarray(nobs), next_act)
-    grad = jax.grad(lambda s: jnp.sum(jnp.min(sac.critic_apply(agent.target_critic, s, next_act), axis=0)))(
-        jnp.asarray(nobs))
+    target_q = lambda s: min_q(agent.target_critic, s, next_act)  # noqa: E731
+    gap = np.asarray(target_q(model_next) - target_q(jnp.asarray(nobs)))
+    grad = jax.grad(lambda s: jnp.sum(target_q(s)))(jnp.asarray(nobs))
     sensitivity = np.abs(np.asarray(grad)).mean(axis=0)
     out.update(value_gap_mean=float(gap.mean()), value_gap_p10_p50_p90=np.percentile(gap, [10, 50, 90]).tolist(),
                q_sensitivity_per_dim=sensitivity.tolist())
