@@ -1,0 +1,59 @@
+"""Record (or check) the golden ``metrics.csv`` files that prove a restructuring changed no number.
+
+Each case is a 2-seed, 2-epoch smoke run of one algorithm on one env, trained by the ``ampo`` CLI
+exactly as a user would. ``python tests/golden/record.py`` writes ``tests/golden/<case>.csv``;
+``python tests/golden/record.py --check`` trains the same cases and compares byte for byte (the slow
+test ``tests/test_golden.py`` does this). The files were recorded with jax/jaxlib 0.10.2 on an x86_64
+CPU; float rounding can differ on other CPUs or XLA versions, so compare on such a machine only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CASES = [("inverted_pendulum", algo) for algo in
+         ("sac", "mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")] + [("hopper", "mbpo")]
+
+
+def case_name(env: str, algo: str) -> str:
+    return f"{env}-{algo}"
+
+
+def train_case(env: str, algo: str, out: str) -> bytes:
+    """metrics.csv of ``ampo train --preset smoke --seeds 2 --epochs 2`` for one case."""
+    cmd = [sys.executable, "-m", "ampo_jax", "train", "--env", env, "--algo", algo, "--preset", "smoke",
+           "--seeds", "2", "--epochs", "2", "--progress", "off", "--checkpoint-every", "0", "--out", out]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    with open(os.path.join(out, "metrics.csv"), "rb") as f:
+        return f.read()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="compare with the recorded files instead")
+    args = parser.parse_args()
+    differ = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for env, algo in CASES:
+            name = case_name(env, algo)
+            got = train_case(env, algo, os.path.join(tmp, name))
+            path = os.path.join(HERE, name + ".csv")
+            if args.check:
+                with open(path, "rb") as f:
+                    same = f.read() == got
+                print(f"{name}: {'identical' if same else 'DIFFERENT'}")
+                differ += [] if same else [name]
+            else:
+                with open(path, "wb") as f:
+                    f.write(got)
+                print(f"{name}: recorded {path}")
+    return 1 if differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
