@@ -1,11 +1,11 @@
-"""AMPO's unsupervised model adaptation (Shen et al. 2020, section 4 and appendix; DESIGN.md section 5).
+"""AMPO's unsupervised model adaptation (Shen et al. 2020, section 4 and appendix; docs/design.md).
 
 After each model training and rollout, the dynamics model's feature extractor (its hidden layers,
 ``dynamics.ModelParams.features``) is adapted so that the features of real inputs (s, a) from the
 env buffer and of simulated inputs from the model buffer become indistinguishable:
 
 - two copies of the extractor start from the model's: ``real`` maps real inputs, ``sim`` maps
-  simulated ones (``Variant.extractors``: ``"two"``; ``"shared"``: one copy maps both, AMPO-SW;
+  simulated ones (``algorithms.Variant.extractors``: ``"two"``; ``"shared"``: one copy maps both, AMPO-SW;
   ``"frozen_real"``: the real copy never moves, ADDA);
 - ``loss="wgan"``: a per-member WGAN-GP critic ``200 -> 100 ReLU -> 1`` estimates the Wasserstein-1
   distance ``L_WD = mean C(h_real) - mean C(h_sim)`` (``wasserstein_loss``); it maximizes
@@ -22,13 +22,15 @@ starts from them; the decoder and the log-variance bounds are never touched.
 Every ensemble member has its own critic, its own minibatches and its own objective (the members'
 losses are summed, so their gradients stay separate). Everything is a pure function of pytrees;
 ``adapt`` takes the input samplers as functions ``key -> x [E, B, in]`` so that the caller decides
-where the data comes from.
+where the data comes from. ``make_adaptation(config, variant)`` binds both once and returns the
+phase's functions (``Adaptation``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
+import functools
+import operator
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -36,7 +38,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ampo_jax import dynamics
+from ampo_jax import dynamics, nets
+from ampo_jax.algorithms import Variant
 
 # ----------------------------------------------------------------------------------------------
 # Config, variants, state
@@ -47,7 +50,7 @@ MMD_SIGMAS = (0.001, 0.005, 0.01, 0.05, 0.1, 1.0, 5.0, 10.0)  # the appendix's R
 
 @dataclasses.dataclass(frozen=True)
 class AdaptConfig:
-    """Every number of the adaptation (DESIGN.md section 5). Frozen and hashable: a static arg."""
+    """Every number of the adaptation (docs/design.md). Frozen and hashable: a static arg."""
 
     # G2, extractor steps per adaptation: one value, or a schedule a,b,x,y (x up to epoch a, linear
     # to y at epoch b, y after; HalfCheetah's 0,30,100,1000).
@@ -87,31 +90,12 @@ class AdaptConfig:
         return (0, 1, self.steps[0], self.steps[0]) if len(self.steps) == 1 else tuple(self.steps)
 
 
-class Variant(NamedTuple):
-    """What an algorithm adapts. loss: "wgan" | "mmd" | "monitor"; extractors: "two" | "shared" |
-    "frozen_real"; stops: whether adaptation ends after ``stop_epoch``."""
-
-    loss: str
-    extractors: str = "two"
-    stops: bool = True
-
-
-VARIANTS = {
-    "mbpo": Variant("monitor"),
-    "ampo": Variant("wgan"),
-    "ampo-mmd": Variant("mmd"),
-    "ampo-sw": Variant("wgan", extractors="shared"),
-    "ampo-adda": Variant("wgan", extractors="frozen_real"),
-    "ampo-nostop": Variant("wgan", stops=False),
-}
-
-
 class AdaptState(struct.PyTreeNode):
     """Persists across adaptations: the per-member critic and the Adam states of the critic and of
     the two extractor copies (the copies are re-taken from the model each time; their optimizer
     state carries on, like the reference code's optimizer variables)."""
 
-    critic: dict  # {"w1": [E, F, H], "b1": [E, H], "w2": [E, H, 1], "b2": [E, 1]}
+    critic: tuple  # two layers: {"w": [E, F, H], "b": [E, H]}, {"w": [E, H, 1], "b": [E, 1]}
     critic_opt: Any
     real_opt: Any
     sim_opt: Any
@@ -127,13 +111,9 @@ def _extractor_optimizer(config: AdaptConfig, variant: Variant):
     return optax.adam(config.learning_rate)
 
 
-def critic_init(key: jax.Array, num_members: int, feature_dim: int, hidden: int) -> dict:
-    """Per-member critic weights, Glorot-uniform, biases 0."""
-    k1, k2 = jax.random.split(key)
-    glorot = lambda k, n_in, n_out: jax.random.uniform(
-        k, (num_members, n_in, n_out), minval=-1.0, maxval=1.0) * math.sqrt(6.0 / (n_in + n_out))
-    return {"w1": glorot(k1, feature_dim, hidden), "b1": jnp.zeros((num_members, hidden)),
-            "w2": glorot(k2, hidden, 1), "b2": jnp.zeros((num_members, 1))}
+def critic_init(key: jax.Array, num_members: int, feature_dim: int, hidden: int) -> tuple:
+    """Per-member critics ``feature_dim -> hidden ReLU -> 1``: weights Glorot-uniform, biases 0."""
+    return nets.mlp_init(key, (feature_dim, hidden, 1), nets.glorot_uniform_scaled, lead=(num_members,))
 
 
 def init(key: jax.Array, model_params: dynamics.ModelParams, config: AdaptConfig, variant: Variant) -> AdaptState:
@@ -149,10 +129,9 @@ def init(key: jax.Array, model_params: dynamics.ModelParams, config: AdaptConfig
 # ----------------------------------------------------------------------------------------------
 
 
-def critic_apply(critic: dict, h: jax.Array) -> jax.Array:
+def critic_apply(critic: tuple, h: jax.Array) -> jax.Array:
     """C_e(h): h [E, B, F] -> [E, B]."""
-    z = jax.nn.relu(jnp.einsum("ebf,efh->ebh", h, critic["w1"]) + critic["b1"][:, None, :])
-    return (jnp.einsum("ebh,eho->ebo", z, critic["w2"]) + critic["b2"][:, None, :])[..., 0]
+    return nets.mlp_apply(critic, h, jax.nn.relu)[..., 0]
 
 
 def wasserstein_loss(c_real: jax.Array, c_sim: jax.Array) -> jax.Array:
@@ -195,11 +174,13 @@ def mmd2_unbiased(x: jax.Array, y: jax.Array, sigmas=MMD_SIGMAS) -> jax.Array:
     return off(kxx) / (n * (n - 1)) + off(kyy) / (m * (m - 1)) - 2.0 * jnp.mean(kxy)
 
 
-def critic_weight_decay(critic: dict, config: AdaptConfig) -> jax.Array:
-    return config.critic_weight_decay * 0.5 * (jnp.sum(jnp.square(critic["w1"])) + jnp.sum(jnp.square(critic["w2"])))
+def critic_weight_decay(critic: tuple, config: AdaptConfig) -> jax.Array:
+    """L2 on the critic's weights: c * sum_l sum(W_l^2) / 2."""
+    squares = functools.reduce(operator.add, [jnp.sum(jnp.square(layer["w"])) for layer in critic])
+    return config.critic_weight_decay * 0.5 * squares
 
 
-def critic_loss(critic: dict, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
+def critic_loss(critic: tuple, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
     """What the critic minimizes: sum_e -(L_WD_e - gp_weight * GP_e) + L2. Returns (total, (l_wd [E], gp [E]))."""
     l_wd = wasserstein_loss(critic_apply(critic, h_real), critic_apply(critic, h_sim))
     gp = gradient_penalty(lambda h: critic_apply(critic, h), h_real, h_sim, key)
@@ -209,9 +190,9 @@ def critic_loss(critic: dict, h_real: jax.Array, h_sim: jax.Array, key: jax.Arra
 def critic_step(state: AdaptState, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
     """One Adam step of the critic on fixed features h [E, B, F]. Returns (state, (loss [E], l_wd [E])):
     the critic's loss and its W1 estimate on this minibatch, both at the parameters before the step."""
-    (_, (l_wd, gp)), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic, h_real, h_sim, key, config)
-    updates, opt_state = _critic_optimizer(config).update(grads, state.critic_opt, state.critic)
-    state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=opt_state)
+    critic, opt_state, _, (l_wd, gp) = nets.gradient_step(_critic_optimizer(config), critic_loss, state.critic,
+                                                          state.critic_opt, h_real, h_sim, key, config)
+    state = state.replace(critic=critic, critic_opt=opt_state)
     return state, (config.gp_weight * gp - l_wd, l_wd)
 
 
@@ -232,12 +213,24 @@ def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> j
 ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
 
 
+class IterationCarry(NamedTuple):
+    """What one adaptation iteration hands the next: the critic and optimizer states, the two
+    extractors (``real`` maps real inputs, ``sim`` simulated ones; feature-layer tuples) and the last
+    critic loss, extractor loss and W1 estimate (means over members; NaN before the first)."""
+
+    state: AdaptState
+    real: tuple
+    sim: tuple
+    critic_loss: jax.Array
+    extractor_loss: jax.Array
+    w1: jax.Array
+
+
 def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
                    key: jax.Array, config: AdaptConfig, variant: Variant) -> Callable:
     """One adaptation iteration as ``iteration(i, carry) -> carry`` (``adapt``'s loop body, also timed
     alone by ``ampo bench``): ``critic_steps`` critic updates (WGAN variants), then one extractor step.
-    carry = (state, real, sim, critic_loss, extractor_loss, w1); iteration i draws from
-    ``fold_in(key, i)``."""
+    The carry is an ``IterationCarry``; iteration i draws from ``fold_in(key, i)``."""
     wgan = variant.loss in ("wgan", "monitor")
     ext_opt = _extractor_optimizer(config, variant)
     feats = dynamics.features
@@ -276,28 +269,26 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
             return mmd_objective(h_r, h_s, config)
         return jnp.sum(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
 
-    def iteration(i, c):
-        state, real, sim, _, _, _ = c
+    def iteration(i, c: IterationCarry) -> IterationCarry:
+        state, real, sim = c.state, c.real, c.sim
         k_critic, k_r, k_s = jax.random.split(jax.random.fold_in(key, i), 3)
         c_loss = w1 = jnp.full((), jnp.nan)
         if wgan:
             state, c_loss, w1 = critic_steps(state, real, sim, k_critic)
         if variant.loss == "monitor":
-            return state, real, sim, c_loss, jnp.full((), jnp.nan), w1
+            return IterationCarry(state, real, sim, c_loss, jnp.full((), jnp.nan), w1)
         x_r, x_s = sample_real(k_r), sample_sim(k_s)
         e_loss, (g_real, g_sim) = jax.value_and_grad(extractor_loss)((real, sim), sg(state.critic), x_r, x_s)
-        up, sim_opt = ext_opt.update(g_sim, state.sim_opt, sim)
-        sim = optax.apply_updates(sim, up)
+        sim, sim_opt = nets.apply_gradients(ext_opt, g_sim, state.sim_opt, sim)
         if variant.extractors == "two":
-            up, real_opt = ext_opt.update(g_real, state.real_opt, real)
-            real = optax.apply_updates(real, up)
+            real, real_opt = nets.apply_gradients(ext_opt, g_real, state.real_opt, real)
             state = state.replace(real_opt=real_opt)
         elif variant.extractors == "shared":
             real = sim
         state = state.replace(sim_opt=sim_opt)
         if variant.loss == "wgan":
             e_loss = e_loss / model_params.features[-1]["w"].shape[0]  # report the mean over members
-        return state, real, sim, c_loss, e_loss, w1
+        return IterationCarry(state, real, sim, c_loss, e_loss, w1)
 
     return iteration
 
@@ -321,12 +312,37 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     start = model_params.features
     key, k_eval = jax.random.split(key)
     iteration = make_iteration(model_params, sample_real, sample_sim, key, config, variant)
-    state, real, sim, c_loss, e_loss, w1 = jax.lax.fori_loop(
-        0, steps, iteration, (state, start, start, nan, nan, nan))
+    c = jax.lax.fori_loop(0, steps, iteration, IterationCarry(state, start, start, nan, nan, nan))
+    state, real, sim = c.state, c.real, c.sim
 
     k_r, k_s = jax.random.split(k_eval)
     h_r, h_s = dynamics.features(real, sample_real(k_r)), dynamics.features(sim, sample_sim(k_s))
-    metrics = dict(wasserstein=w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
+    metrics = dict(wasserstein=c.w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
                    adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
-                   critic_loss=c_loss, extractor_loss=e_loss)
+                   critic_loss=c.critic_loss, extractor_loss=c.extractor_loss)
     return state, (real, sim), metrics
+
+
+class Adaptation(NamedTuple):
+    """One variant's adaptation phase with its config bound (``make_adaptation``).
+
+    init(key, model_params) -> AdaptState;
+    adapt(state, model_params, sample_real, sample_sim, steps, key) -> (state, (real, sim), metrics);
+    iteration(model_params, sample_real, sample_sim, key) -> ``iteration(i, IterationCarry)``, the loop
+    body (``make_iteration``)."""
+
+    variant: Variant
+    init: Callable
+    adapt: Callable
+    iteration: Callable
+
+
+def make_adaptation(config: AdaptConfig, variant: Variant) -> Adaptation:
+    return Adaptation(
+        variant=variant,
+        init=lambda key, model_params: init(key, model_params, config, variant),
+        adapt=lambda state, model_params, sample_real, sample_sim, steps, key: adapt(
+            state, model_params, sample_real, sample_sim, steps, key, config, variant),
+        iteration=lambda model_params, sample_real, sample_sim, key: make_iteration(
+            model_params, sample_real, sample_sim, key, config, variant),
+    )

@@ -1,7 +1,7 @@
 """Run configuration: one frozen dataclass per component, presets as data, dotted overrides.
 
 ``resolve(env, algo, preset, overrides)`` builds the full ``Config`` of a run from the preset tables
-below (PAPER_SETTINGS.md) and ``--set key=value`` overrides such as ``sac.actor_lr=1e-4`` or
+below (docs/paper_settings.md) and ``--set key=value`` overrides such as ``sac.actor_lr=1e-4`` or
 ``loop.epoch_length=500``. Every failure is a ``ConfigError`` whose message is one line naming the
 bad value and what is allowed.
 """
@@ -12,12 +12,10 @@ import dataclasses
 import difflib
 from typing import Any, Mapping, Sequence
 
-from ampo_jax import adaptation, dynamics, sac
+from ampo_jax import adaptation, algorithms, dynamics, sac
 from ampo_jax.envs import ENV_NAMES
 
-ALGOS = ("sac", "mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")
-MODEL_BASED = ALGOS[1:]  # the algorithms that train a dynamics model and learn from its rollouts
-ADAPTING = ALGOS[2:]  # the algorithms that adapt the model's feature extractor (AMPO and its variants)
+ALGOS = algorithms.NAMES
 # paper: the AMPO paper's settings (for mbpo too: the paper compares both under them);
 # mbpo: the MBPO paper's own settings (G3 and rollout schedule); smoke: tiny sizes for CI.
 PRESETS = ("paper", "mbpo", "smoke")
@@ -29,7 +27,7 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class LoopConfig:
-    """The compiled training loop (DESIGN.md section 4)."""
+    """The compiled training loop (docs/design.md, "The compiled epoch")."""
 
     epoch_length: int = 1000  # real env steps per epoch
     init_steps: int = 5000  # uniform random exploration steps before the first epoch
@@ -41,7 +39,7 @@ class LoopConfig:
 
 @dataclasses.dataclass(frozen=True)
 class MBPOConfig:
-    """Model rollouts and the real/model data mix (DESIGN.md sections 4 and 5)."""
+    """Model rollouts and the real/model data mix (docs/design.md)."""
 
     model_train_freq: int = 250  # E: real steps between model trainings (and rollouts)
     rollout_batch_size: int = 100_000  # F: rollout start states drawn from the real buffer
@@ -69,21 +67,22 @@ class Config:
 
     @property
     def model_based(self) -> bool:
-        return self.algo in MODEL_BASED
+        """Trains a dynamics model and learns from its rollouts (``algorithms.ALGORITHMS``)."""
+        return algorithms.get(self.algo).model_based
 
     @property
     def adapts(self) -> bool:
         """AMPO and its variants adapt the model's features."""
-        return self.algo in ADAPTING
+        return algorithms.get(self.algo).adapts
 
     @property
     def adaptation_phase(self) -> bool:
         """An adaptation phase runs in the epoch: to adapt, or (mbpo, ``adapt.monitor``) to train a
-        critic that only measures the W1 estimate."""
-        return self.adapts or (self.algo == "mbpo" and self.adapt.monitor)
+        critic that only measures the W1 estimate (``algorithms.adaptation_variant``)."""
+        return algorithms.adaptation_variant(self) is not None
 
 
-# PAPER_SETTINGS.md, AMPO table (humanoid from the MBPO table): per-env facts shared by all algorithms.
+# docs/paper_settings.md, AMPO table (humanoid from the MBPO table): per-env facts shared by all algorithms.
 PAPER_ENV = {
     "inverted_pendulum": dict(epoch_length=250, init_steps=300, target_entropy=-0.05, epochs=80),
     "swimmer": dict(epoch_length=1000, init_steps=2000, target_entropy=-1.0, epochs=300),
@@ -120,7 +119,7 @@ PAPER_ADAPT = {
     "halfcheetah": dict(steps=(0, 30, 100, 1000), stop_epoch=30),
     "humanoid": dict(),
 }
-# The MMD variant's own settings in the reference code (PAPER_SETTINGS.md, "MMD variant overrides").
+# The MMD variant's own settings in the reference code (docs/paper_settings.md, "MMD variant overrides").
 PAPER_MMD = {
     "hopper": dict(mbpo=dict(rollout_schedule=(5, 45, 1, 15)), adapt=dict(steps=(1000,), stop_epoch=45)),
     "walker2d": dict(mbpo=dict(rollout_schedule=(20, 150, 1, 1)), adapt=dict(steps=(1000,), stop_epoch=60)),
@@ -283,7 +282,7 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         "loop": {"epoch_length": facts["epoch_length"], "init_steps": facts["init_steps"]},
         "sac": {"target_entropy": facts["target_entropy"]},
     })
-    if algo in MODEL_BASED:
+    if algo in ALGOS and algorithms.get(algo).model_based:
         cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
         cfg = _apply_dict(cfg, {"adapt": PAPER_ADAPT[env]})
         if algo == "ampo-mmd":
@@ -294,7 +293,7 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         cfg = _apply_dict(cfg, PAPER_SAC)
     if preset == "smoke":
         cfg = _apply_dict(cfg, SMOKE)
-        if algo in MODEL_BASED:
+        if algo in ALGOS and algorithms.get(algo).model_based:
             cfg = _apply_dict(cfg, SMOKE_MODEL_BASED)
     cfg = _apply_dict(cfg, {k: v for k, v in top.items() if v is not None})
     valid = field_names(cfg)

@@ -12,7 +12,7 @@ The model is exactly ``decode(params.decoder, features(params.features, x))``. A
 stacked weight arrays ``w: [E, in, out]`` and are evaluated with one batched matmul per layer.
 
 Components follow the optax style: pure functions of pytrees (``init``, ``train``, ``step``), with
-the numbers of DESIGN.md section 5 in ``DynamicsConfig``. ``train`` is jittable with the config as a
+the numbers of docs/design.md ("Dynamics model") in ``DynamicsConfig``. ``train`` is jittable with the config as a
 static argument (``jax.jit(train, static_argnames="config")``); buffer capacity is static, the fill
 level ``size`` is a traced int, so the buffer filling up never recompiles.
 """
@@ -20,13 +20,14 @@ level ``size`` is a traced int, so the buffer filling up never recompiles.
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+
+from ampo_jax import nets
 
 # ----------------------------------------------------------------------------------------------
 # Config, data, state
@@ -35,7 +36,7 @@ from flax import struct
 
 @dataclasses.dataclass(frozen=True)
 class DynamicsConfig:
-    """Every number of the dynamics model (DESIGN.md section 5). Frozen and hashable: a static arg."""
+    """Every number of the dynamics model (docs/design.md). Frozen and hashable: a static arg."""
 
     ensemble_size: int = 7
     num_elites: int = 5
@@ -63,19 +64,6 @@ class DynamicsConfig:
             raise ValueError("weight_decays needs one coefficient per hidden layer plus the output layer")
         if not 0 < self.num_elites <= self.ensemble_size:
             raise ValueError("need 0 < num_elites <= ensemble_size")
-
-
-class Transitions(NamedTuple):
-    """A fixed-capacity buffer of real transitions; only the first ``size`` rows are valid.
-
-    obs: [N, obs_dim], act: [N, act_dim], reward: [N], next_obs: [N, obs_dim]. Any pytree (or
-    mapping) with these four fields is accepted by ``train``; other fields are ignored.
-    """
-
-    obs: jax.Array
-    act: jax.Array
-    reward: jax.Array
-    next_obs: jax.Array
 
 
 class Normalizer(struct.PyTreeNode):
@@ -111,15 +99,11 @@ def _optimizer(config: DynamicsConfig) -> optax.GradientTransformation:
     return optax.adam(config.learning_rate)
 
 
-def init(key: jax.Array, obs_dim: int, act_dim: int, config: DynamicsConfig = DynamicsConfig()) -> ModelState:
+def init(key: jax.Array, obs_dim: int, act_dim: int, config: DynamicsConfig) -> ModelState:
     """Fresh ensemble. Weights ~ truncated normal, std 1 / (2 sqrt(fan_in)), biases 0 (reference code)."""
     E, in_dim, out_dim = config.ensemble_size, obs_dim + act_dim, 1 + obs_dim
     sizes = (in_dim,) + tuple(config.hidden_sizes) + (2 * out_dim,)
-    keys = jax.random.split(key, len(sizes) - 1)
-    layers = []
-    for k, n_in, n_out in zip(keys, sizes[:-1], sizes[1:]):
-        w = jax.random.truncated_normal(k, -2.0, 2.0, (E, n_in, n_out)) / (2.0 * math.sqrt(n_in))
-        layers.append({"w": w, "b": jnp.zeros((E, n_out))})
+    layers = nets.mlp_init(key, sizes, nets.truncated_normal, lead=(E,))
     decoder = dict(layers[-1])
     # dtype given explicitly: a weakly typed leaf would make the first train call compile twice.
     decoder["max_logvar"] = jnp.full((out_dim,), config.init_max_logvar, jnp.float32)
@@ -145,11 +129,7 @@ def features(feature_params, x: jax.Array) -> jax.Array:
     """
     if isinstance(feature_params, ModelParams):
         feature_params = feature_params.features
-    h = x
-    for layer in feature_params:
-        spec = "bi,eio->ebo" if h.ndim == 2 else "ebi,eio->ebo"
-        h = jax.nn.swish(jnp.einsum(spec, h, layer["w"]) + layer["b"][:, None, :])
-    return h
+    return nets.mlp_apply(feature_params, x, jax.nn.swish, final_activation=jax.nn.swish)
 
 
 def soft_bound_logvar(raw: jax.Array, min_logvar: jax.Array, max_logvar: jax.Array) -> jax.Array:
@@ -166,7 +146,7 @@ def decode(decoder_params, h: jax.Array) -> tuple[jax.Array, jax.Array]:
     """
     if isinstance(decoder_params, ModelParams):
         decoder_params = decoder_params.decoder
-    out = jnp.einsum("ebi,eio->ebo", h, decoder_params["w"]) + decoder_params["b"][:, None, :]
+    out = nets.dense(decoder_params, h)
     mean, raw = jnp.split(out, 2, axis=-1)
     return mean, soft_bound_logvar(raw, decoder_params["min_logvar"], decoder_params["max_logvar"])
 
@@ -316,22 +296,23 @@ def shuffle_order(key: jax.Array, num_members: int, capacity: int, n) -> jax.Arr
 
 
 def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows: jax.Array, b, n_train,
-                   config: DynamicsConfig = DynamicsConfig()):
+                   config: DynamicsConfig):
     """One Adam step of all members: member e's minibatch ``b`` is rows ``rows[e, b*bs : (b+1)*bs]`` of
     the standardized inputs ``x [N, in]`` and targets ``y [N, out]``; positions >= ``n_train`` (the
     last, partial minibatch) are masked out. Returns (params, opt_state, nll [E])."""
     bs, N = config.batch_size, x.shape[0]
     p = b * bs + jnp.arange(bs)
     rows_b = rows[:, jnp.minimum(p, N - 1)]  # [E, bs]
-    (_, nll), grads = jax.value_and_grad(model_loss, has_aux=True)(params, x[rows_b], y[rows_b], p < n_train, config)
-    updates, opt_state = _optimizer(config).update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, nll
+    params, opt_state, _, nll = nets.gradient_step(_optimizer(config), model_loss, params, opt_state, x[rows_b],
+                                                   y[rows_b], p < n_train, config)
+    return params, opt_state, nll
 
 
-def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig = DynamicsConfig()):
+def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig):
     """Train on the first ``size`` rows of ``data`` until holdout early stopping (MBPO's procedure).
 
-    data: ``Transitions``-like, capacity N (static). size: int32 scalar, traced or not, 1 <= size <= N
+    data: a ``buffers.Transition`` (or any pytree or mapping with its obs, act, reward and next_obs),
+    capacity N (static). size: int32 scalar, traced or not, 1 <= size <= N
     (clipped into that range; pass it as a ``jnp.int32`` every time, since a Python int and an array
     are different jit signatures).
     1. A random permutation of [0, size) splits holdout (first n_hold = min(floor(ratio*size),

@@ -27,12 +27,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+
+from ampo_jax import nets
+from ampo_jax.buffers import Transition
 
 # ----------------------------------------------------------------------------------------------
 # Config, data, state
@@ -41,7 +44,7 @@ from flax import struct
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """Every number of SAC (DESIGN.md section 5). Frozen and hashable: a static jit argument."""
+    """Every number of SAC (docs/design.md, "SAC"). Frozen and hashable: a static jit argument."""
 
     hidden_sizes: tuple[int, ...] = (256, 256)  # ReLU after each; actor and each critic
     actor_lr: float = 3e-4  # Adam
@@ -64,19 +67,6 @@ class SACConfig:
             raise ValueError("need log_std_min < log_std_max")
 
 
-class Batch(NamedTuple):
-    """A minibatch of transitions. obs [B, obs_dim], act [B, act_dim] (in [-1, 1]), reward [B],
-    next_obs [B, obs_dim], terminated [B] (float or bool; 1 = the MDP ended there. A time-limit
-    truncation is NOT terminal: it is stored with terminated = 0 and its true next_obs, so the
-    target bootstraps through it)."""
-
-    obs: jax.Array
-    act: jax.Array
-    reward: jax.Array
-    next_obs: jax.Array
-    terminated: jax.Array
-
-
 class SACState(struct.PyTreeNode):
     """actor: tuple of {"w": [in, out], "b": [out]} per layer (the last outputs [mean, log_std]).
     critic, target_critic: tuple of {"w": [2, in, out], "b": [2, out]} per layer (twin critics on a
@@ -92,27 +82,13 @@ class SACState(struct.PyTreeNode):
     step: jax.Array
 
 
-def _glorot(key, shape):
-    """Glorot-uniform on the last two axes (Keras' Dense default, as in softlearning); a leading
-    axis (twin critics) gets independent draws."""
-    fan_in, fan_out = shape[-2], shape[-1]
-    lim = math.sqrt(6.0 / (fan_in + fan_out))
-    return jax.random.uniform(key, shape, jnp.float32, -lim, lim)
-
-
-def _mlp_init(key, sizes, lead=()):
-    keys = jax.random.split(key, len(sizes) - 1)
-    return tuple({"w": _glorot(k, lead + (n_in, n_out)), "b": jnp.zeros(lead + (n_out,), jnp.float32)}
-                 for k, n_in, n_out in zip(keys, sizes[:-1], sizes[1:]))
-
-
-def init(key: jax.Array, obs_dim: int, act_dim: int, config: SACConfig = SACConfig()) -> SACState:
+def init(key: jax.Array, obs_dim: int, act_dim: int, config: SACConfig) -> SACState:
     """Fresh SAC state. Weights Glorot-uniform, biases 0; the two critics are drawn independently;
     target critics = a copy of the critics; log_alpha = log(init_alpha)."""
     k_actor, k_critic = jax.random.split(key)
     hidden = tuple(config.hidden_sizes)
-    actor = _mlp_init(k_actor, (obs_dim,) + hidden + (2 * act_dim,))
-    critic = _mlp_init(k_critic, (obs_dim + act_dim,) + hidden + (1,), lead=(2,))
+    actor = nets.mlp_init(k_actor, (obs_dim,) + hidden + (2 * act_dim,), nets.glorot_uniform)
+    critic = nets.mlp_init(k_critic, (obs_dim + act_dim,) + hidden + (1,), nets.glorot_uniform, lead=(2,))
     # dtype explicit: a weakly typed leaf would make the first jitted update compile twice.
     log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
     actor_opt, critic_opt, alpha_opt = _optimizers(config)
@@ -132,26 +108,17 @@ def _optimizers(config: SACConfig):
 # ----------------------------------------------------------------------------------------------
 
 
-def actor_forward(actor_params, obs: jax.Array, config: SACConfig = SACConfig()):
+def actor_forward(actor_params, obs: jax.Array, config: SACConfig):
     """obs [..., obs_dim] -> (mean, log_std), each [..., act_dim], log_std clipped into
     [log_std_min, log_std_max] (a hard clip, as softlearning's GaussianPolicy)."""
-    h = obs
-    for layer in actor_params[:-1]:
-        h = jax.nn.relu(jnp.einsum("...i,io->...o", h, layer["w"]) + layer["b"])
-    out = jnp.einsum("...i,io->...o", h, actor_params[-1]["w"]) + actor_params[-1]["b"]
+    out = nets.mlp_apply(actor_params, obs, jax.nn.relu)
     mean, log_std = jnp.split(out, 2, axis=-1)
     return mean, jnp.clip(log_std, config.log_std_min, config.log_std_max)
 
 
 def critic_apply(critic_params, obs: jax.Array, act: jax.Array) -> jax.Array:
     """Both critics: obs [B, obs_dim], act [B, act_dim] -> Q [2, B] (one batched matmul per layer)."""
-    h = jnp.concatenate([obs, act], axis=-1)
-    for i, layer in enumerate(critic_params):
-        spec = "bi,qio->qbo" if i == 0 else "qbi,qio->qbo"
-        h = jnp.einsum(spec, h, layer["w"]) + layer["b"][:, None, :]
-        if i < len(critic_params) - 1:
-            h = jax.nn.relu(h)
-    return h[..., 0]
+    return nets.mlp_apply(critic_params, jnp.concatenate([obs, act], axis=-1), jax.nn.relu)[..., 0]
 
 
 def tanh_gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
@@ -168,7 +135,7 @@ def tanh_gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) ->
     return jnp.sum(gauss - log_det, axis=-1)
 
 
-def sample_action(actor_params, obs: jax.Array, key: jax.Array, config: SACConfig = SACConfig()):
+def sample_action(actor_params, obs: jax.Array, key: jax.Array, config: SACConfig):
     """Reparametrized sample: u = mean + std * eps, eps = jax.random.normal(key, mean.shape),
     a = tanh(u). obs [..., obs_dim] -> (a [..., act_dim], log pi(a|s) [...])."""
     mean, log_std = actor_forward(actor_params, obs, config)
@@ -176,8 +143,8 @@ def sample_action(actor_params, obs: jax.Array, key: jax.Array, config: SACConfi
     return jnp.tanh(u), tanh_gaussian_log_prob(u, mean, log_std)
 
 
-def act(state_or_actor_params, obs: jax.Array, key: jax.Array | None = None, deterministic: bool = False,
-        config: SACConfig = SACConfig()) -> jax.Array:
+def act(state_or_actor_params, obs: jax.Array, key: jax.Array | None = None, *, deterministic: bool = False,
+        config: SACConfig) -> jax.Array:
     """The policy: obs [..., obs_dim] -> action [..., act_dim] in [-1, 1].
 
     deterministic: tanh(mean) (evaluation; key may be None), else a sample of the tanh-Gaussian.
@@ -201,7 +168,7 @@ def act(state_or_actor_params, obs: jax.Array, key: jax.Array | None = None, det
 
 def critic_target(actor_params, target_critic_params, log_alpha: jax.Array, reward: jax.Array,
                   next_obs: jax.Array, terminated: jax.Array, key: jax.Array,
-                  config: SACConfig = SACConfig()) -> jax.Array:
+                  config: SACConfig) -> jax.Array:
     """Soft TD target (SAC eqs. 2-3 with the twin-critic minimum), gradient-stopped: y [B].
 
     reward [B], next_obs [B, obs_dim], terminated [B] (1 = MDP ended; truncation is 0). a' is drawn
@@ -229,7 +196,7 @@ def critic_loss(critic_params, obs: jax.Array, act: jax.Array, target: jax.Array
 
 
 def actor_loss(actor_params, critic_params, log_alpha: jax.Array, obs: jax.Array, key: jax.Array,
-               config: SACConfig = SACConfig()):
+               config: SACConfig):
     """Policy loss (SAC eq. 9, the reparametrized eq. 7), gradient only into the actor: (loss [], log_pi [B]).
 
     The critics and alpha enter gradient-stopped; ``log_pi`` is returned for ``alpha_loss``.
@@ -261,14 +228,16 @@ def polyak_update(target, online, tau: float):
 # ----------------------------------------------------------------------------------------------
 
 
-def update(state: SACState, batch: Batch, key: jax.Array, config: SACConfig = SACConfig()):
+def update(state: SACState, batch: Transition, key: jax.Array, config: SACConfig):
     """One SAC update (order in the module docstring): critic, actor and temperature steps, all three
     gradients from the pre-update parameters, then the Polyak step toward the new critics.
 
-    batch: ``Batch`` with B rows. Returns (state, metrics) with scalar metrics: q_loss (the summed
+    batch: a ``Transition`` with B rows (obs [B, obs_dim], act [B, act_dim], reward [B], next_obs
+    [B, obs_dim], terminated [B]: 1 only where the MDP ended; a truncation is 0, so the target
+    bootstraps through it). Returns (state, metrics) with scalar metrics: q_loss (the summed
     ``critic_loss``, the minimized objective; the reference's logged ``Q_loss`` is the mean over the
-    two critics, i.e. q_loss / 2), actor_loss, alpha_loss, alpha (after the update), entropy (-mean log pi of the
-    actor step's sample), q_mean (mean of both critics' Q on the batch, before the update).
+    two critics, i.e. q_loss / 2), actor_loss, alpha_loss, alpha (after the update), entropy (-mean
+    log pi of the actor step's sample), q_mean (mean of both critics' Q on the batch, before the update).
     """
     k_target, k_actor = jax.random.split(key)
     actor_opt, critic_opt, alpha_opt = _optimizers(config)
@@ -277,20 +246,16 @@ def update(state: SACState, batch: Batch, key: jax.Array, config: SACConfig = SA
     # 1. critic: y from the current actor, alpha and target critics.
     y = critic_target(state.actor, state.target_critic, state.log_alpha, reward, batch.next_obs,
                       batch.terminated, k_target, config)
-    (q_loss, q), critic_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.critic, batch.obs, batch.act, y)
+    critic, critic_opt_state, q_loss, q = nets.gradient_step(
+        critic_opt, critic_loss, state.critic, state.critic_opt_state, batch.obs, batch.act, y)
     # 2. actor: against the pre-update critics and alpha.
-    (pi_loss, log_pi), actor_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        state.actor, state.critic, state.log_alpha, batch.obs, k_actor, config)
+    actor, actor_opt_state, pi_loss, log_pi = nets.gradient_step(
+        actor_opt, actor_loss, state.actor, state.actor_opt_state, state.critic, state.log_alpha, batch.obs,
+        k_actor, config)
     # 3. temperature: the actor step's log pi, stopped.
-    a_loss, alpha_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_pi, config.target_entropy)
-
-    upd, critic_opt_state = critic_opt.update(critic_grads, state.critic_opt_state, state.critic)
-    critic = optax.apply_updates(state.critic, upd)
-    upd, actor_opt_state = actor_opt.update(actor_grads, state.actor_opt_state, state.actor)
-    actor = optax.apply_updates(state.actor, upd)
-    upd, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state, state.log_alpha)
-    log_alpha = optax.apply_updates(state.log_alpha, upd)
+    log_alpha, alpha_opt_state, a_loss, _ = nets.gradient_step(
+        alpha_opt, lambda la: (alpha_loss(la, log_pi, config.target_entropy), None), state.log_alpha,
+        state.alpha_opt_state)
     # 4. Polyak toward the new critics.
     target_critic = polyak_update(state.target_critic, critic, config.tau)
 
@@ -304,7 +269,32 @@ def update(state: SACState, batch: Batch, key: jax.Array, config: SACConfig = SA
     return new_state, metrics
 
 
-def flops_per_update(obs_dim: int, act_dim: int, config: SACConfig = SACConfig(), batch_size: int | None = None) -> int:
+METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")  # ``update``'s metrics
+
+
+class Agent(NamedTuple):
+    """SAC with its config bound (``make_agent``): the functions the loop composes.
+
+    init(key) -> SACState; act(state, obs [..., obs_dim], key) -> a sample of the policy;
+    act_deterministic(state, obs) -> tanh(mean); update(state, batch, key) -> (state, metrics)."""
+
+    init: Callable
+    act: Callable
+    act_deterministic: Callable
+    update: Callable
+
+
+def make_agent(config: SACConfig, obs_dim: int, act_dim: int) -> Agent:
+    """SAC's component for an env with these dimensions, ``config`` bound once."""
+    return Agent(
+        init=lambda key: init(key, obs_dim, act_dim, config),
+        act=lambda state, obs, key: act(state, obs, key, config=config),
+        act_deterministic=lambda state, obs: act(state, obs, deterministic=True, config=config),
+        update=lambda state, batch, key: update(state, batch, key, config),
+    )
+
+
+def flops_per_update(obs_dim: int, act_dim: int, config: SACConfig, batch_size: int | None = None) -> int:
     """Analytic matmul FLOPs (2 per multiply-add) of one ``update`` on a batch of ``batch_size``
     (default ``config.batch_size``); elementwise work not counted. Hopper at the paper sizes: 0.564
     GFLOP (XLA's cost analysis of the compiled update: 0.572 GFLOP).
