@@ -129,6 +129,8 @@ def _broken_references(rel: Path, *, markdown: bool) -> list[str]:
                 problems.append(f"{where}: {m.group(1).rstrip('.,:;')} ({why})")
         for m in BARE_MD.finditer(line):
             name = m.group(1)
+            if not markdown and line[m.start() - 1:m.start()] in ("'", '"'):
+                continue  # a string literal in code: a file the code makes (tmp_path / "new.md")
             if name not in BASENAMES and name not in OUTPUT_FILES:
                 problems.append(f"{where}: {name} (no file of that name in the repository)")
         for m in SECTION.finditer(line):
