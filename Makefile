@@ -31,7 +31,7 @@ run: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/ampo bench --out runs/bench --overwrite
 
-# Every env built, stepped with random actions and timed at batch 1 and 128 (the README's env table).
+# Every env built, stepped with random actions and timed at batch 1 and 128 (the env table of docs/environments.md).
 env-speed: $(STAMP)
 	$(BIN)/python experiments/env_speed.py --out runs/env_speed
 

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import cli, loop
+from ampo_jax import adaptation, algorithms, cli, loop
 from ampo_jax import config as C
 from ampo_jax import envs
 
@@ -40,7 +40,7 @@ def ampo_run():
 
 def test_adaptation_runs_up_to_the_stop_epoch_and_not_after_in_one_compiled_program(ampo_run):
     cfg, trainer, states, metrics = ampo_run
-    chunks = loop.chunks_per_epoch(cfg)
+    chunks = algorithms.chunks_per_epoch(cfg)
     assert cfg.adapt.stop_epoch == 0 and chunks == 2
     on, off = metrics
     assert on["adapt_steps"] == cfg.adapt.steps[0] * chunks
@@ -63,8 +63,8 @@ def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(am
     cfg, _, states, _ = ampo_run
     program = loop.make_train(cfg, envs.make(cfg.env))
     ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])  # seed 0 after an epoch: both buffers filled
-    window = loop.model_window(cfg, 1)
-    adapted, stats, ok = jax.jit(program.parts["adapt"])(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
+    window = algorithms.model_window(cfg, 1)
+    adapted, stats, ok = jax.jit(program.steps.adapt)(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
     before, after = ts.model.params, adapted.model.params
     assert bool(ok) and float(stats["adapt_steps"]) == 5
     assert _same(after.decoder, before.decoder)  # output layer and both log-variance bounds
@@ -96,7 +96,7 @@ def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
         rows = list(csv.DictReader(f))
     assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
     for r in rows:
-        assert set(loop.ADAPT_METRICS) <= set(r)
+        assert set(adaptation.ADAPT_METRICS) <= set(r)
         assert r["wasserstein"] == "" and r["critic_loss"] == ""  # the MMD variant trains no critic
         if r["epoch"] == "0":
             assert float(r["adapt_steps"]) == 4 and float(r["mmd"]) > -0.01 and float(r["extractor_loss"]) > 0

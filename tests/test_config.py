@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 from ampo_jax import config as C
-from ampo_jax import loop
+from ampo_jax import algorithms
 
 
 def test_paper_preset_takes_the_paper_table_values():
@@ -58,7 +58,7 @@ def test_model_based_presets_follow_the_ampo_and_mbpo_tables():
     # MBPO does not run the swimmer: its preset keeps the AMPO settings
     assert C.resolve("swimmer", "mbpo", "mbpo") == dataclasses.replace(C.resolve("swimmer", "mbpo", "paper"),
                                                                        preset="mbpo")
-    # the model's own numbers are DESIGN.md's, whatever the preset
+    # the model's own numbers (docs/design.md) hold whatever the preset
     assert (hopper.model.ensemble_size, hopper.model.num_elites, hopper.model.hidden_sizes) == (7, 5, (200,) * 4)
     # SAC runs ignore the model tables
     assert C.resolve("hopper", "sac", "paper").loop.updates_per_step == 1
@@ -74,7 +74,7 @@ def test_adaptation_presets_follow_the_ampo_table_and_the_mmd_overrides():
     assert (hopper.adapt.critic_steps, hopper.adapt.gp_weight, hopper.adapt.learning_rate) == (5, 10.0, 1e-4)
     cheetah = C.resolve("halfcheetah", "ampo-nostop", "paper").adapt
     assert cheetah.schedule == (0, 30, 100, 1000) and cheetah.stop_epoch == 30
-    assert [int(loop.schedule_value(cheetah.schedule, e)) for e in (0, 15, 30, 100)] == [100, 550, 1000, 1000]
+    assert [int(algorithms.schedule_value(cheetah.schedule, e)) for e in (0, 15, 30, 100)] == [100, 550, 1000, 1000]
     assert C.resolve("walker2d", "ampo-sw", "paper").adapt.steps == (1000,)
     assert C.resolve("ant", "ampo-adda", "paper").adapt.stop_epoch == 60
     mmd = C.resolve("hopper", "ampo-mmd", "paper")

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import dynamics as dyn
+from ampo_jax.buffers import Transition
 
 OBS, ACT, N = 2, 1, 1024  # pendulum (theta, omega), torque; buffer capacity
 CFG = dyn.DynamicsConfig(hidden_sizes=(32,) * 4, batch_size=64, max_passes=400, history_length=400)
@@ -29,8 +30,8 @@ def pendulum(n, seed=0):
     th2 = th + dt * om2
     r = -(th**2 + 0.1 * om**2 + 0.01 * u**2)
     f = lambda x: jnp.asarray(x, jnp.float32)
-    return dyn.Transitions(obs=f(np.stack([th, om], 1)), act=f(u[:, None]), reward=f(r),
-                           next_obs=f(np.stack([th2, om2], 1)))
+    return Transition(obs=f(np.stack([th, om], 1)), act=f(u[:, None]), reward=f(r),
+                      next_obs=f(np.stack([th2, om2], 1)), terminated=f(np.zeros(n)))
 
 
 def run(state, data, size, seed, config=CFG):
@@ -211,7 +212,7 @@ def noise_buffer(n, seed=0):
     """Targets independent of the inputs: little to learn, so training stops after a few passes."""
     rng = np.random.default_rng(seed)
     f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
-    return dyn.Transitions(obs=f(n, OBS), act=f(n, ACT), reward=f(n), next_obs=f(n, OBS))
+    return Transition(obs=f(n, OBS), act=f(n, ACT), reward=f(n), next_obs=f(n, OBS), terminated=jnp.zeros((n,)))
 
 
 def test_train_jit_compiles_once_across_buffer_sizes():

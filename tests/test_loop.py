@@ -4,13 +4,14 @@ import jax
 import numpy as np
 
 from ampo_jax import config as C
-from ampo_jax import envs, loop
+from ampo_jax import algorithms, envs, loop
 
 
 def test_exploration_stores_true_next_obs_and_terminal_flags():
     cfg = C.resolve("hopper", "sac", "smoke", {"loop.init_steps": "300"})
     env = envs.make("hopper")
-    init, explore, _, _ = loop.make_train(cfg, env)
+    program = loop.make_train(cfg, env)
+    init, explore = program.init, program.explore
     ts = jax.jit(lambda k: explore(init(k)))(jax.random.PRNGKey(0))
     buf = jax.tree.map(np.asarray, ts.buffer.data)
     n = int(ts.buffer.size)
@@ -28,4 +29,4 @@ def test_exploration_stores_true_next_obs_and_terminal_flags():
 
 def test_replay_capacity_is_clipped_to_the_run_length():
     cfg = C.resolve("inverted_pendulum", "sac", "paper")
-    assert loop.replay_capacity(cfg) == 300 + 80 * 250
+    assert algorithms.replay_capacity(cfg) == 300 + 80 * 250

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import buffers, cli, dynamics, loop, run
+from ampo_jax import algorithms, buffers, cli, dynamics, loop, memory, run
 from ampo_jax import config as C
 from ampo_jax import envs
 from ampo_jax.buffers import Transition
@@ -25,23 +25,23 @@ def reference_rollout_length(schedule, epoch):
                                       (10, 50, 1, 20), (20, 300, 1, 25), (0, 10, 7, 2)])
 def test_rollout_schedule_matches_the_formula_everywhere(schedule):
     epochs = np.arange(0, 400)
-    got = np.asarray(jax.jit(jax.vmap(lambda e: loop.schedule_value(schedule, e)))(epochs))
+    got = np.asarray(jax.jit(jax.vmap(lambda e: algorithms.schedule_value(schedule, e)))(epochs))
     np.testing.assert_array_equal(got, [reference_rollout_length(schedule, e) for e in epochs])
 
 
 def test_rollout_schedule_at_its_ends_and_middle():
     hopper = (5, 45, 1, 20)
-    assert [int(loop.schedule_value(hopper, e)) for e in (0, 5, 25, 44, 45, 299)] == [1, 1, 10, 19, 20, 20]
+    assert [int(algorithms.schedule_value(hopper, e)) for e in (0, 5, 25, 44, 45, 299)] == [1, 1, 10, 19, 20, 20]
     cheetah = (1, 30, 1, 5)
-    assert [int(loop.schedule_value(cheetah, e)) for e in (0, 1, 15, 30, 100)] == [1, 1, 2, 5, 5]
+    assert [int(algorithms.schedule_value(cheetah, e)) for e in (0, 1, 15, 30, 100)] == [1, 1, 2, 5, 5]
 
 
 def test_model_buffer_is_sized_for_the_largest_k_and_the_window_for_the_current_one():
     cfg = C.resolve("hopper", "mbpo", "paper")
-    assert loop.model_buffer_capacity(cfg) == 100_000 * 20 * 4  # F * k_max * (1000 / 250) * 1 epoch
-    assert int(loop.model_window(cfg, 3)) == 100_000 * 3 * 4
+    assert algorithms.model_buffer_capacity(cfg) == 100_000 * 20 * 4  # F * k_max * (1000 / 250) * 1 epoch
+    assert int(algorithms.model_window(cfg, 3)) == 100_000 * 3 * 4
     human = C.resolve("humanoid", "mbpo", "paper")
-    assert loop.model_buffer_capacity(human) == 100_000 * 25 * 1 * 5
+    assert algorithms.model_buffer_capacity(human) == 100_000 * 25 * 1 * 5
 
 
 # ---------------------------------------------------------------------------------------------
@@ -63,12 +63,17 @@ def ip():
     return cfg, env, program, ts
 
 
+def rollout(program, ts, k, key):
+    """The model phase's k-step rollout from ts's buffers: (model buffer, stats, ok)."""
+    run_k = lambda ts, key: program.model.rollout(ts.model, ts.agent, ts.buffer, ts.model_buffer, k, key)
+    return jax.jit(run_k)(ts, key)
+
+
 def test_terminated_rollout_samples_never_enter_the_model_buffer(ip):
     cfg, env, program, ts = ip
     k, F = 3, cfg.mbpo.rollout_batch_size
     # an untrained model: large random state changes, so many rollouts end at each step
-    ts, stats, ok = jax.jit(program.parts["rollout"], static_argnums=1)(ts, k, jax.random.PRNGKey(2))
-    mb = ts.model_buffer
+    mb, stats, ok = rollout(program, ts, k, jax.random.PRNGKey(2))
     n = int(mb.size)
     d = jax.tree.map(lambda x: np.asarray(x[:n]), mb.data)
     term = np.asarray(env.termination_fn(d.next_obs))
@@ -92,19 +97,18 @@ def test_non_finite_model_predictions_are_dropped_and_flagged(ip):
     model = ts.model
     w = model.params.decoder["w"].at[:, 0, 1].set(jnp.nan)  # the first state delta of every member
     model = model.replace(params=model.params.replace(decoder=dict(model.params.decoder, w=w)))
-    out, stats, ok = jax.jit(program.parts["rollout"], static_argnums=1)(ts.replace(model=model), 2,
-                                                                         jax.random.PRNGKey(3))
-    assert not bool(ok) and int(out.model_buffer.size) == 0 and int(stats["stored"]) == 0
+    mb, stats, ok = rollout(program, ts.replace(model=model), 2, jax.random.PRNGKey(3))
+    assert not bool(ok) and int(mb.size) == 0 and int(stats["stored"]) == 0
 
 
 def test_the_sac_batch_mixes_real_and_model_data_at_real_ratio(ip):
     cfg, env, program, ts = ip
-    assert loop.real_batch_size(cfg) == 12 and cfg.sac.batch_size == 256  # int(256 * 0.05)
+    assert algorithms.real_batch_size(cfg) == 12 and cfg.sac.batch_size == 256  # int(256 * 0.05)
     n = 3000
     model_data = Transition(obs=jnp.zeros((n, 4)), act=jnp.zeros((n, 1)), reward=-1.0 - jnp.arange(n, dtype=jnp.float32),
                             next_obs=jnp.zeros((n, 4)), terminated=jnp.zeros(n))
     ts = ts.replace(model_buffer=buffers.add(ts.model_buffer, model_data))
-    batch = jax.jit(program.parts["sac_batch"])(ts, 1000, jax.random.PRNGKey(4))
+    batch = jax.jit(program.steps.sac_batch)(ts, 1000, jax.random.PRNGKey(4))
     reward = np.asarray(batch.reward)
     assert reward.shape == (256,)
     np.testing.assert_array_equal(reward[:12], 1.0)  # real
@@ -112,7 +116,7 @@ def test_the_sac_batch_mixes_real_and_model_data_at_real_ratio(ip):
     assert reward[12:].min() >= -n and reward[12:].max() <= -(n - 1000) - 1 + 1e-6  # newest 1000 only
     # an empty pool is filled with real data instead of zeros
     empty = ts.replace(model_buffer=buffers.init(10, jax.tree.map(lambda x: x[0], model_data)))
-    np.testing.assert_array_equal(np.asarray(jax.jit(program.parts["sac_batch"])(empty, 1000, jax.random.PRNGKey(5)).reward), 1.0)
+    np.testing.assert_array_equal(np.asarray(jax.jit(program.steps.sac_batch)(empty, 1000, jax.random.PRNGKey(5)).reward), 1.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -123,7 +127,8 @@ def test_the_sac_batch_mixes_real_and_model_data_at_real_ratio(ip):
 def test_the_epoch_compiles_once_while_k_and_the_fill_levels_change():
     cfg = C.resolve("inverted_pendulum", "mbpo", "smoke", {"mbpo.rollout_schedule": "0,2,1,3"}, seeds=2, epochs=4)
     env = envs.make(cfg.env)
-    init, explore, epoch, _ = loop.make_train(cfg, env)
+    program = loop.make_train(cfg, env)
+    init, explore, epoch = program.init, program.explore, program.epoch
     traces = []
 
     def counted(ts, e):
@@ -164,10 +169,10 @@ def test_smoke_preset_runs_end_to_end_for_two_seeds(tmp_path, capsys):
     assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
     cfg = json.load(open(os.path.join(out, "config.json")))["config"]
     for r in rows:
-        assert float(r["rollout_length"]) == loop.schedule_value(cfg["mbpo"]["rollout_schedule"], int(r["epoch"]))
+        assert float(r["rollout_length"]) == algorithms.schedule_value(cfg["mbpo"]["rollout_schedule"], int(r["epoch"]))
         assert 1 <= float(r["model_passes"]) <= cfg["model"]["max_passes"]
         assert 0 < float(r["model_val_loss"]) < 1 and np.isfinite(float(r["model_train_loss"]))
-        assert 0 < float(r["model_buffer_size"]) <= int(loop.model_window(C.resolve(
+        assert 0 < float(r["model_buffer_size"]) <= int(algorithms.model_window(C.resolve(
             "inverted_pendulum", "mbpo", "smoke"), float(r["rollout_length"])))
         assert 0 <= float(r["rollout_terminal_frac"]) <= 1
         assert np.isfinite(float(r["sac_q_loss"])) and float(r["sac_alpha"]) > 0
@@ -204,5 +209,5 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_before_anything_is_written(t
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "200 seed(s) of mbpo on hopper need" in err and "at most" in err
     assert not os.path.exists(out)
-    est = loop.memory_estimate(C.resolve("hopper", "mbpo", "paper"), envs.make("hopper"))
+    est = memory.estimate(C.resolve("hopper", "mbpo", "paper"), envs.make("hopper"))
     assert est["model_buffer"] == 100_000 * 20 * 4 * (11 + 3 + 1 + 11 + 1) * 4 + 8  # float32 rows, ptr, size

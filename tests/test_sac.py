@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import sac
+from ampo_jax.buffers import Transition
 
 OBS, ACT, B = 3, 2, 64
 CFG = sac.SACConfig(hidden_sizes=(32, 32), batch_size=B)
@@ -31,7 +32,7 @@ def random_batch(seed, n=B, obs_dim=OBS, act_dim=ACT, terminated=None):
     rng = np.random.default_rng(seed)
     f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
     term = (rng.uniform(size=n) < 0.2) if terminated is None else np.broadcast_to(terminated, (n,))
-    return sac.Batch(obs=f(n, obs_dim), act=jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32),
+    return Transition(obs=f(n, obs_dim), act=jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32),
                      reward=f(n), next_obs=f(n, obs_dim), terminated=jnp.asarray(term, jnp.float32))
 
 
@@ -162,14 +163,14 @@ def test_actor_loss_and_alpha_loss_equations(state0):
 
 def test_act_shapes_bounds_and_deterministic_is_tanh_mean(state0):
     obs = jnp.asarray(np.random.default_rng(6).normal(size=(4, 7, OBS)) * 5, jnp.float32)
-    a = sac.act(state0, obs, jax.random.PRNGKey(0), deterministic=False)
+    a = sac.act(state0, obs, jax.random.PRNGKey(0), deterministic=False, config=CFG)
     chex.assert_shape(a, (4, 7, ACT))
     assert float(jnp.abs(a).max()) <= 1.0
-    det = sac.act(state0.actor, obs, None, deterministic=True)
-    mean, _ = sac.actor_forward(state0.actor, obs)
+    det = sac.act(state0.actor, obs, None, deterministic=True, config=CFG)
+    mean, _ = sac.actor_forward(state0.actor, obs, CFG)
     np.testing.assert_allclose(np.asarray(det), np.tanh(np.asarray(mean)), rtol=1e-6)
     # A traced `deterministic` selects between the two.
-    f = jax.jit(lambda d: sac.act(state0, obs, jax.random.PRNGKey(0), d))
+    f = jax.jit(lambda d: sac.act(state0, obs, jax.random.PRNGKey(0), deterministic=d, config=CFG))
     np.testing.assert_allclose(np.asarray(f(True)), np.asarray(det), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(f(False)), np.asarray(a), rtol=1e-6, atol=1e-6)
 
@@ -286,11 +287,11 @@ def test_learns_one_step_bandit_optimum(seed=0):
     q_losses = []
     for i in range(1500):
         a = rng.uniform(-1.0, 1.0, (B, ACT)).astype(np.float32)  # uniform replay data
-        batch = sac.Batch(obs=obs, act=a, reward=-np.sum(np.square(a - 0.5), -1), next_obs=obs,
+        batch = Transition(obs=obs, act=a, reward=-np.sum(np.square(a - 0.5), -1), next_obs=obs,
                           terminated=np.ones(B, np.float32))
         state, m = UPDATE(state, batch, jax.random.PRNGKey(1000 + i), config=CFG)
         q_losses.append(m["q_loss"])
-    a_det = np.asarray(sac.act(state, jnp.ones((OBS,)), None, deterministic=True))
+    a_det = np.asarray(sac.act(state, jnp.ones((OBS,)), None, deterministic=True, config=CFG))
     assert np.all(np.abs(a_det - 0.5) < 0.1), a_det
     q_losses = np.asarray(jax.device_get(q_losses))
     q_first, q_last = q_losses[:10].mean(), q_losses[-10:].mean()

@@ -20,7 +20,7 @@ level ``size`` is a traced int, so the buffer filling up never recompiles.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -232,7 +232,7 @@ def _gather_members(params: ModelParams, idx: jax.Array) -> ModelParams:
 _HOLDOUT_BLOCK = 500  # holdout rows evaluated per block
 
 
-def _holdout_mse(params, xh, yh, n_hold):
+def holdout_mse(params: ModelParams, xh: jax.Array, yh: jax.Array, n_hold) -> jax.Array:
     """Per-member MSE of the mean prediction over the first ``n_hold`` holdout rows and all target
     dims: [E]. The rows go through in blocks, looping over ceil(n_hold / block) of them (a traced
     count), so a small holdout costs little even though the holdout arrays are sized for the largest."""
@@ -308,6 +308,83 @@ def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, r
     return params, opt_state, nll
 
 
+class TrainingData(NamedTuple):
+    """One training's data, prepared once (``prepare``): standardized inputs ``x [N, in]`` and targets
+    ``y [N, D]`` of every buffer row (rows >= size zeroed), each member's bootstrap rows
+    ``train_rows [E, N]`` (the first ``n_train`` are its sample), the holdout ``xh [H, in]``,
+    ``yh [H, D]`` (the first ``n_hold`` rows are used), the refit normalizer and the counts."""
+
+    x: jax.Array
+    y: jax.Array
+    train_rows: jax.Array
+    xh: jax.Array
+    yh: jax.Array
+    normalizer: Normalizer
+    n_train: jax.Array
+    n_hold: jax.Array
+
+
+def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
+    """Steps 1-3 of ``train``: the holdout split, the normalizer refit on the training inputs and each
+    member's bootstrap. ``data``, ``size`` as in ``train``; ``key`` is ``train``'s first split key pair."""
+    E = config.ensemble_size
+    obs, act = _field(data, "obs"), _field(data, "act")
+    reward, next_obs = _field(data, "reward"), _field(data, "next_obs")
+    N = obs.shape[0]
+    H = min(config.max_holdout, N)  # static holdout slots; the first n_hold are used
+    size = jnp.clip(jnp.asarray(size, jnp.int32), 1, N)
+    n_hold = jnp.minimum(jnp.floor(size.astype(jnp.float32) * config.holdout_ratio).astype(jnp.int32),
+                         config.max_holdout)
+    n_hold = jnp.minimum(n_hold, size - 1)  # keep at least one training row
+    n_train = size - n_hold
+    k_perm, k_boot = key
+
+    # 1. split: valid rows first in random order (rows >= size get key 2 > any uniform draw).
+    ar = jnp.arange(N)
+    valid = ar < size
+    perm = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (N,)), 2.0))
+    rank = jnp.zeros((N,), jnp.int32).at[perm].set(ar.astype(jnp.int32))  # position of row i in perm
+    is_train = valid & (rank >= n_hold)
+
+    # 2. normalizer on training inputs; garbage rows are zeroed before they touch arithmetic.
+    x_raw = jnp.where(valid[:, None], model_inputs(obs, act), 0.0)
+    y_all = jnp.where(valid[:, None], model_targets(obs, reward, next_obs), 0.0)
+    w = is_train[:, None].astype(x_raw.dtype)
+    mean = jnp.sum(x_raw * w, axis=0) / n_train
+    std = jnp.sqrt(jnp.sum(jnp.square(x_raw - mean) * w, axis=0) / n_train)
+    std = jnp.where(std < config.input_std_floor, 1.0, std)
+    normalizer = Normalizer(mean=mean, std=std)
+    x_all = jnp.where(valid[:, None], normalize(normalizer, x_raw), 0.0)
+    hold_rows = perm[:H]
+
+    # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
+    train_rows = perm[n_hold + bootstrap_indices(k_boot, E, N, n_train)]  # [E, N], all valid rows
+    return TrainingData(x=x_all, y=y_all, train_rows=train_rows, xh=x_all[hold_rows], yh=y_all[hold_rows],
+                        normalizer=normalizer, n_train=n_train, n_hold=n_hold)
+
+
+def num_minibatches(d: TrainingData, config: DynamicsConfig) -> jax.Array:
+    """Adam steps per pass: ceil(n_train / batch)."""
+    return (d.n_train + config.batch_size - 1) // config.batch_size
+
+
+def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, config: DynamicsConfig):
+    """One pass (step 4 of ``train``): every member walks a fresh shuffle of its bootstrap in
+    minibatches. Returns (params, opt_state, mean minibatch NLL [E])."""
+    E, N = config.ensemble_size, d.x.shape[0]
+    order = shuffle_order(key, E, N, d.n_train)  # only the first n_train entries are used
+    rows = jnp.take_along_axis(d.train_rows, order, axis=-1)
+    num_batches = num_minibatches(d, config)
+
+    def step(b, carry):
+        params, opt_state, nll_sum, rows = carry
+        params, opt_state, nll = minibatch_step(params, opt_state, d.x, d.y, rows, b, d.n_train, config)
+        return params, opt_state, nll_sum + nll, rows
+
+    params, opt_state, nll_sum, _ = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, jnp.zeros((E,)), rows))
+    return params, opt_state, nll_sum / num_batches
+
+
 def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig):
     """Train on the first ``size`` rows of ``data`` until holdout early stopping (MBPO's procedure).
 
@@ -332,56 +409,16 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
     train_nll [E] (mean over the last pass), holdout_mse [E], elites [K], elite_holdout_mse
     (mean over elites), and holdout_mse_history [history_length, E] if configured (NaN after the end).
     """
-    E, K, bs = config.ensemble_size, config.num_elites, config.batch_size
+    E, K = config.ensemble_size, config.num_elites
     if state.params.decoder["w"].shape[0] != E or state.elites.shape[0] != K:
         raise ValueError("state was not initialized with this config (ensemble_size / num_elites)")
-    obs, act = _field(data, "obs"), _field(data, "act")
-    reward, next_obs = _field(data, "reward"), _field(data, "next_obs")
-    N = obs.shape[0]
-    H = min(config.max_holdout, N)  # static holdout slots; the first n_hold are used
-    size = jnp.clip(jnp.asarray(size, jnp.int32), 1, N)
-    n_hold = jnp.minimum(jnp.floor(size.astype(jnp.float32) * config.holdout_ratio).astype(jnp.int32),
-                         config.max_holdout)
-    n_hold = jnp.minimum(n_hold, size - 1)  # keep at least one training row
-    n_train = size - n_hold
     k_perm, k_boot, k_loop = jax.random.split(key, 3)
-
-    # 1. split: valid rows first in random order (rows >= size get key 2 > any uniform draw).
-    ar = jnp.arange(N)
-    valid = ar < size
-    perm = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (N,)), 2.0))
-    rank = jnp.zeros((N,), jnp.int32).at[perm].set(ar.astype(jnp.int32))  # position of row i in perm
-    is_train = valid & (rank >= n_hold)
-
-    # 2. normalizer on training inputs; garbage rows are zeroed before they touch arithmetic.
-    x_raw = jnp.where(valid[:, None], model_inputs(obs, act), 0.0)
-    y_all = jnp.where(valid[:, None], model_targets(obs, reward, next_obs), 0.0)
-    w = is_train[:, None].astype(x_raw.dtype)
-    mean = jnp.sum(x_raw * w, axis=0) / n_train
-    std = jnp.sqrt(jnp.sum(jnp.square(x_raw - mean) * w, axis=0) / n_train)
-    std = jnp.where(std < config.input_std_floor, 1.0, std)
-    normalizer = Normalizer(mean=mean, std=std)
-    x_all = jnp.where(valid[:, None], normalize(normalizer, x_raw), 0.0)
-    hold_rows = perm[:H]
-    xh, yh = x_all[hold_rows], y_all[hold_rows]
-
-    # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
-    train_rows = perm[n_hold + bootstrap_indices(k_boot, E, N, n_train)]  # [E, N], all valid rows
-    num_batches = (n_train + bs - 1) // bs
-
-    def step(b, carry):
-        params, opt_state, nll_sum, rows = carry
-        params, opt_state, nll = minibatch_step(params, opt_state, x_all, y_all, rows, b, n_train, config)
-        return params, opt_state, nll_sum + nll, rows
+    d = prepare(data, size, (k_perm, k_boot), config)
 
     def one_pass(c):
         key, k_shuf = jax.random.split(c["key"])
-        # 4. fresh shuffle of each member's bootstrap (only its first n_train entries are used).
-        order = shuffle_order(k_shuf, E, N, n_train)
-        rows = jnp.take_along_axis(train_rows, order, axis=-1)
-        params, opt_state, nll_sum, _ = jax.lax.fori_loop(
-            0, num_batches, step, (c["params"], c["opt_state"], jnp.zeros((E,)), rows))
-        mse = _holdout_mse(params, xh, yh, n_hold)
+        params, opt_state, train_nll = train_pass(c["params"], c["opt_state"], d, k_shuf, config)
+        mse = holdout_mse(params, d.xh, d.yh, d.n_hold)
         improved = mse < (1.0 - config.improvement_threshold) * c["ref_mse"]
         better = mse < c["best_mse"]
         out = dict(
@@ -391,7 +428,7 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
             ref_mse=jnp.where(improved, mse, c["ref_mse"]),
             since=jnp.where(jnp.any(improved), 0, c["since"] + 1),
             passes=c["passes"] + 1,
-            train_nll=nll_sum / num_batches,
+            train_nll=train_nll,
         )
         if config.history_length > 0:
             out["history"] = c["history"].at[c["passes"]].set(mse, mode="drop")
@@ -408,22 +445,25 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
     )
     if config.history_length > 0:
         carry["history"] = jnp.full((config.history_length, E), jnp.nan)
-    c = jax.lax.while_loop(keep_going, one_pass, carry)
+    return _finish(jax.lax.while_loop(keep_going, one_pass, carry), d, config)
 
-    # 5. each member's best weights (a member that never had a finite holdout MSE keeps its warm-start
-    # weights); the shared log-variance bounds in best_params are the last pass's.
+
+def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
+    """Step 5 of ``train``: each member's best weights (a member that never had a finite holdout MSE
+    keeps its warm-start weights; the shared log-variance bounds in best_params are the last pass's),
+    the elites, the metrics."""
     params = c["best_params"]
-    holdout_mse = _holdout_mse(params, xh, yh, n_hold)
-    elites = jnp.argsort(holdout_mse)[:K].astype(jnp.int32)
+    mse = holdout_mse(params, d.xh, d.yh, d.n_hold)
+    elites = jnp.argsort(mse)[:config.num_elites].astype(jnp.int32)
     metrics = dict(
-        passes=c["passes"], grad_steps=c["passes"] * num_batches,
-        stopped_early=c["since"] > config.patience, n_train=n_train, n_holdout=n_hold,
-        train_nll=c["train_nll"], holdout_mse=holdout_mse, elites=elites,
-        elite_holdout_mse=jnp.mean(holdout_mse[elites]),
+        passes=c["passes"], grad_steps=c["passes"] * num_minibatches(d, config),
+        stopped_early=c["since"] > config.patience, n_train=d.n_train, n_holdout=d.n_hold,
+        train_nll=c["train_nll"], holdout_mse=mse, elites=elites,
+        elite_holdout_mse=jnp.mean(mse[elites]),
     )
     if config.history_length > 0:
         metrics["holdout_mse_history"] = c["history"]
-    new_state = ModelState(params=params, opt_state=c["opt_state"], normalizer=normalizer, elites=elites)
+    new_state = ModelState(params=params, opt_state=c["opt_state"], normalizer=d.normalizer, elites=elites)
     return new_state, metrics
 
 

@@ -111,15 +111,13 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
     (epoch index, real steps done in the epoch, PHASE_MODEL or PHASE_SAC); a model-free epoch (one
     chunk, no model phase) has none. It reads no training state, but its presence can change how XLA
     fuses the epoch and so the float rounding (``run.train``)."""
-    lc, sc = config.loop, config.sac
+    lc = config.loop
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
-    agent = sac.make_agent(sc, obs_dim, act_dim)
+    agent = sac.make_agent(config.sac, obs_dim, act_dim)
     model = model_phase.make_model_phase(config, env, agent) if algorithms.get(config.algo).model_based else None
     variant = algorithms.adaptation_variant(config)
     adapter = adaptation.make_adaptation(config.adapt, variant) if variant is not None else None
     evaluate = evaluation.make_evaluate(env, agent.act_deterministic, lc.eval_episodes, lc.eval_max_steps)
-    n_real = algorithms.real_batch_size(config)
-    n_model = sc.batch_size - n_real
 
     def init(key: jax.Array) -> TrainState:
         key, env_key, agent_key, model_key = jax.random.split(key, 4)
@@ -134,6 +132,32 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
             ts = ts.replace(adapt=adapter.init(jax.random.fold_in(model_key, 1), ts.model.params))
         return ts
 
+    env_step, explore = _make_env_steps(env, lc.init_steps)
+    sac_batch, sac_updates = _make_sac_steps(config, agent, model)
+    adapt = _make_adapt_step(config, model, adapter) if adapter is not None else None
+
+    def real_step(window, carry, _):
+        """One real env step with the stochastic policy, then G3 SAC updates; sums the metrics."""
+        ts, sums = carry
+        key, k_act, k_update = jax.random.split(ts.key, 3)
+        action = agent.act(ts.agent, ts.env_state.obs, k_act)
+        ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
+        agent_state, m = sac_updates(ts, window, k_update)
+        sums = dict(sums, sac=sums["sac"] + m, episodes=sums["episodes"] + done,
+                    train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
+                    env_ok=sums["env_ok"] & env_ok, sac_ok=sums["sac_ok"] & jnp.all(jnp.isfinite(m)))
+        return (ts.replace(agent=agent_state), sums), None
+
+    steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt)
+    epoch = _make_epoch(config, model, adapt, evaluate, real_step, progress)
+    return Program(init=init, explore=explore, epoch=epoch, steps=steps, agent=agent, model=model,
+                   adaptation=adapter, evaluate=evaluate)
+
+
+def _make_env_steps(env: MjxEnv, init_steps: int):
+    """(env_step, explore): one real step that stores its transition, and the initial exploration."""
+    act_dim = env.spec.act_dim
+
     def env_step(ts: TrainState, action: jax.Array):
         """Step the real env, store the transition (true next obs, terminal flag only)."""
         es = env.step(ts.env_state, action)
@@ -146,12 +170,22 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         return ts, done, ret, finite((es.next_obs, es.reward))
 
     def explore(ts: TrainState) -> TrainState:
+        """``init_steps`` uniform random actions in [-1, 1], stored."""
+
         def body(ts, _):
             key, k = jax.random.split(ts.key)
             action = jax.random.uniform(k, (act_dim,), minval=-1.0, maxval=1.0)
             return env_step(ts.replace(key=key), action)[0], None
 
-        return jax.lax.scan(body, ts, None, lc.init_steps)[0] if lc.init_steps else ts
+        return jax.lax.scan(body, ts, None, init_steps)[0] if init_steps else ts
+
+    return env_step, explore
+
+
+def _make_sac_steps(config: Config, agent: sac.Agent, model: Optional[model_phase.ModelPhase]):
+    """(sac_batch, sac_updates): the mixed minibatch and the G3 updates after a real step."""
+    n_real = algorithms.real_batch_size(config)
+    n_model = config.sac.batch_size - n_real
 
     def sac_batch(ts: TrainState, window, key) -> Transition:
         """A SAC minibatch: ``n_real`` real transitions, then ``n_model`` from the model pool."""
@@ -171,9 +205,13 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
             agent_state, m = agent.update(agent_state, sac_batch(ts, window, k_sample), k_update)
             return agent_state, jnp.stack([m[name] for name in SAC_METRICS])
 
-        agent_state, m = jax.lax.scan(body, ts.agent, jax.random.split(key, lc.updates_per_step))
+        agent_state, m = jax.lax.scan(body, ts.agent, jax.random.split(key, config.loop.updates_per_step))
         return agent_state, m.mean(axis=0)
 
+    return sac_batch, sac_updates
+
+
+def _make_adapt_step(config: Config, model: model_phase.ModelPhase, adapter: adaptation.Adaptation):
     def adapt(ts: TrainState, steps, window, key):
         """G2 = ``steps`` adaptation iterations on per-member minibatches of real inputs and of the
         model pool's inputs (``ModelPhase.input_samplers``); the adapted extractor becomes the model's
@@ -183,35 +221,21 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         new_model = ts.model.replace(params=ts.model.params.replace(features=features))
         return ts.replace(model=new_model, adapt=state), stats, finite((features, state.critic))
 
-    def adaptation_switch(ts: TrainState, active, steps, window, key):
-        """The adaptation phase if ``active`` (unbatched: a real branch under the seed vmap), else
-        nothing, with NaN metrics and zero steps."""
-
-        def off(ts):
-            stats = {name: jnp.full((), jnp.nan) for name in ADAPT_METRICS}
-            return ts, dict(stats, adapt_steps=jnp.zeros(())), jnp.asarray(True)
-
-        return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
-
-    def real_step(window, carry, _):
-        ts, sums = carry
-        key, k_act, k_update = jax.random.split(ts.key, 3)
-        action = agent.act(ts.agent, ts.env_state.obs, k_act)
-        ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
-        agent_state, m = sac_updates(ts, window, k_update)
-        sums = dict(sums, sac=sums["sac"] + m, episodes=sums["episodes"] + done,
-                    train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
-                    env_ok=sums["env_ok"] & env_ok, sac_ok=sums["sac_ok"] & jnp.all(jnp.isfinite(m)))
-        return (ts.replace(agent=agent_state), sums), None
-
-    steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates,
-                  adapt=adapt if adapter is not None else None)
-    epoch = _make_epoch(config, model, adapter, evaluate, real_step, adaptation_switch, progress)
-    return Program(init=init, explore=explore, epoch=epoch, steps=steps, agent=agent, model=model,
-                   adaptation=adapter, evaluate=evaluate)
+    return adapt
 
 
-def _make_epoch(config: Config, model, adapter, evaluate, real_step, adaptation_switch, progress):
+def _adaptation_switch(adapt: Callable, ts: TrainState, active, steps, window, key):
+    """The adaptation phase if ``active`` (unbatched: a real branch under the seed vmap), else
+    nothing, with NaN metrics and zero steps."""
+
+    def off(ts):
+        stats = {name: jnp.full((), jnp.nan) for name in ADAPT_METRICS}
+        return ts, dict(stats, adapt_steps=jnp.zeros(())), jnp.asarray(True)
+
+    return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
+
+
+def _make_epoch(config: Config, model, adapt, evaluate, real_step, progress):
     """The epoch program: chunks of (model phase, adaptation phase, E real steps), then evaluation."""
     n_chunks = algorithms.chunks_per_epoch(config)
     chunk_len = config.loop.epoch_length // n_chunks
@@ -239,10 +263,11 @@ def _make_epoch(config: Config, model, adapter, evaluate, real_step, adaptation_
                 ts = ts.replace(model_buffer=mbuf)
                 stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
                 sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
-            if adapter is not None:
+            if adapt is not None:
                 trained = ts.model.params.features  # the model the rollouts used
                 # its own key stream: mbpo's monitoring critic leaves the training trajectory unchanged
-                ts, adapt_stats, adapt_ok = adaptation_switch(ts, active, g2, window, jax.random.fold_in(k_roll, 1))
+                ts, adapt_stats, adapt_ok = _adaptation_switch(adapt, ts, active, g2, window,
+                                                               jax.random.fold_in(k_roll, 1))
                 stats.update({f"adapt_{n}": v for n, v in adapt_stats.items()})
                 sums = dict(sums, adapt_ok=sums["adapt_ok"] & adapt_ok)
             report(epoch_index, c * chunk_len, PHASE_SAC)
@@ -252,7 +277,7 @@ def _make_epoch(config: Config, model, adapter, evaluate, real_step, adaptation_
         zero, yes = jnp.zeros(()), jnp.asarray(True)
         sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
                     sac_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
-        trained = ts.model.params.features if adapter is not None else None
+        trained = ts.model.params.features if adapt is not None else None
         (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), jnp.arange(n_chunks))
         key, eval_key = jax.random.split(ts.key)
         returns = evaluate(ts.agent, eval_key)
@@ -260,11 +285,11 @@ def _make_epoch(config: Config, model, adapter, evaluate, real_step, adaptation_
         if model is not None:
             # the compounding error of the model as the epoch's last training left it, before any
             # adaptation: the one whose rollouts SAC learned from, comparable with MBPO's
-            trained_model = ts.model if adapter is None else ts.model.replace(
+            trained_model = ts.model if adapt is None else ts.model.replace(
                 params=ts.model.params.replace(features=trained))
             metrics.update(_model_metrics(chunk_stats, k, ts.model_buffer, window),
                            compounding_error=model.compounding_error(trained_model, ts.buffer))
-        if adapter is not None:
+        if adapt is not None:
             # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
             metrics.update({name: chunk_stats[f"adapt_{name}"][-1] for name in ADAPT_METRICS})
             metrics["adapt_steps"] = jnp.sum(chunk_stats["adapt_adapt_steps"])

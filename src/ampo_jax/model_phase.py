@@ -18,6 +18,7 @@ the rollouts):
 
 from __future__ import annotations
 
+import functools
 from typing import Callable, NamedTuple
 
 import jax
@@ -45,7 +46,11 @@ class RolloutCarry(NamedTuple):
 
 
 class ModelPhase(NamedTuple):
-    """The model phase's functions (``make_model_phase``); signatures in their docstrings."""
+    """The model phase's functions with config, env and agent bound (``make_model_phase``):
+    train(model, real, rows, key); rollout(model, agent_state, real, model_buffer, k, key);
+    rollout_start(real, model_buffer, key); rollout_step(model, agent_state, carry);
+    sample_pool(real, model_buffer, window, k_model, k_fill, n);
+    input_samplers(model, real, model_buffer, window, batch); compounding_error(model, real)."""
 
     train: Callable
     rollout: Callable
@@ -62,99 +67,111 @@ def finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def train(config: Config, model: dynamics.ModelState, real: BufferState, rows, key):
+    """Model training on the real buffer's first ``rows`` transitions until early stopping (warm
+    start). -> (model, stats {train_loss (elites' mean NLL), val_loss, passes}, ok)."""
+    model, m = dynamics.train(model, real.data, rows, key, config.model)
+    stats = dict(train_loss=jnp.mean(m["train_nll"][m["elites"]]), val_loss=m["elite_holdout_mse"],
+                 passes=m["passes"].astype(jnp.float32))
+    return model, stats, finite((stats["train_loss"], stats["val_loss"], model.params))
+
+
+def rollout_start(config: Config, real: BufferState, model_buffer: BufferState, key) -> RolloutCarry:
+    """F start states drawn uniformly from the real buffer, all alive, zero counts."""
+    F = config.mbpo.rollout_batch_size
+    k_start, key = jax.random.split(key)
+    start = jax.random.randint(k_start, (F,), 0, jnp.maximum(real.size, 1))
+    zero = jnp.zeros((), jnp.int32)
+    return RolloutCarry(real.data.obs[start], jnp.ones((F,), bool), model_buffer, key, zero, zero, zero)
+
+
+def rollout_step(env: MjxEnv, agent: Agent, model: dynamics.ModelState, agent_state, c: RolloutCarry) -> RolloutCarry:
+    """One model step of all F samples: the stochastic policy acts, each sample goes through one
+    random elite, live samples are stored, terminated ones dropped."""
+    key, k_act, k_model = jax.random.split(c.key, 3)
+    act = agent.act(agent_state, c.obs, k_act)
+    next_obs, reward = dynamics.step(model, c.obs, act, k_model)
+    ok = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
+    term = env.termination_fn(next_obs)
+    keep = c.alive & ok
+    buffer = buffers.add_masked(
+        c.buffer, Transition(obs=c.obs, act=act, reward=reward, next_obs=next_obs,
+                             terminated=term.astype(jnp.float32)), keep)
+    alive = keep & ~term
+    return RolloutCarry(
+        obs=jnp.where(alive[:, None], next_obs, c.obs), alive=alive, buffer=buffer, key=key,
+        stored=c.stored + jnp.sum(keep), terminal=c.terminal + jnp.sum(keep & term),
+        bad=c.bad + jnp.sum(c.alive & ~ok))
+
+
+def rollout(config: Config, env: MjxEnv, agent: Agent, model, agent_state, real: BufferState,
+            model_buffer: BufferState, k, key):
+    """k-step branched rollouts of the stochastic policy in the model from F real start states.
+
+    Each step stores the transitions of the samples still alive, with ``terminated`` from the
+    env's termination function on the predicted next state (MBPO stores a terminal transition,
+    so that the critic learns that the episode ends there), and then drops the terminated
+    samples: a sample that has terminated never enters the buffer again. A sample whose
+    prediction is not finite is dropped too, and counted (the NaN guard's ``rollout`` phase).
+    -> (model buffer, stats {stored, terminal}, ok).
+    """
+    c = jax.lax.fori_loop(0, k, lambda i, c: rollout_step(env, agent, model, agent_state, c),
+                          rollout_start(config, real, model_buffer, key))
+    stats = dict(stored=c.stored.astype(jnp.float32), terminal=c.terminal.astype(jnp.float32))
+    return c.buffer, stats, c.bad == 0
+
+
+def sample_pool(real: BufferState, model_buffer: BufferState, window, k_model, k_fill, n: int):
+    """n transitions from the model pool (the newest ``window`` rollout samples); an empty pool
+    (every rollout ended at once) is replaced by real data rather than sampled as zeros."""
+    simulated = buffers.sample_recent(model_buffer, k_model, n, window)
+    fill = buffers.sample(real, k_fill, n)
+    empty = buffers.recent_size(model_buffer, window) == 0
+    return jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated)
+
+
+def input_samplers(config: Config, model, real: BufferState, model_buffer: BufferState, window, batch: int):
+    """(sample_real, sample_sim): ``key -> [E, batch, in]`` standardized model inputs per member,
+    from the real buffer and from the model pool (``sample_pool``) respectively."""
+    E = config.model.ensemble_size
+
+    def inputs(b):
+        x = dynamics.normalize(model.normalizer, dynamics.model_inputs(b.obs, b.act))
+        return x.reshape(E, batch, -1)
+
+    def sample_real(k):
+        return inputs(buffers.sample(real, k, E * batch))
+
+    def sample_sim(k):
+        return inputs(sample_pool(real, model_buffer, window, *jax.random.split(k), E * batch))
+
+    return sample_real, sample_sim
+
+
+def compounding_error(config: Config, model, real: BufferState):
+    """AMPO's h-step compounding error (``dynamics.compounding_error``) on the last epoch's real
+    data: the mean over ``compounding_windows`` evenly spaced h-step windows that lie within one
+    episode (NaN if none does)."""
+    h, W, buf = config.mbpo.compounding_horizon, config.mbpo.compounding_windows, real
+    span = jnp.minimum(buf.size, config.loop.epoch_length)
+    first = buf.ptr - span  # the oldest transition of the span, as an unwrapped index
+    offsets = (jnp.arange(W) * jnp.maximum(span - h, 0)) // max(W - 1, 1)
+    idx = (first + offsets[:, None] + jnp.arange(h)) % buf.capacity  # [W, h]
+    d = buf.data
+    obs_traj = jnp.concatenate([d.obs[idx[:, :1]], d.next_obs[idx]], axis=1)  # [W, h + 1]
+    chained = jnp.all(d.obs[idx[:, 1:]] == d.next_obs[idx[:, :-1]], axis=(1, 2))
+    valid = chained & (jnp.sum(d.terminated[idx[:, :-1]], axis=1) == 0) & (span >= h)
+    err = dynamics.compounding_error(model, obs_traj, d.act[idx], h)  # [W]
+    count = jnp.sum(valid)
+    return jnp.where(count > 0, jnp.sum(jnp.where(valid, err, 0.0)) / jnp.maximum(count, 1), jnp.nan)
+
+
 def make_model_phase(config: Config, env: MjxEnv, agent: Agent) -> ModelPhase:
-    dc, mc = config.model, config.mbpo
-    F = mc.rollout_batch_size
-
-    def train(model: dynamics.ModelState, real: BufferState, rows, key):
-        """Model training on the real buffer's first ``rows`` transitions until early stopping (warm
-        start). -> (model, stats {train_loss (elites' mean NLL), val_loss, passes}, ok)."""
-        model, m = dynamics.train(model, real.data, rows, key, dc)
-        stats = dict(train_loss=jnp.mean(m["train_nll"][m["elites"]]), val_loss=m["elite_holdout_mse"],
-                     passes=m["passes"].astype(jnp.float32))
-        return model, stats, finite((stats["train_loss"], stats["val_loss"], model.params))
-
-    def rollout_start(real: BufferState, model_buffer: BufferState, key) -> RolloutCarry:
-        """F start states drawn uniformly from the real buffer, all alive, zero counts."""
-        k_start, key = jax.random.split(key)
-        start = jax.random.randint(k_start, (F,), 0, jnp.maximum(real.size, 1))
-        zero = jnp.zeros((), jnp.int32)
-        return RolloutCarry(real.data.obs[start], jnp.ones((F,), bool), model_buffer, key, zero, zero, zero)
-
-    def rollout_step(model: dynamics.ModelState, agent_state, c: RolloutCarry) -> RolloutCarry:
-        """One model step of all F samples: the stochastic policy acts, each sample goes through one
-        random elite, live samples are stored, terminated ones dropped."""
-        key, k_act, k_model = jax.random.split(c.key, 3)
-        act = agent.act(agent_state, c.obs, k_act)
-        next_obs, reward = dynamics.step(model, c.obs, act, k_model)
-        ok = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(reward)
-        term = env.termination_fn(next_obs)
-        keep = c.alive & ok
-        buffer = buffers.add_masked(
-            c.buffer, Transition(obs=c.obs, act=act, reward=reward, next_obs=next_obs,
-                                 terminated=term.astype(jnp.float32)), keep)
-        alive = keep & ~term
-        return RolloutCarry(
-            obs=jnp.where(alive[:, None], next_obs, c.obs), alive=alive, buffer=buffer, key=key,
-            stored=c.stored + jnp.sum(keep), terminal=c.terminal + jnp.sum(keep & term),
-            bad=c.bad + jnp.sum(c.alive & ~ok))
-
-    def rollout(model, agent_state, real: BufferState, model_buffer: BufferState, k, key):
-        """k-step branched rollouts of the stochastic policy in the model from F real start states.
-
-        Each step stores the transitions of the samples still alive, with ``terminated`` from the
-        env's termination function on the predicted next state (MBPO stores a terminal transition,
-        so that the critic learns that the episode ends there), and then drops the terminated
-        samples: a sample that has terminated never enters the buffer again. A sample whose
-        prediction is not finite is dropped too, and counted (the NaN guard's ``rollout`` phase).
-        -> (model buffer, stats {stored, terminal}, ok).
-        """
-        c = jax.lax.fori_loop(0, k, lambda i, c: rollout_step(model, agent_state, c),
-                              rollout_start(real, model_buffer, key))
-        stats = dict(stored=c.stored.astype(jnp.float32), terminal=c.terminal.astype(jnp.float32))
-        return c.buffer, stats, c.bad == 0
-
-    def sample_pool(real: BufferState, model_buffer: BufferState, window, k_model, k_fill, n: int):
-        """n transitions from the model pool (the newest ``window`` rollout samples); an empty pool
-        (every rollout ended at once) is replaced by real data rather than sampled as zeros."""
-        simulated = buffers.sample_recent(model_buffer, k_model, n, window)
-        fill = buffers.sample(real, k_fill, n)
-        empty = buffers.recent_size(model_buffer, window) == 0
-        return jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated)
-
-    def input_samplers(model, real: BufferState, model_buffer: BufferState, window, batch: int):
-        """(sample_real, sample_sim): ``key -> [E, batch, in]`` standardized model inputs per member,
-        from the real buffer and from the model pool (``sample_pool``) respectively."""
-        E = dc.ensemble_size
-
-        def inputs(b):
-            x = dynamics.normalize(model.normalizer, dynamics.model_inputs(b.obs, b.act))
-            return x.reshape(E, batch, -1)
-
-        def sample_real(k):
-            return inputs(buffers.sample(real, k, E * batch))
-
-        def sample_sim(k):
-            return inputs(sample_pool(real, model_buffer, window, *jax.random.split(k), E * batch))
-
-        return sample_real, sample_sim
-
-    def compounding_error(model, real: BufferState):
-        """AMPO's h-step compounding error (``dynamics.compounding_error``) on the last epoch's real
-        data: the mean over ``compounding_windows`` evenly spaced h-step windows that lie within one
-        episode (NaN if none does)."""
-        h, W, buf = mc.compounding_horizon, mc.compounding_windows, real
-        span = jnp.minimum(buf.size, config.loop.epoch_length)
-        first = buf.ptr - span  # the oldest transition of the span, as an unwrapped index
-        offsets = (jnp.arange(W) * jnp.maximum(span - h, 0)) // max(W - 1, 1)
-        idx = (first + offsets[:, None] + jnp.arange(h)) % buf.capacity  # [W, h]
-        d = buf.data
-        obs_traj = jnp.concatenate([d.obs[idx[:, :1]], d.next_obs[idx]], axis=1)  # [W, h + 1]
-        chained = jnp.all(d.obs[idx[:, 1:]] == d.next_obs[idx[:, :-1]], axis=(1, 2))
-        valid = chained & (jnp.sum(d.terminated[idx[:, :-1]], axis=1) == 0) & (span >= h)
-        err = dynamics.compounding_error(model, obs_traj, d.act[idx], h)  # [W]
-        count = jnp.sum(valid)
-        return jnp.where(count > 0, jnp.sum(jnp.where(valid, err, 0.0)) / jnp.maximum(count, 1), jnp.nan)
-
-    return ModelPhase(train=train, rollout=rollout, rollout_start=rollout_start, rollout_step=rollout_step,
-                      sample_pool=sample_pool, input_samplers=input_samplers, compounding_error=compounding_error)
+    """The model phase with ``config``, the env (its termination function) and the agent (its
+    stochastic policy) bound; the functions' remaining arguments are those after these."""
+    bind = functools.partial
+    return ModelPhase(
+        train=bind(train, config), rollout=bind(rollout, config, env, agent),
+        rollout_start=bind(rollout_start, config), rollout_step=bind(rollout_step, env, agent),
+        sample_pool=sample_pool, input_samplers=bind(input_samplers, config),
+        compounding_error=bind(compounding_error, config))
