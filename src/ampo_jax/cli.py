@@ -27,7 +27,7 @@ def _set_keys_help() -> str:
     lines = ["--set keys (defaults shown before the preset and env tables apply):"]
     for name in config_lib.field_names(cfg):
         if name not in ("env", "algo", "preset"):
-            lines.append(f"  {name} = {config_lib._get(cfg, name)!r}")
+            lines.append(f"  {name} = {config_lib.get_field(cfg, name)!r}")
     for alias, targets in config_lib.ALIASES.items():
         lines.append(f"  {alias} sets {', '.join(targets)}")
     return "\n".join(lines)

@@ -191,7 +191,8 @@ def _parse(key: str, text: str, current: Any) -> Any:
         raise ConfigError(f"--set {key}={text}: expected {shown}, got {text!r}") from None
 
 
-def _get(cfg: Any, dotted: str) -> Any:
+def get_field(cfg: Any, dotted: str) -> Any:
+    """The value of a dotted field name (``"sac.actor_lr"``) of a config."""
     for part in dotted.split("."):
         cfg = getattr(cfg, part)
     return cfg
@@ -230,13 +231,13 @@ def validate(cfg: Config) -> None:
     positive = ["seeds", "epochs", "loop.epoch_length", "loop.updates_per_step", "loop.eval_episodes",
                 "loop.eval_max_steps", "loop.replay_capacity", "sac.batch_size"]
     for name in positive:
-        if _get(cfg, name) < 1:
-            raise ConfigError(f"{name} must be a positive integer, got {_get(cfg, name)}")
+        if get_field(cfg, name) < 1:
+            raise ConfigError(f"{name} must be a positive integer, got {get_field(cfg, name)}")
     if cfg.loop.init_steps < 0:
         raise ConfigError(f"loop.init_steps must be >= 0, got {cfg.loop.init_steps}")
     for name in ("sac.actor_lr", "sac.critic_lr", "sac.alpha_lr", "sac.tau"):
-        if not _get(cfg, name) > 0:
-            raise ConfigError(f"{name} must be > 0, got {_get(cfg, name)}")
+        if not get_field(cfg, name) > 0:
+            raise ConfigError(f"{name} must be > 0, got {get_field(cfg, name)}")
     if not 0 <= cfg.sac.gamma <= 1:
         raise ConfigError(f"sac.gamma must be in [0, 1], got {cfg.sac.gamma}")
     if not cfg.sac.hidden_sizes or min(cfg.sac.hidden_sizes) < 1:
@@ -250,8 +251,8 @@ def _validate_model_based(cfg: Config) -> None:
     for name in ("mbpo.model_train_freq", "mbpo.rollout_batch_size", "mbpo.retain_epochs",
                  "mbpo.compounding_horizon", "mbpo.compounding_windows", "model.batch_size",
                  "model.max_passes"):
-        if _get(cfg, name) < 1:
-            raise ConfigError(f"{name} must be a positive integer, got {_get(cfg, name)}")
+        if get_field(cfg, name) < 1:
+            raise ConfigError(f"{name} must be a positive integer, got {get_field(cfg, name)}")
     if cfg.loop.epoch_length % m.model_train_freq:
         raise ConfigError(f"loop.epoch_length ({cfg.loop.epoch_length}) must be a multiple of "
                           f"mbpo.model_train_freq ({m.model_train_freq})")
@@ -307,7 +308,7 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
             if target in ("env", "algo", "preset"):
                 raise ConfigError(f"--set {key}: use --{key} instead")
             try:
-                cfg = _set(cfg, target, _parse(key, text, _get(cfg, target)))
+                cfg = _set(cfg, target, _parse(key, text, get_field(cfg, target)))
             except ConfigError:
                 raise
             except ValueError as err:  # a component config's own consistency check
