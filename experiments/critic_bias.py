@@ -25,16 +25,14 @@ Usage: python experiments/critic_bias.py RUN [RUN ...] [--seed 0] [--span 1000] 
 from __future__ import annotations
 
 import argparse
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ampo_jax import checkpoint, dynamics, envs, sac
+from ampo_jax import checkpoint, dynamics, envs, rundir, sac
 from ampo_jax import config as config_lib
 from ampo_jax.loop import Trainer
-from ampo_jax.run import _run_meta
 
 
 def episode_returns(reward, terminated, chained, gamma):
@@ -82,7 +80,7 @@ def min_q(critic_params, obs, act):
 
 
 def load_seed(run_dir: str, seed: int):
-    cfg = config_lib.from_dict(_run_meta(run_dir)["config"])
+    cfg = config_lib.from_dict(rundir.read_config(run_dir)["config"])
     if not 0 <= seed < cfg.seeds:
         raise SystemExit(f"critic_bias: --seed {seed} is not in this run's seeds 0..{cfg.seeds - 1}")
     env = envs.make(cfg.env)
@@ -179,8 +177,7 @@ def main():
     results = [analyse(r, args.seed, args.span, args.age_bins, args.episodes) for r in args.runs]
     print("\n".join(report(r) for r in results))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=1)
+        rundir.write_json(args.out, results)
 
 
 if __name__ == "__main__":

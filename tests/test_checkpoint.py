@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from ampo_jax import checkpoint, cli, config, envs, loop, run
+from ampo_jax import checkpoint, cli, config, envs, loop, run, rundir
 
 # AMPO carries the most state (model, both buffers, critic and its optimizers); epoch 0 adapts and
 # the later ones do not, so a resume crosses the adaptation switch.
@@ -47,8 +47,8 @@ def uninterrupted(tmp_path_factory):
 
 
 def test_uninterrupted_run_leaves_one_checkpoint_of_the_last_epoch(uninterrupted):
-    assert os.listdir(os.path.join(uninterrupted, checkpoint.CHECKPOINT_DIR)) == ["4"]
-    summary = run.read_summary(uninterrupted)
+    assert os.listdir(os.path.join(uninterrupted, rundir.CHECKPOINT_DIR)) == ["4"]
+    summary = rundir.read_summary(uninterrupted)
     assert summary["complete"] and summary["epochs_done"] == 4 and summary["sessions"] == 1
     assert len(text(uninterrupted).splitlines()) == 1 + 4 * 2
     assert len(text(uninterrupted, "times.csv").splitlines()) == 1 + 4
@@ -72,10 +72,10 @@ def test_resume_after_a_crash_between_epochs_equals_the_uninterrupted_run(uninte
     with pytest.raises(Crash):
         run.train(CFG, out, log=crash_after("epoch 2/4"))  # epoch 2's rows are written, its checkpoint is not
     assert len(text(out).splitlines()) == 1 + 2 * 2
-    assert os.listdir(os.path.join(out, checkpoint.CHECKPOINT_DIR)) == ["1"]
+    assert os.listdir(os.path.join(out, rundir.CHECKPOINT_DIR)) == ["1"]
     run.train(CFG, out, resume=True, log=lambda line: None)
     assert text(out) == text(uninterrupted)
-    summary = run.read_summary(out)
+    summary = rundir.read_summary(out)
     assert summary["complete"] and summary["sessions"] == 2
     assert [int(r.split(",")[0]) for r in text(out, "times.csv").splitlines()[1:]] == [0, 1, 2, 3]
 
@@ -102,9 +102,9 @@ def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted
     finally:
         signal.signal(signal.SIGINT, handler)
     assert sent == [False, False]  # both epochs' programs were still running when the host waited
-    assert sorted(os.listdir(os.path.join(out, checkpoint.CHECKPOINT_DIR))) == ["2"]
+    assert sorted(os.listdir(os.path.join(out, rundir.CHECKPOINT_DIR))) == ["2"]
     assert len(text(out).splitlines()) == 1 + 2 * 2
-    summary = run.read_summary(out)
+    summary = rundir.read_summary(out)
     assert not summary["complete"] and "--resume" in summary["stopped"]
     monkeypatch.undo()
     assert cli.main(["train", "--resume", "--out", out]) == 0  # alone: config.json says the rest

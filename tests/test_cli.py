@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from ampo_jax import cli, run
+from ampo_jax import cli, rundir
 
 SMOKE = ["train", "--env", "inverted_pendulum", "--preset", "smoke", "--epochs", "2"]
 
@@ -47,7 +47,7 @@ def test_smoke_run_writes_the_run_directory(two_seed_run):
     assert {"python", "jax", "jaxlib", "flax", "mujoco"} <= set(meta["versions"])
     assert meta["device"]["platform"] == "cpu"
     rows = read_metrics(two_seed_run)
-    assert list(rows[0]) == list(run.METRIC_COLUMNS)
+    assert list(rows[0]) == list(rundir.METRIC_COLUMNS)
     assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
     init, length = meta["config"]["loop"]["init_steps"], meta["config"]["loop"]["epoch_length"]
     for r in rows:

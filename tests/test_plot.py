@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from ampo_jax import plot
+from ampo_jax import plot, rundir
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 BASE_COLUMNS = ["seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std",
@@ -162,7 +162,7 @@ def test_curve_is_mean_and_std_over_pooled_seeds_at_each_env_step(tmp_path):
 
 def test_empty_cells_are_nan_and_left_out_of_the_curve(tmp_path):
     run_dir = write_run(tmp_path / "a", "hopper", "ampo")
-    metrics = plot.read_metrics(run_dir)
+    metrics = rundir.read_metrics(run_dir)
     assert np.isnan(metrics["wasserstein"][metrics["epoch"] > ADAPT_STOP_EPOCH]).all()
     assert np.isfinite(metrics["wasserstein"][metrics["epoch"] <= ADAPT_STOP_EPOCH]).all()
     x, mean, _ = plot.curve([plot.load_run(run_dir)], "wasserstein")

@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from ampo_jax import cli, run, sweep
+from ampo_jax import cli, run, rundir, sweep
 
 SWEEP = """
 description = "two SAC cells"
@@ -130,7 +130,7 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
     assert cli.main(["sweep", path, "--out", out]) == 0
     cells = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]
     for name in cells:
-        assert run.read_summary(os.path.join(out, name))["complete"]
+        assert rundir.read_summary(os.path.join(out, name))["complete"]
     summary = read_rows(os.path.join(out, "summary.csv"))
     assert [r["cell"] for r in summary] == cells
     for r in summary:  # the summary equals the cell's own metrics, by hand

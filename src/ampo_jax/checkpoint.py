@@ -25,7 +25,7 @@ from typing import Any, Optional
 import jax
 import jax.numpy as jnp
 
-CHECKPOINT_DIR = "checkpoints"
+from ampo_jax import rundir
 
 
 class CheckpointError(ValueError):
@@ -92,7 +92,7 @@ class Checkpointer:
         import orbax.checkpoint as ocp
 
         self._ocp = ocp
-        self.directory = os.path.join(os.path.abspath(run_dir), CHECKPOINT_DIR)
+        self.directory = os.path.join(os.path.abspath(run_dir), rundir.CHECKPOINT_DIR)
         self.manager = ocp.CheckpointManager(
             self.directory, item_names=("state", "meta"),
             options=ocp.CheckpointManagerOptions(max_to_keep=1, enable_async_checkpointing=False,

@@ -14,12 +14,9 @@ the seeds of all runs sharing env and label pooled. The figures, each written on
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import itertools
-import json
 import os
-import tempfile
 from typing import Callable, Iterable, Optional
 
 import matplotlib
@@ -28,6 +25,8 @@ matplotlib.use("Agg")  # files only, never a window: runs on headless machines
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
+
+from ampo_jax import algorithms, rundir  # noqa: E402
 
 ENV_ORDER = ("inverted_pendulum", "swimmer", "hopper", "walker2d", "ant", "halfcheetah", "humanoid")
 MAIN_COLORS = {"ampo": "tab:red", "mbpo": "tab:blue", "sac": "tab:green"}
@@ -57,54 +56,25 @@ class Run:
 
     @property
     def model_based(self) -> bool:
-        return self.algo != "sac"
-
-
-def read_csv(path: str) -> dict[str, np.ndarray]:
-    """A numeric CSV as column -> float array; an empty cell (a value that does not exist in that
-    epoch) or a missing one (a row cut short while the run writes it) is NaN, never zero."""
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-    try:
-        return {c: np.array([float(r[c]) if r[c] not in (None, "") else np.nan for r in rows])
-                for c in reader.fieldnames or ()}
-    except ValueError as e:
-        raise PlotError(f"{path}: expected numbers in every cell ({e})") from None
-
-
-def read_metrics(run_dir: str) -> dict[str, np.ndarray]:
-    """``metrics.csv`` of a run folder: column -> [rows], one row per seed per epoch."""
-    return read_csv(os.path.join(run_dir, "metrics.csv"))
-
-
-def read_times(run_dir: str) -> Optional[dict[str, np.ndarray]]:
-    """``times.csv`` of a run folder (column -> [epochs]), or None where the run has none (old runs)."""
-    path = os.path.join(run_dir, "times.csv")
-    if not os.path.isfile(path):
-        return None
-    times = read_csv(path)
-    return times if "epoch_time_s" in times else None
+        return algorithms.get(self.algo).model_based
 
 
 def load_run(run_dir: str) -> Run:
     """Read a run folder; its label is the sweep's label for its cell, else its algorithm."""
-    path = os.path.join(run_dir, "config.json")
+    path = os.path.join(run_dir, rundir.CONFIG)
     try:
-        with open(path) as f:
-            saved = json.load(f)
+        saved = rundir.read_json(path)
         cfg = saved["config"]
         env, algo = cfg["env"], cfg["algo"]
     except (ValueError, KeyError, TypeError) as e:
         raise PlotError(f"{path}: expected JSON with config.env and config.algo ({e!r})") from None
     label = (saved.get("sweep") or {}).get("label") or algo
     monitor = algo == "mbpo" and bool((cfg.get("adapt") or {}).get("monitor", False))
-    return Run(run_dir, env, algo, label, read_metrics(run_dir), read_times(run_dir), monitor)
-
-
-def is_run_dir(path: str) -> bool:
-    """A run folder is one with a config.json (its metrics.csv may not be there yet)."""
-    return os.path.isfile(os.path.join(path, "config.json"))
+    try:
+        metrics, times = rundir.read_metrics(run_dir), rundir.read_times(run_dir)
+    except rundir.RunDirError as e:
+        raise PlotError(str(e)) from None
+    return Run(run_dir, env, algo, label, metrics, times, monitor)
 
 
 def run_dirs(path: str, log: Callable[[str], None] = print) -> list[str]:
@@ -112,12 +82,12 @@ def run_dirs(path: str, log: Callable[[str], None] = print) -> list[str]:
     sweep folder; the other subfolders are skipped with a log line)."""
     if not os.path.isdir(path):
         raise PlotError(f"{path}: no such folder (expected a run folder or a sweep folder of run folders)")
-    if is_run_dir(path):
+    if rundir.is_run_dir(path):
         return [path]
     subdirs = sorted(os.path.join(path, d) for d in os.listdir(path) if os.path.isdir(os.path.join(path, d)))
-    found = [d for d in subdirs if is_run_dir(d)]
+    found = [d for d in subdirs if rundir.is_run_dir(d)]
     if not found:
-        what = "an empty sweep folder" if os.path.isfile(os.path.join(path, "plan.json")) else "no config.json"
+        what = "an empty sweep folder" if os.path.isfile(os.path.join(path, rundir.PLAN)) else "no config.json"
         raise PlotError(f"{path}: {what}; expected a run folder (config.json, metrics.csv) or a sweep folder "
                         "of run folders")
     for d in subdirs:
@@ -131,7 +101,7 @@ def load_runs(paths: Iterable[str], log: Callable[[str], None] = print) -> list[
     started yet) are skipped with a log line."""
     runs = []
     for d in (d for p in paths for d in run_dirs(p, log)):
-        if not os.path.isfile(os.path.join(d, "metrics.csv")):
+        if not rundir.has_metrics(d):
             log(f"skipped {d}: no metrics.csv yet")
             continue
         run = load_run(d)
@@ -353,15 +323,10 @@ FIGURES = (
 
 
 def save(fig, path: str) -> str:
-    """Write a figure as PNG to a temporary name beside ``path``, then rename: never a half file."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", prefix=".", suffix=".png.tmp")
+    """Write a figure as PNG to ``<path>.tmp``, then rename it over ``path``: never a half file."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png", dpi=DPI)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+        with rundir.atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=DPI)
     finally:
         plt.close(fig)
     return path

@@ -1,9 +1,9 @@
 """A training run on the host: compile once, call the epoch program, write the run directory.
 
-Run directory contract (DESIGN.md section 6):
+Run directory contract (docs/usage.md, "The run folder"; its files, columns, writers and readers: ``rundir``):
   config.json   the fully resolved config, versions of python/jax/jaxlib/flax/optax/mujoco, device,
                 the command, and for a sweep cell its name and label (``sweep``)
-  metrics.csv   one row per seed per epoch (columns ``metric_columns``), flushed every epoch: a pure
+  metrics.csv   one row per seed per epoch (columns ``rundir.metric_columns``), flushed every epoch: a pure
                 function of the config and the code, so a resumed run's equals an uninterrupted one's
   times.csv     one row per epoch: its wall-clock seconds and the run's wall time so far
   tb/           TensorBoard event files: each metric per seed (``name/seed_S``) and its seed mean
@@ -19,7 +19,6 @@ A SIGINT stops the run after the epoch in progress, checkpointed; ``train(resume
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -37,28 +36,9 @@ import numpy as np
 from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax import loop
-from ampo_jax.loop import ADAPT_METRICS, MODEL_METRICS, PHASES, SAC_METRICS, Trainer
-
-METRIC_COLUMNS = (
-    "seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
-    "train_episodes", *(f"sac_{m}" for m in SAC_METRICS),
-)
-_HOST_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total")
-# times.csv: wall-clock per epoch, apart from metrics.csv, which is a pure function of config and code
-TIME_COLUMNS = ("epoch", "env_steps", "epoch_time_s", "wall_time_s")
-
-
-def metric_columns(cfg: config_lib.Config) -> tuple:
-    """The columns of ``metrics.csv``: the SAC ones, then the model's for model-based algorithms.
-    A value that does not exist in an epoch (no training episode ended, no h-step window of real
-    data within one episode) is an empty cell."""
-    extra = (MODEL_METRICS if cfg.model_based else ()) + (ADAPT_METRICS if cfg.adaptation_phase else ())
-    return METRIC_COLUMNS + extra
-
-
-class RunDirError(ValueError):
-    """The output folder cannot be used; one line for the user."""
+from ampo_jax import loop, memory, rundir
+from ampo_jax.loop import Trainer
+from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
 
 
 class MemoryLimitError(ValueError):
@@ -69,32 +49,29 @@ class NonFiniteError(RuntimeError):
     """A seed's loss, parameters or observations went non-finite; one line for the user."""
 
 
-def _mib(n: float) -> str:
-    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
-
-
 def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print) -> dict:
     """Print what the buffers and state take per seed and for all seeds; refuse a run that cannot fit
     (over 90% of the device's memory, or of the host's available memory on CPU)."""
-    est = loop.memory_estimate(cfg, env)
+    est = memory.estimate(cfg, env)
     total = est["total"] * cfg.seeds
-    limit, what = loop.available_memory()
-    model = f", model buffer {_mib(est['model_buffer'])}" if cfg.model_based else ""
-    log(f"memory per seed: real buffer {_mib(est['real_buffer'])}{model}, all state {_mib(est['state'])} + "
-        f"working {_mib(est['working'])}; {cfg.seeds} seed(s): {_mib(total)} of {_mib(limit)} {what}")
+    limit, what = memory.available()
+    mib = rundir.format_bytes
+    model = f", model buffer {mib(est['model_buffer'])}" if cfg.model_based else ""
+    log(f"memory per seed: real buffer {mib(est['real_buffer'])}{model}, all state {mib(est['state'])} + "
+        f"working {mib(est['working'])}; {cfg.seeds} seed(s): {mib(total)} of {mib(limit)} {what}")
     if total > 0.9 * limit:
         per_seed = est["total"]
         fits = max(0, int(0.9 * limit // per_seed))
         raise MemoryLimitError(
-            f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {_mib(total)} ({_mib(per_seed)} per seed) "
-            f"but only {_mib(limit)} of {what} is there; at most {fits} seed(s) fit (smaller buffers: "
+            f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {mib(total)} ({mib(per_seed)} per seed) "
+            f"but only {mib(limit)} of {what} is there; at most {fits} seed(s) fit (smaller buffers: "
             f"--set mbpo.rollout_batch_size=..., loop.replay_capacity=...)")
     return dict(est, seeds_total=total, limit=limit)
 
 
 def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optional[str]:
     """None if every seed's epoch is finite, else one line naming the first bad seed and its phases."""
-    bad = {cfg.seed + i: [p for p in PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0] for i in range(cfg.seeds)}
+    bad = {cfg.seed + i: [p for p in rundir.PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0] for i in range(cfg.seeds)}
     bad = {seed: phases for seed, phases in bad.items() if phases}
     if not bad:
         return None
@@ -103,23 +80,6 @@ def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optio
     kept = f"epochs 0-{epoch - 1}" if epoch else "no epochs"
     return (f"non-finite values in seed {seed}{also}, phase {'/'.join(phases)}, epoch {epoch}: stopped; "
             f"that epoch is not written, metrics.csv holds {kept}")
-
-
-def _cell(value: float):
-    """A metrics.csv cell: the value, or empty where it does not exist (NaN)."""
-    return value if math.isfinite(value) else ""
-
-
-def check_out_dir(path: str, overwrite: bool) -> None:
-    """Refuse a non-empty folder unless ``overwrite``; never delete a folder that is not a run."""
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise RunDirError(f"--out {path!r} exists and is not a directory")
-    if os.path.isdir(path) and os.listdir(path):
-        if not overwrite:
-            raise RunDirError(f"--out {path!r} exists and is not empty; pass --overwrite to replace it")
-        if not os.path.exists(os.path.join(path, "config.json")):
-            raise RunDirError(f"--out {path!r} is not empty and holds no config.json: not replacing a "
-                              "folder that is not an ampo run")
 
 
 def versions() -> dict:
@@ -139,13 +99,6 @@ def device_info() -> dict:
     d = jax.devices()[0]
     return {"platform": d.platform, "device_kind": d.device_kind, "count": jax.device_count(),
             "host": platform.node(), "cpu_count": os.cpu_count()}
-
-
-def _fmt_time(seconds: float) -> str:
-    seconds = int(round(seconds))
-    h, rem = divmod(seconds, 3600)
-    m, s = divmod(rem, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
 class Interrupted(RuntimeError):
@@ -207,7 +160,8 @@ class _Progress:
         epoch_eta = (now - self.epoch_start) * (1 - done) / done if done > 0 else math.nan
         later = self.epoch_s * (epochs - epoch - 1)
         eta = "" if math.isnan(epoch_eta) else (
-            f" | epoch ETA {_fmt_time(epoch_eta)}" + ("" if math.isnan(later) else f", run ETA {_fmt_time(epoch_eta + later)}"))
+            f" | epoch ETA {rundir.format_duration(epoch_eta)}"
+            + ("" if math.isnan(later) else f", run ETA {rundir.format_duration(epoch_eta + later)}"))
         self.log(f"  epoch {epoch + 1}/{epochs}: {what} | env steps {epoch * length + steps_done}{eta}")
 
 
@@ -217,43 +171,14 @@ def wants_progress(choice: str, cfg: config_lib.Config) -> bool:
     return choice == "on" or (choice == "auto" and cfg.preset != "smoke")
 
 
-def _write_rows(path: str, columns, rows) -> None:
-    """Replace ``path`` by a CSV of ``rows`` in one rename (resuming rewrites the rows kept so far)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
-        out = csv.DictWriter(f, fieldnames=columns)
-        out.writeheader()
-        out.writerows(rows)
-    os.replace(tmp, path)
-
-
-def _run_meta(out_dir: str) -> dict:
-    path = os.path.join(out_dir, "config.json")
-    if not os.path.isfile(path):
-        raise RunDirError(f"--out {out_dir!r} holds no ampo run to resume (no config.json)")
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except ValueError as err:
-        raise RunDirError(f"{path}: not valid JSON ({err})") from None
-
-
 def load_run_config(out_dir: str) -> config_lib.Config:
     """The resolved config a run folder was started with (``config.json``)."""
     try:
-        return config_lib.from_dict(_run_meta(out_dir)["config"])
+        return config_lib.from_dict(rundir.read_config(out_dir)["config"])
     except (ValueError, KeyError, TypeError) as err:
         if isinstance(err, RunDirError):
             raise
         raise RunDirError(f"{out_dir}/config.json: not a config this version of ampo_jax can resume ({err})") from None
-
-
-def read_summary(out_dir: str) -> Optional[dict]:
-    path = os.path.join(out_dir, "summary.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
 
 
 def check_resumable(cfg: config_lib.Config, out_dir: str) -> None:
@@ -284,151 +209,208 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
         raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {checkpoint_every}")
     if resume:
         check_resumable(cfg, out_dir)
-        progress = bool(_run_meta(out_dir).get("progress", progress))
-        summary = read_summary(out_dir)
+        progress = bool(rundir.read_config(out_dir).get("progress", progress))
+        summary = rundir.read_summary(out_dir)
         if summary and summary.get("complete"):
             log(f"{out_dir}: the run is already complete ({cfg.epochs} epochs); nothing to resume")
             return []
     else:
-        check_out_dir(out_dir, overwrite)
+        rundir.check_out_dir(out_dir, overwrite)
     env = envs.make(cfg.env)
-    memory = check_memory(cfg, env, log)
+    mem = check_memory(cfg, env, log)
     if not resume:
-        if os.path.isdir(out_dir) and overwrite:
-            shutil.rmtree(out_dir)
-        os.makedirs(out_dir, exist_ok=True)
-        meta = {"config": config_lib.to_dict(cfg), "versions": versions(), "device": device_info(),
-                "command": command or sys.argv, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                "progress": progress}
-        with open(os.path.join(out_dir, "config.json"), "w") as f:
-            json.dump(dict(meta, sweep=sweep) if sweep else meta, f, indent=1)
+        _start_run_dir(cfg, out_dir, overwrite, command, sweep, progress)
+    session = _Session(cfg, env, out_dir, _Progress(cfg, log, progress_every_s), progress, log)
+    session.begin(resume)
+    if not session.restored and checkpoint_every:
+        session.save(0)
+    stopped = _run_epochs(session, checkpoint_every, resume)
+    session.ckpt.close()
+    return _finish(session, mem, stopped)
 
+
+def _start_run_dir(cfg: config_lib.Config, out_dir: str, overwrite: bool, command: Optional[list],
+                   sweep: Optional[dict], progress: bool) -> None:
+    """A fresh run folder (the old one removed with ``overwrite``) holding its config.json."""
+    if os.path.isdir(out_dir) and overwrite:
+        shutil.rmtree(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    meta = {"config": config_lib.to_dict(cfg), "versions": versions(), "device": device_info(),
+            "command": command or sys.argv, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            "progress": progress}
+    rundir.write_json(os.path.join(out_dir, rundir.CONFIG), dict(meta, sweep=sweep) if sweep else meta)
+
+
+class _Session:
+    """One session of a run (its start, or a resume): the compiled epoch program, the checkpointer,
+    the training state of all seeds, the rows and times so far, and the clocks carried over from
+    the sessions before it (in the checkpoint)."""
+
+    def __init__(self, cfg: config_lib.Config, env, out_dir: str, live: _Progress, progress: bool,
+                 log: Callable[[str], None]):
+        self.cfg, self.out_dir, self.live, self.log = cfg, out_dir, live, log
+        self.trainer = Trainer(cfg, env, live if progress else None)
+        self.ckpt = checkpoint.Checkpointer(out_dir)
+        self.ident = checkpoint.identity(config_lib.to_dict(cfg))
+        self.t_start = time.perf_counter()
+        self.restored = False
+
+    def begin(self, resume: bool) -> None:
+        """The state from the newest checkpoint (``resume``) or the initial exploration, then the
+        epoch program compiled for it."""
+        cfg, lc = self.cfg, self.cfg.loop
+        self.log(f"{cfg.algo} on {cfg.env}: {cfg.seeds} seed(s) from seed {cfg.seed}, {cfg.epochs} epochs x "
+                 f"{lc.epoch_length} steps after {lc.init_steps} exploration steps ({cfg.preset} preset)")
+        latest = self.ckpt.latest() if resume else None
+        if latest is not None:
+            self._restore(latest)
+        else:
+            if resume:
+                self.log(f"{self.out_dir} has no checkpoint yet: starting the run from the beginning")
+            self._start()
+        t_compile = time.perf_counter()
+        self.epoch_program = self.trainer.epoch.lower(self.ts, np.int32(0)).compile()
+        self.compile_s = time.perf_counter() - t_compile
+        self.log(f"{'state restored' if self.restored else 'initial exploration done'} in "
+                 f"{t_compile - self.t_start:.1f} s; epoch program compiled in {self.compile_s:.1f} s")
+
+    def _restore(self, latest: int) -> None:
+        saved = self.ckpt.read_meta(latest)
+        if saved["identity"] != self.ident:
+            raise checkpoint.CheckpointError(
+                f"--resume: the checkpoint in {self.ckpt.directory} was written by other code or libraries "
+                f"({'; '.join(checkpoint.differences(saved['identity'], self.ident))}); it is not loaded")
+        self.ts = self.ckpt.restore(latest, self.trainer.state_shapes())
+        self.rows, self.times, self.done = saved["rows"], saved["times"], saved["epochs_done"]
+        self.clock, self.exploration_s = saved["wall_time_s"], saved["exploration_s"]
+        self.sessions = saved["sessions"] + 1
+        self.restored = True
+        self.log(f"resumed from the checkpoint after epoch {self.done} of {self.cfg.epochs}")
+
+    def _start(self) -> None:
+        self.ts = self.trainer.start()
+        jax.block_until_ready(self.ts)
+        self.rows, self.times, self.done, self.clock, self.sessions = [], [], 0, 0.0, 1
+        self.exploration_s = time.perf_counter() - self.t_start
+
+    def wall_time(self) -> float:
+        """The run's wall-clock seconds so far, earlier sessions included."""
+        return self.clock + time.perf_counter() - self.t_start
+
+    def save(self, epochs_done: int) -> None:
+        self.ckpt.save(epochs_done, self.ts, {
+            "identity": self.ident, "epochs_done": epochs_done, "rows": self.rows, "times": self.times,
+            "wall_time_s": self.wall_time(), "exploration_s": self.exploration_s, "sessions": self.sessions})
+
+
+def _run_epochs(s: _Session, checkpoint_every: int, resume: bool) -> Optional[str]:
+    """The epochs from ``s.done`` on, each appended to metrics.csv, times.csv and TensorBoard and
+    checkpointed when due; stops early at a non-finite epoch (returns the NaN guard's line) or
+    after the epoch a SIGINT interrupted."""
     from tensorboardX import SummaryWriter
 
-    lc = cfg.loop
-    live = _Progress(cfg, log, progress_every_s)
-    trainer = Trainer(cfg, env, live if progress else None)
-    ckpt = checkpoint.Checkpointer(out_dir)
-    ident = checkpoint.identity(config_lib.to_dict(cfg))
-    t_start = time.perf_counter()
-    log(f"{cfg.algo} on {cfg.env}: {cfg.seeds} seed(s) from seed {cfg.seed}, {cfg.epochs} epochs x "
-        f"{lc.epoch_length} steps after {lc.init_steps} exploration steps ({cfg.preset} preset)")
-    latest = ckpt.latest() if resume else None
-    if latest is not None:
-        saved = ckpt.read_meta(latest)
-        if saved["identity"] != ident:
-            raise checkpoint.CheckpointError(
-                f"--resume: the checkpoint in {ckpt.directory} was written by other code or libraries "
-                f"({'; '.join(checkpoint.differences(saved['identity'], ident))}); it is not loaded")
-        ts = ckpt.restore(latest, trainer.state_shapes())
-        rows, times, done = saved["rows"], saved["times"], saved["epochs_done"]
-        clock, exploration_s, sessions = saved["wall_time_s"], saved["exploration_s"], saved["sessions"] + 1
-        log(f"resumed from the checkpoint after epoch {done} of {cfg.epochs}")
-    else:
-        if resume:
-            log(f"{out_dir} has no checkpoint yet: starting the run from the beginning")
-        ts = trainer.start()
-        jax.block_until_ready(ts)
-        rows, times, done, clock, sessions = [], [], 0, 0.0, 1
-        exploration_s = time.perf_counter() - t_start
-    t_compile = time.perf_counter()
-    epoch_program = trainer.epoch.lower(ts, np.int32(0)).compile()
-    compile_s = time.perf_counter() - t_compile
-    log(f"{'state restored' if latest is not None else 'initial exploration done'} in {t_compile - t_start:.1f} s; "
-        f"epoch program compiled in {compile_s:.1f} s")
-
-    def save(epochs_done: int) -> None:
-        ckpt.save(epochs_done, ts, {
-            "identity": ident, "epochs_done": epochs_done, "rows": rows, "times": times,
-            "wall_time_s": clock + time.perf_counter() - t_start, "exploration_s": exploration_s,
-            "sessions": sessions})
-
-    if latest is None and checkpoint_every:
-        save(0)
-    columns = metric_columns(cfg)
-    series = [c for c in columns if c not in _HOST_COLUMNS]
-    metrics_path, times_path = os.path.join(out_dir, "metrics.csv"), os.path.join(out_dir, "times.csv")
-    _write_rows(metrics_path, columns, rows)
-    _write_rows(times_path, TIME_COLUMNS, times)
+    cfg, lc = s.cfg, s.cfg.loop
+    columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase)
+    series = [c for c in columns if c not in rundir.HOST_COLUMNS]
+    metrics_path, times_path = os.path.join(s.out_dir, rundir.METRICS), os.path.join(s.out_dir, rundir.TIMES)
+    rundir.write_csv(metrics_path, columns, s.rows)
+    rundir.write_csv(times_path, rundir.TIME_COLUMNS, s.times)
     # a resumed run writes a new event file; TensorBoard hides the old file's points from the first
     # replayed epoch on (epochs after the checkpoint that an interrupted session had logged)
-    writer = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=(done + 1) * lc.epoch_length if resume else None)
+    writer = SummaryWriter(os.path.join(s.out_dir, rundir.TB_DIR),
+                           purge_step=(s.done + 1) * lc.epoch_length if resume else None)
     stopped = None
-    metrics = None
-    epoch_times = [t["epoch_time_s"] for t in times]
-    with _StopOnInterrupt(log) as interrupt, open(metrics_path, "a", newline="") as f, \
-            open(times_path, "a", newline="") as f_times:
-        out = csv.DictWriter(f, fieldnames=columns)
-        out_times = csv.DictWriter(f_times, fieldnames=TIME_COLUMNS)
-        for e in range(done, cfg.epochs):
-            live.start_epoch(float(np.mean(epoch_times[-5:])) if epoch_times else math.nan)
+    epoch_times = [t["epoch_time_s"] for t in s.times]
+    with _StopOnInterrupt(s.log) as interrupt, rundir.CsvAppender(metrics_path, columns) as out, \
+            rundir.CsvAppender(times_path, rundir.TIME_COLUMNS) as out_times:
+        for e in range(s.done, cfg.epochs):
+            s.live.start_epoch(float(np.mean(epoch_times[-5:])) if epoch_times else math.nan)
             t0 = time.perf_counter()
-            ts, new_metrics = epoch_program(ts, np.int32(e))
-            new_metrics = jax.device_get(new_metrics)
+            s.ts, metrics = s.epoch_program(s.ts, np.int32(e))
+            metrics = jax.device_get(metrics)
             epoch_s = time.perf_counter() - t0
-            stopped = nonfinite_report(new_metrics, cfg, e)
+            stopped = nonfinite_report(metrics, cfg, e)
             if stopped:
                 break
-            metrics = new_metrics
             epoch_times.append(round(epoch_s, 3))
-            wall = clock + time.perf_counter() - t_start
+            wall = s.wall_time()
             env_steps = (e + 1) * lc.epoch_length
-            epoch_rows = []
-            for i in range(cfg.seeds):
-                row = {"seed": cfg.seed + i, "epoch": e, "env_steps": env_steps,
-                       "env_steps_total": int(metrics["env_steps_total"][i])}
-                for name in series:
-                    row[name] = _cell(float(metrics[name][i]))
-                epoch_rows.append(row)
-            out.writerows(epoch_rows)
-            rows += epoch_rows
-            f.flush()
+            epoch_rows = _epoch_rows(cfg, metrics, e, env_steps, series)
+            out.write(epoch_rows)
+            s.rows += epoch_rows
             timing = {"epoch": e, "env_steps": env_steps, "epoch_time_s": round(epoch_s, 3),
                       "wall_time_s": round(wall, 3)}
-            out_times.writerow(timing)
-            times.append(timing)
-            f_times.flush()
-            for name in series:
-                values = np.asarray(metrics[name], np.float64)
-                for i, v in enumerate(values):
-                    if np.isfinite(v):  # train_return is NaN in an epoch where no episode ended
-                        writer.add_scalar(f"{name}/seed_{cfg.seed + i}", v, env_steps)
-                if np.isfinite(values).any():
-                    writer.add_scalar(f"{name}/mean", np.nanmean(values), env_steps)
-            writer.flush()
-            ret = np.asarray(metrics["eval_return"])
-            eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
-            model = (f" | k {int(metrics['rollout_length'][0])} | model holdout mse "
-                     f"{np.mean(metrics['model_val_loss']):.4g}") if cfg.model_based else ""
-            for name, shown in (("wasserstein", "W1"), ("mmd", "MMD^2")) if cfg.adaptation_phase else ():
-                if np.isfinite(metrics[name]).any():  # empty after the stop epoch
-                    model += f" | {shown} {np.nanmean(metrics[name]):.4g}"
-            log(f"epoch {e + 1}/{cfg.epochs} | env steps {env_steps} | eval return "
-                f"{ret.mean():.1f} +- {ret.std():.1f} over {cfg.seeds} seed(s){model} | {epoch_s:.1f} s/epoch | "
-                f"ETA {_fmt_time(eta)}")
-            done = e + 1
-            if interrupt.requested or done == cfg.epochs or (checkpoint_every and done % checkpoint_every == 0):
-                save(done)
+            out_times.write([timing])
+            s.times.append(timing)
+            _log_tensorboard(writer, cfg, metrics, series, env_steps)
+            s.log(_epoch_line(cfg, metrics, e, epoch_s, epoch_times))
+            s.done = e + 1
+            if interrupt.requested or s.done == cfg.epochs or (checkpoint_every and s.done % checkpoint_every == 0):
+                s.save(s.done)
             if interrupt.requested:
                 break
     writer.close()
-    ckpt.close()
+    return stopped
+
+
+def _epoch_rows(cfg: config_lib.Config, metrics: dict, epoch: int, env_steps: int, series: list) -> list[dict]:
+    """metrics.csv's rows of one epoch, one per seed."""
+    rows = []
+    for i in range(cfg.seeds):
+        row = {"seed": cfg.seed + i, "epoch": epoch, "env_steps": env_steps,
+               "env_steps_total": int(metrics["env_steps_total"][i])}
+        for name in series:
+            row[name] = rundir.cell(float(metrics[name][i]))
+        rows.append(row)
+    return rows
+
+
+def _log_tensorboard(writer, cfg: config_lib.Config, metrics: dict, series: list, env_steps: int) -> None:
+    """Each metric of one epoch per seed (``name/seed_S``) and its mean over the seeds that have it."""
+    for name in series:
+        values = np.asarray(metrics[name], np.float64)
+        for i, v in enumerate(values):
+            if np.isfinite(v):  # train_return is NaN in an epoch where no episode ended
+                writer.add_scalar(f"{name}/seed_{cfg.seed + i}", v, env_steps)
+        if np.isfinite(values).any():
+            writer.add_scalar(f"{name}/mean", np.nanmean(values), env_steps)
+    writer.flush()
+
+
+def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, epoch_s: float, epoch_times: list) -> str:
+    """The log line of epoch ``e``: eval return over the seeds, the model's and the critic's numbers
+    for the algorithms that have them, and the ETA from the recent epochs."""
+    ret = np.asarray(metrics["eval_return"])
+    eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
+    model = (f" | k {int(metrics['rollout_length'][0])} | model holdout mse "
+             f"{np.mean(metrics['model_val_loss']):.4g}") if cfg.model_based else ""
+    for name, shown in (("wasserstein", "W1"), ("mmd", "MMD^2")) if cfg.adaptation_phase else ():
+        if np.isfinite(metrics[name]).any():  # empty after the stop epoch
+            model += f" | {shown} {np.nanmean(metrics[name]):.4g}"
+    return (f"epoch {e + 1}/{cfg.epochs} | env steps {(e + 1) * cfg.loop.epoch_length} | eval return "
+            f"{ret.mean():.1f} +- {ret.std():.1f} over {cfg.seeds} seed(s){model} | {epoch_s:.1f} s/epoch | "
+            f"ETA {rundir.format_duration(eta)}")
+
+
+def _finish(s: _Session, mem: dict, stopped: Optional[str]) -> list[dict]:
+    """Write summary.json; raise ``NonFiniteError`` or ``Interrupted`` for a run that stopped early."""
+    cfg, done = s.cfg, s.done
     complete = done == cfg.epochs
     interrupted = None if complete or stopped else (
-        f"interrupted after epoch {done} of {cfg.epochs}; continue it with: ampo train --resume --out {out_dir}")
-    last = {} if not rows else {str(r["seed"]): float(r["eval_return"]) for r in rows[-cfg.seeds:]}
-    run_epochs = [t["epoch_time_s"] for t in times]
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump({"complete": complete, "epochs_done": done, "sessions": sessions,
-                   "epoch_compile_s": round(compile_s, 2), "exploration_s": round(exploration_s, 2),
-                   "wall_time_s": round(clock + time.perf_counter() - t_start, 2),
-                   "mean_epoch_s_after_first": round(float(np.mean(run_epochs[1:])), 3) if len(run_epochs) > 1 else None,
-                   "memory_bytes_per_seed": memory["total"], "memory_bytes_total": memory["seeds_total"],
-                   "final_eval_return": last,
-                   "final_eval_return_mean": float(np.mean(list(last.values()))) if last else None,
-                   "stopped": stopped or interrupted}, f, indent=1)
+        f"interrupted after epoch {done} of {cfg.epochs}; continue it with: ampo train --resume --out {s.out_dir}")
+    last = {} if not s.rows else {str(r["seed"]): float(r["eval_return"]) for r in s.rows[-cfg.seeds:]}
+    run_epochs = [t["epoch_time_s"] for t in s.times]
+    rundir.write_json(os.path.join(s.out_dir, rundir.SUMMARY), {
+        "complete": complete, "epochs_done": done, "sessions": s.sessions,
+        "epoch_compile_s": round(s.compile_s, 2), "exploration_s": round(s.exploration_s, 2),
+        "wall_time_s": round(s.wall_time(), 2),
+        "mean_epoch_s_after_first": round(float(np.mean(run_epochs[1:])), 3) if len(run_epochs) > 1 else None,
+        "memory_bytes_per_seed": mem["total"], "memory_bytes_total": mem["seeds_total"],
+        "final_eval_return": last,
+        "final_eval_return_mean": float(np.mean(list(last.values()))) if last else None,
+        "stopped": stopped or interrupted})
     if stopped:
         raise NonFiniteError(stopped)
     if interrupted:
         raise Interrupted(interrupted)
-    return rows
+    return s.rows

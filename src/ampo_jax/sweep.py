@@ -32,9 +32,7 @@ checkpointed: the same command resumes the sweep.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
 import os
 import re
@@ -44,7 +42,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ampo_jax import config as config_lib
-from ampo_jax import adaptation, envs, loop, run, sac
+from ampo_jax import algorithms, envs, memory, run, rundir, sac
 
 SIZES = ("full", "smoke")
 _KEYS = {"description", "envs", "algos", "seeds", "seed", "preset", "epochs", "set", "env_set", "variants",
@@ -155,9 +153,9 @@ def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
     return dict(spec, size=size), cells
 
 
-# Rates measured on the 2-core CPU these presets were tuned on (docs/sac_speed.md, docs/mbpo.md,
-# docs/ampo.md, docs/env_speed.md): the SAC update's GFLOP/s, the model's (training, rollouts), and
-# seconds per adaptation iteration at hopper's sizes (7 members, batch 256, 5 critic steps).
+# Rates measured on the 2-core CPU these presets were tuned on (docs/benchmarks.md, and
+# docs/environments.md, "Speed" for the env steps): the SAC update's GFLOP/s, the model's (training,
+# rollouts), and seconds per adaptation iteration at hopper's sizes (7 members, batch 256, 5 critic steps).
 _SAC_GFLOPS = 52.0
 _MODEL_GFLOPS = 40.0
 _ADAPT_ITER_S_HOPPER = 0.2456
@@ -184,15 +182,15 @@ def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs:
         d_in, d_out = obs_dim + act_dim, 2 * (obs_dim + 1)
         model = _mlp_params((d_in, *cfg.model.hidden_sizes, d_out))
         policy = _mlp_params((obs_dim, *cfg.sac.hidden_sizes, 2 * act_dim))
-        chunks = loop.chunks_per_epoch(cfg)
+        chunks = algorithms.chunks_per_epoch(cfg)
         mean_rows = lc.init_steps + lc.epoch_length * epochs / 2
         train = min(cfg.model.max_passes, 30) * mean_rows * cfg.model.ensemble_size * 6 * model
-        ks = [int(loop.schedule_value(cfg.mbpo.rollout_schedule, e)) for e in range(epochs)]
+        ks = [int(algorithms.schedule_value(cfg.mbpo.rollout_schedule, e)) for e in range(epochs)]
         rollouts = cfg.mbpo.rollout_batch_size * sum(ks) * 2 * (model + policy)
         total += (train * epochs + rollouts) * chunks / (_MODEL_GFLOPS * 1e9)
         if cfg.adaptation_phase:
-            stop = cfg.adapt.stop_epoch if adaptation.VARIANTS[cfg.algo].stops else epochs - 1
-            steps = sum(int(loop.schedule_value(cfg.adapt.schedule, e)) for e in range(min(epochs, stop + 1)))
+            stop = cfg.adapt.stop_epoch if algorithms.get(cfg.algo).adaptation.stops else epochs - 1
+            steps = sum(int(algorithms.schedule_value(cfg.adapt.schedule, e)) for e in range(min(epochs, stop + 1)))
             hopper = _mlp_params((14, 200, 200, 200, 200))
             scale = (cfg.adapt.batch_size / 256) * (cfg.model.ensemble_size / 7) * (
                 _mlp_params((d_in, *cfg.model.hidden_sizes)) / hopper)
@@ -202,12 +200,12 @@ def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs:
 
 def status(cell_dir: str) -> tuple[str, int]:
     """(``new`` | ``resume`` | ``done`` | ``stopped``, epochs done) of a cell's folder."""
-    summary = run.read_summary(cell_dir)
+    summary = rundir.read_summary(cell_dir)
     if summary and summary.get("complete"):
         return "done", summary["epochs_done"]
     if summary and summary.get("stopped") and "non-finite" in summary["stopped"]:
         return "stopped", summary["epochs_done"]
-    if os.path.isfile(os.path.join(cell_dir, "config.json")):
+    if rundir.is_run_dir(cell_dir):
         return "resume", summary["epochs_done"] if summary else 0
     return "new", 0
 
@@ -219,24 +217,24 @@ def plan(cells: list[Cell], out_dir: str) -> list[dict]:
         cfg = cell.config
         env = envs.make(cfg.env)
         state, done = status(os.path.join(out_dir, cell.name))
-        memory = loop.memory_estimate(cfg, env)["total"] * cfg.seeds
+        mem = memory.estimate(cfg, env)["total"] * cfg.seeds
         left = 0.0 if state in ("done", "stopped") else estimate_seconds(
             cfg, env.spec.obs_dim, env.spec.act_dim, cfg.epochs - done)
         rows.append(dict(cell=cell.name, env=cfg.env, algo=cfg.algo, variant=cell.variant, seeds=cfg.seeds,
                          epochs=cfg.epochs, status=state if state != "resume" else f"resume after epoch {done}",
-                         memory_bytes=memory, estimated_s=round(left, 1)))
+                         memory_bytes=mem, estimated_s=round(left, 1)))
     return rows
 
 
 def format_plan(rows: list[dict]) -> str:
     cols = ("cell", "algo", "variant", "seeds", "epochs", "status", "memory", "estimated")
     table = [[r["cell"], r["algo"], r["variant"] or "-", str(r["seeds"]), str(r["epochs"]), r["status"],
-              run._mib(r["memory_bytes"]), run._fmt_time(r["estimated_s"])] for r in rows]
+              rundir.format_bytes(r["memory_bytes"]), rundir.format_duration(r["estimated_s"])] for r in rows]
     widths = [max(len(c), *(len(t[i]) for t in table)) for i, c in enumerate(cols)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths))]
     lines += ["  ".join(v.ljust(w) for v, w in zip(t, widths)) for t in table]
     total = sum(r["estimated_s"] for r in rows)
-    lines.append(f"{len(rows)} cells, estimated {run._fmt_time(total)} left on a 2-core CPU (rough, about 2x "
+    lines.append(f"{len(rows)} cells, estimated {rundir.format_duration(total)} left on a 2-core CPU (rough, about 2x "
                  "either way; a GPU is faster)")
     return "\n".join(lines)
 
@@ -248,20 +246,18 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 def cell_returns(cell_dir: str) -> Optional[dict]:
     """Final (the last epoch's) and best (each seed's best epoch) eval return, mean and std over
     the seeds, from a cell's metrics.csv; None if it has no epoch yet."""
-    path = os.path.join(cell_dir, "metrics.csv")
-    if not os.path.isfile(path):
+    if not rundir.has_metrics(cell_dir):
         return None
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    metrics = rundir.read_metrics(cell_dir)
+    if not metrics.get("seed", np.empty(0)).size:
         return None
-    by_seed: dict[str, list[tuple[int, float]]] = {}
-    for r in rows:
-        by_seed.setdefault(r["seed"], []).append((int(r["epoch"]), float(r["eval_return"])))
-    final = [max(v)[1] for v in by_seed.values()]
-    best = [max(ret for _, ret in v) for v in by_seed.values()]
-    return dict(epochs_done=max(e for v in by_seed.values() for e, _ in v) + 1,
-                final=_mean_std(final), best=_mean_std(best))
+    seed, epoch, ret = metrics["seed"], metrics["epoch"], metrics["eval_return"]
+    final, best = [], []
+    for s in dict.fromkeys(seed.tolist()):  # in the order of first appearance
+        rows = seed == s
+        final.append(float(ret[rows][np.argmax(epoch[rows])]))
+        best.append(float(ret[rows].max()))
+    return dict(epochs_done=int(epoch.max()) + 1, final=_mean_std(final), best=_mean_std(best))
 
 
 def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
@@ -277,7 +273,7 @@ def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
                          epochs_done=got["epochs_done"] if got else 0, status=state,
                          final_mean=round(final[0], 2), final_std=round(final[1], 2),
                          best_mean=round(best[0], 2), best_std=round(best[1], 2)))
-    run._write_rows(os.path.join(out_dir, "summary.csv"), list(rows[0]), rows)
+    rundir.write_csv(os.path.join(out_dir, rundir.SWEEP_SUMMARY_CSV), list(rows[0]), rows)
 
     def pm(mean, std):
         return "-" if math.isnan(mean) else f"{mean:.1f} +- {std:.1f}"
@@ -287,10 +283,7 @@ def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
     lines += [f"| {r['cell']} | {r['env']} | {r['algo']} | {r['variant'] or '-'} | {r['seeds']} | "
               f"{r['epochs_done']}/{r['epochs']} | {pm(r['final_mean'], r['final_std'])} | "
               f"{pm(r['best_mean'], r['best_std'])} |" for r in rows]
-    tmp = os.path.join(out_dir, "summary.md.tmp")
-    with open(tmp, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(tmp, os.path.join(out_dir, "summary.md"))
+    rundir.write_text(os.path.join(out_dir, rundir.SWEEP_SUMMARY_MD), "\n".join(lines) + "\n")
     return rows
 
 
@@ -303,9 +296,8 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
         raise SweepError(f"--out {out_dir!r} exists and is not a directory")
     os.makedirs(out_dir, exist_ok=True)
     rows = plan(cells, out_dir)
-    with open(os.path.join(out_dir, "plan.json"), "w") as f:
-        json.dump({"file": os.path.abspath(path), "size": size, "description": spec.get("description", ""),
-                   "cells": rows}, f, indent=1)
+    rundir.write_json(os.path.join(out_dir, rundir.PLAN), {
+        "file": os.path.abspath(path), "size": size, "description": spec.get("description", ""), "cells": rows})
     log(format_plan(rows))
     failed = []
     for i, cell in enumerate(cells):
@@ -326,7 +318,7 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
         finally:
             write_summary(cells, out_dir)
     summary = write_summary(cells, out_dir)
-    log(f"summary: {os.path.join(out_dir, 'summary.md')}")
+    log(f"summary: {os.path.join(out_dir, rundir.SWEEP_SUMMARY_MD)}")
     if failed:
         raise run.NonFiniteError("; ".join(failed))
     return summary
