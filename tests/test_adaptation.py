@@ -10,6 +10,7 @@ import optax
 import pytest
 
 from ampo_jax import adaptation as A
+from ampo_jax import algorithms
 from ampo_jax import dynamics as D
 
 
@@ -102,7 +103,7 @@ def _samplers(shift):
 @functools.lru_cache(maxsize=None)
 def _adapted(loss, extractors, steps):
     model = D.init(jax.random.PRNGKey(6), 3, 2, DC)
-    variant = A.Variant(loss, extractors)
+    variant = algorithms.Variant(loss, extractors)
     state = A.init(jax.random.PRNGKey(7), model.params, CFG, variant)
     sample_real, sample_sim = _samplers(2.0)
     run = jax.jit(lambda state, key: A.adapt(state, model.params, sample_real, sample_sim, steps, key, CFG, variant))

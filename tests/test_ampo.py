@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import adaptation, algorithms, cli, loop
+from ampo_jax import algorithms, cli, loop, rundir
 from ampo_jax import config as C
 from ampo_jax import envs
 
@@ -96,7 +96,7 @@ def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
         rows = list(csv.DictReader(f))
     assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
     for r in rows:
-        assert set(adaptation.ADAPT_METRICS) <= set(r)
+        assert set(rundir.ADAPT_METRICS) <= set(r)
         assert r["wasserstein"] == "" and r["critic_loss"] == ""  # the MMD variant trains no critic
         if r["epoch"] == "0":
             assert float(r["adapt_steps"]) == 4 and float(r["mmd"]) > -0.01 and float(r["extractor_loss"]) > 0

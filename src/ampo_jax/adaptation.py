@@ -210,9 +210,6 @@ def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> j
 # One adaptation
 # ----------------------------------------------------------------------------------------------
 
-ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
-
-
 class IterationCarry(NamedTuple):
     """What one adaptation iteration hands the next: the critic and optimizer states, the two
     extractors (``real`` maps real inputs, ``sim`` simulated ones; feature-layer tuples) and the last
@@ -301,7 +298,7 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     per member per call. ``real`` and ``sim`` are the two extractors after adaptation (both start as
     ``model_params.features``); ``sim`` becomes the model's new features. ``frozen_real`` leaves
     ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither.
-    metrics (``ADAPT_METRICS``), means over members, NaN where the variant has none:
+    metrics (``rundir.ADAPT_METRICS``), means over members, NaN where the variant has none:
     ``wasserstein``, the critic's W1 estimate L_WD at its last step (on that step's minibatch, with
     the critic just trained: WGAN-GP's usual estimate; evaluated after the extractor's last step
     instead it reads low or negative, since that step minimizes exactly this number); ``mmd``,

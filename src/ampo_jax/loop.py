@@ -35,13 +35,7 @@ from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
 from ampo_jax.model_phase import finite
-
-# TEMP until rundir lands
-SAC_METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length",
-                 "model_buffer_size", "rollout_terminal_frac", "compounding_error")
-ADAPT_METRICS = adaptation.ADAPT_METRICS
-PHASES = ("env", "model", "rollout", "adapt", "sac", "eval")
+from ampo_jax.rundir import ADAPT_METRICS, PHASES, SAC_METRICS
 
 
 class TrainState(struct.PyTreeNode):

@@ -269,9 +269,6 @@ def update(state: SACState, batch: Transition, key: jax.Array, config: SACConfig
     return new_state, metrics
 
 
-METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")  # ``update``'s metrics
-
-
 class Agent(NamedTuple):
     """SAC with its config bound (``make_agent``): the functions the loop composes.
 
