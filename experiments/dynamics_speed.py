@@ -14,10 +14,9 @@ The persistent compilation cache is turned off here so compile times are real.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
-import platform
-import time
 
 os.environ.setdefault("AMPO_JAX_CACHE_DIR", "off")
 
@@ -26,32 +25,46 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ampo_jax import dynamics as dyn  # noqa: E402
+from ampo_jax.bench.harness import call_timed, compile_timed, cpu_name, load, median, ready, time_calls, xla_flops  # noqa: E402
+from ampo_jax.buffers import Transition  # noqa: E402
 
 OBS, ACT = 11, 3  # hopper
 
 
-def load() -> str:
-    try:
-        return " ".join(f"{x:.2f}" for x in os.getloadavg())
-    except OSError:
-        return "n/a"
+def train_speed(res, args, f32):
+    """1. A model training held at ``--passes`` passes: samples/s, compile apart."""
+    cfg = dyn.DynamicsConfig(max_passes=args.passes, patience=args.passes)  # always `passes` passes
+    state = dyn.init(jax.random.PRNGKey(0), OBS, ACT, cfg)
+    n = args.size
+    data = Transition(obs=f32(n, OBS), act=f32(n, ACT), reward=f32(n), next_obs=f32(n, OBS),
+                      terminated=jnp.zeros((n,)))
+    size = jnp.int32(n)
+    compiled, res["train_compile_s"] = compile_timed(functools.partial(dyn.train, config=cfg), state, data, size,
+                                                     jax.random.PRNGKey(1))
+    ready(compiled(state, data, size, jax.random.PRNGKey(1)))  # warm-up
+    (_, m), dt = call_timed(lambda: compiled(state, data, size, jax.random.PRNGKey(2)))
+    steps = int(m["grad_steps"])
+    res.update(train_size=n, train_passes=int(m["passes"]), train_grad_steps=steps, train_s=dt,
+               train_ms_per_step=1e3 * dt / steps,
+               train_samples_per_s=steps * cfg.batch_size * cfg.ensemble_size / dt)
+    return state
 
 
-def flops(compiled) -> float:
-    ca = compiled.cost_analysis()
-    if isinstance(ca, (list, tuple)):
-        ca = ca[0]
-    return float(ca["flops"])
-
-
-def timed(fn, *args, repeats=1):
-    """Median wall time of ``repeats`` calls (results blocked on)."""
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), ts
+def rollout_speed(res, args, f32, state):
+    """2./3. A rollout step at ``--batch``: grouped elites against all members, FLOPs by XLA."""
+    B = args.batch
+    obs, act, key = f32(B, OBS), f32(B, ACT), jax.random.PRNGKey(3)
+    for name, fn in (("grouped", dyn.step), ("all_members", dyn.step_all_members)):
+        c, res[f"step_{name}_compile_s"] = compile_timed(fn, state, obs, act, key)
+        res[f"step_{name}_gflop"] = xla_flops(c) / 1e9
+        ready(c(state, obs, act, key))  # warm-up
+        ts = time_calls(lambda: c(state, obs, act, key), args.repeats)
+        res[f"step_{name}_s"] = median(ts)
+        res[f"step_{name}_s_all"] = ts
+        res[f"step_{name}_samples_per_s"] = B / median(ts)
+    res["step_batch"] = B
+    res["flop_ratio_all_over_grouped"] = res["step_all_members_gflop"] / res["step_grouped_gflop"]
+    res["speedup_grouped"] = res["step_all_members_s"] / res["step_grouped_s"]
 
 
 def main():
@@ -63,47 +76,14 @@ def main():
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args()
 
-    res = dict(device=str(jax.devices()[0]), jax=jax.__version__, cpus=os.cpu_count(),
-               machine=platform.processor() or platform.machine(), load_before=load())
+    res = dict(device=str(jax.devices()[0]), jax=jax.__version__, cpus=os.cpu_count(), machine=cpu_name(),
+               load_before=load())
     rng = np.random.default_rng(0)
-    f32 = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
-
-    # ----- 1. model training ----------------------------------------------------------------------
-    cfg = dyn.DynamicsConfig(max_passes=args.passes, patience=args.passes)  # always `passes` passes
-    state = dyn.init(jax.random.PRNGKey(0), OBS, ACT, cfg)
-    n = args.size
-    data = dyn.Transitions(obs=f32(n, OBS), act=f32(n, ACT), reward=f32(n), next_obs=f32(n, OBS))
-    size = jnp.int32(n)
-    train = jax.jit(dyn.train, static_argnames="config")
-    t = time.perf_counter()
-    compiled = train.lower(state, data, size, jax.random.PRNGKey(1), config=cfg).compile()
-    res["train_compile_s"] = time.perf_counter() - t
-    jax.block_until_ready(compiled(state, data, size, jax.random.PRNGKey(1)))  # warm-up
-    t = time.perf_counter()
-    _, m = jax.block_until_ready(compiled(state, data, size, jax.random.PRNGKey(2)))
-    dt = time.perf_counter() - t
-    steps = int(m["grad_steps"])
-    res.update(train_size=n, train_passes=int(m["passes"]), train_grad_steps=steps, train_s=dt,
-               train_ms_per_step=1e3 * dt / steps,
-               train_samples_per_s=steps * cfg.batch_size * cfg.ensemble_size / dt)
-
-    # ----- 2./3. rollout step ---------------------------------------------------------------------
-    B = args.batch
-    obs, act, key = f32(B, OBS), f32(B, ACT), jax.random.PRNGKey(3)
-    for name, fn in (("grouped", dyn.step), ("all_members", dyn.step_all_members)):
-        t = time.perf_counter()
-        c = jax.jit(fn).lower(state, obs, act, key).compile()
-        res[f"step_{name}_compile_s"] = time.perf_counter() - t
-        res[f"step_{name}_gflop"] = flops(c) / 1e9
-        jax.block_until_ready(c(state, obs, act, key))  # warm-up
-        med, ts = timed(c, state, obs, act, key, repeats=args.repeats)
-        res[f"step_{name}_s"] = med
-        res[f"step_{name}_s_all"] = ts
-        res[f"step_{name}_samples_per_s"] = B / med
-    res["step_batch"] = B
-    res["flop_ratio_all_over_grouped"] = res["step_all_members_gflop"] / res["step_grouped_gflop"]
-    res["speedup_grouped"] = res["step_all_members_s"] / res["step_grouped_s"]
+    f32 = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)  # noqa: E731
+    state = train_speed(res, args, f32)
+    rollout_speed(res, args, f32, state)
     res["load_after"] = load()
+    n, steps, dt, B = res["train_size"], res["train_grad_steps"], res["train_s"], res["step_batch"]
 
     print(f"device {res['device']}  jax {res['jax']}  cpus {res['cpus']}  "
           f"load(1/5/15 min) before {res['load_before']}  after {res['load_after']}")

@@ -22,7 +22,6 @@ import json
 import os
 import platform
 import sys
-import time
 
 os.environ.setdefault("AMPO_JAX_CACHE_DIR", "off")
 
@@ -30,6 +29,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from ampo_jax import envs  # noqa: E402
+from ampo_jax.bench.harness import call_timed, compile_timed, load  # noqa: E402
 
 SOLVERS = ("xml", "tuned")
 
@@ -40,7 +40,8 @@ def solver(name, kind):
 
 
 def make_rollout(env, batch, steps):
-    """A jitted program: ``steps`` random-action steps of ``batch`` env slots (batch 1 = unbatched)."""
+    """The program (``compile_timed`` jits it): ``steps`` random-action steps of ``batch`` env slots
+    (batch 1 = unbatched)."""
 
     def rollout(key):
         reset_key, act_key = jax.random.split(key)
@@ -61,22 +62,17 @@ def make_rollout(env, batch, steps):
             body, (state, zero, zero), jax.random.split(act_key, steps))
         return reward / (batch * steps), terminal / (batch * steps), jnp.isfinite(state.obs).all()
 
-    return jax.jit(rollout)
+    return rollout
 
 
 def measure(name, solver_name, batch, steps, repeats):
     env = envs.make(name, solver=solver(name, solver_name))
     fn = make_rollout(env, batch, steps)
     key = jax.random.key(0)
-    t0 = time.perf_counter()
-    compiled = fn.lower(key).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(key))  # warm-up
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(jax.random.key(r + 1)))
-        times.append(time.perf_counter() - t0)
+    compiled, compile_s = compile_timed(fn, key)
+    call_timed(lambda: compiled(key))  # warm-up
+    runs = [call_timed(lambda r=r: compiled(jax.random.key(r + 1))) for r in range(repeats)]
+    out, times = runs[-1][0], [s for _, s in runs]
     best = min(times)
     reward, terminal, finite = (float(x) for x in out)
     return {
@@ -157,7 +153,7 @@ def main(argv=None):
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores", "device": str(jax.devices()[0]),
         "jax": jax.__version__, "mujoco": mujoco.__version__, "python": sys.version.split()[0],
-        "load_before": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+        "load_before": load(),
     }
     rows = []
     for name in args.envs:
@@ -171,7 +167,7 @@ def main(argv=None):
         for name in args.envs:
             deviations.append(one_step_deviation(name))
             print(json.dumps(deviations[-1]), flush=True)
-    meta["load_after"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    meta["load_after"] = load()
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "env_speed.json"), "w") as f:
         json.dump({"meta": meta, "rows": rows, "one_step_deviation": deviations}, f, indent=1)

@@ -1,0 +1,46 @@
+"""``ampo bench`` and the measurement code it shares with the speed scripts in experiments/.
+
+What a run costs, phase by phase, and how far the compiled pipeline is from eager code, from
+hand-written per-step jit code and from the hardware. Four parts, measured in one invocation (on a
+shared machine only ratios measured side by side mean much; the load is recorded before and after):
+
+1. **Phases** (``phases``) at the paper preset of ``--env`` (default hopper), one seed, AMPO's sizes.
+   Each phase's *unit* (a real env step, a SAC update, a model-training minibatch step, a rollout
+   step of all F samples, an adaptation iteration; ``units``) in three modes: ``eager`` (under
+   ``jax.disable_jit()``), ``per_step`` (one jitted call per unit, carry donated) and ``compiled``
+   (the phase as the epoch runs it, through the components' own public functions), with XLA's
+   FLOPs per unit against a float32 matmul chain timed in the same run.
+2. **Epochs** (``epochs``): one smoke-size AMPO epoch compiled, against the same units driven from
+   Python one jitted call at a time.
+3. **Seeds scaling**: that epoch vmapped over 1, 2, 4, 8 seeds (1, 2 with ``--quick``), with peak RSS
+   and XLA's memory figures.
+4. **Compile time** of that epoch program cold and from the persistent cache.
+
+Parts 2 to 4 run in child processes (``python -m ampo_jax.bench WORKER_JSON``). ``run_bench``
+(``suite``) writes ``bench.json`` and ``bench.md`` (``report``). ``harness`` is the one timing
+harness; ``reference`` loads ``reference.toml``, the reference numbers, targets and the sweep
+estimator's calibration.
+
+This module imports no jax: ``from ampo_jax.bench import reference`` stays light; ``run_bench``
+imports the measuring modules when called.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+
+class BenchError(ValueError):
+    """Bad bench input (one line for the user)."""
+
+
+def run_bench(out_dir: str, quick: bool = False, env_name: str = "hopper", epoch_env: Optional[str] = None,
+              overwrite: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Measure everything and write ``out_dir/bench.json`` and ``bench.md`` (``suite.run_bench``)."""
+    from ampo_jax.bench import suite
+
+    return suite.run_bench(out_dir, quick=quick, env_name=env_name, epoch_env=epoch_env, overwrite=overwrite,
+                           log=log)
+
+
+__all__ = ["BenchError", "run_bench"]
