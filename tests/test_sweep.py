@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import cli, run, rundir, sweep
+from ampo_jax.bench import reference
 
 SWEEP = """
 description = "two SAC cells"
@@ -115,11 +116,12 @@ def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys):
 def test_estimate_scales_with_seeds_and_epochs():
     _, cells = sweep.load(os.path.join(os.path.dirname(__file__), "..", "experiments", "main.toml"))
     hopper = next(c.config for c in cells if c.name == "hopper-mbpo")
-    one = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=1), 11, 3, 10) - sweep._COMPILE_S
-    two = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=2), 11, 3, 10) - sweep._COMPILE_S
+    compile_s = reference.section("sweep_estimate")["compile_s"]
+    one = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=1), 11, 3, 10) - compile_s
+    two = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=2), 11, 3, 10) - compile_s
     assert two == pytest.approx(2 * one) and one > 0
     sac_cell = next(c.config for c in cells if c.name == "hopper-sac")
-    sac_s = sweep.estimate_seconds(dataclasses.replace(sac_cell, seeds=1), 11, 3, 10) - sweep._COMPILE_S
+    sac_s = sweep.estimate_seconds(dataclasses.replace(sac_cell, seeds=1), 11, 3, 10) - compile_s
     # 10 epochs of 1000 SAC updates at the measured 91 updates/s, plus env steps and evaluation
     assert 10 * 1000 / 91 * 0.8 < sac_s < 10 * 1000 / 91 * 1.4
     assert one > 20 * sac_s  # G3 = 20 and the model on top

@@ -43,6 +43,7 @@ import numpy as np
 
 from ampo_jax import config as config_lib
 from ampo_jax import algorithms, envs, memory, run, rundir, sac
+from ampo_jax.bench import reference
 
 SIZES = ("full", "smoke")
 _KEYS = {"description", "envs", "algos", "seeds", "seed", "preset", "epochs", "set", "env_set", "variants",
@@ -153,49 +154,40 @@ def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
     return dict(spec, size=size), cells
 
 
-# Rates measured on the 2-core CPU these presets were tuned on (docs/benchmarks.md, and
-# docs/environments.md, "Speed" for the env steps): the SAC update's GFLOP/s, the model's (training,
-# rollouts), and seconds per adaptation iteration at hopper's sizes (7 members, batch 256, 5 critic steps).
-_SAC_GFLOPS = 52.0
-_MODEL_GFLOPS = 40.0
-_ADAPT_ITER_S_HOPPER = 0.2456
-_ENV_STEPS_PER_S = {"inverted_pendulum": 26175, "swimmer": 1624, "hopper": 5857, "walker2d": 2963,
-                    "ant": 2263, "halfcheetah": 2159, "humanoid": 1328}
-_COMPILE_S = 60.0
-
-
 def _mlp_params(sizes) -> int:
     return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
 def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs: Optional[int] = None) -> float:
     """A rough (about 2x either way) wall-clock estimate of ``epochs`` epochs of ``cfg`` on a
-    2-core CPU, from FLOP counts at the measured rates above, plus a compile. Model training is
-    counted at 30 passes (hopper's measured 16-92, capped by model.max_passes)."""
+    2-core CPU, from FLOP counts at the rates measured on one (``[sweep_estimate]`` of
+    ``bench/reference.toml``, with its date and machine), plus a compile. Model training is counted
+    at 30 passes (hopper's measured 16-92, capped by model.max_passes)."""
+    rates = reference.section("sweep_estimate")
+    env_rate = rates["env_steps_per_s"][cfg.env]
     epochs = cfg.epochs if epochs is None else epochs
     lc, seeds = cfg.loop, cfg.seeds
-    per_epoch = lc.epoch_length * (1.0 / _ENV_STEPS_PER_S[cfg.env]
-                                   + lc.updates_per_step * sac.flops_per_update(obs_dim, act_dim, cfg.sac) / (_SAC_GFLOPS * 1e9))
-    per_epoch += lc.eval_max_steps * lc.eval_episodes ** 0.5 / _ENV_STEPS_PER_S[cfg.env]
+    per_epoch = lc.epoch_length * (1.0 / env_rate + lc.updates_per_step * sac.flops_per_update(
+        obs_dim, act_dim, cfg.sac) / (rates["sac_gflops"] * 1e9))
+    per_epoch += lc.eval_max_steps * lc.eval_episodes ** 0.5 / env_rate
     total = per_epoch * epochs
-    if cfg.model_based:
+    if algorithms.get(cfg.algo).model_based:
         d_in, d_out = obs_dim + act_dim, 2 * (obs_dim + 1)
         model = _mlp_params((d_in, *cfg.model.hidden_sizes, d_out))
         policy = _mlp_params((obs_dim, *cfg.sac.hidden_sizes, 2 * act_dim))
         chunks = algorithms.chunks_per_epoch(cfg)
         mean_rows = lc.init_steps + lc.epoch_length * epochs / 2
         train = min(cfg.model.max_passes, 30) * mean_rows * cfg.model.ensemble_size * 6 * model
-        ks = [int(algorithms.schedule_value(cfg.mbpo.rollout_schedule, e)) for e in range(epochs)]
+        ks = [algorithms.rollout_length(cfg, e) for e in range(epochs)]
         rollouts = cfg.mbpo.rollout_batch_size * sum(ks) * 2 * (model + policy)
-        total += (train * epochs + rollouts) * chunks / (_MODEL_GFLOPS * 1e9)
-        if cfg.adaptation_phase:
-            stop = cfg.adapt.stop_epoch if algorithms.get(cfg.algo).adaptation.stops else epochs - 1
-            steps = sum(int(algorithms.schedule_value(cfg.adapt.schedule, e)) for e in range(min(epochs, stop + 1)))
-            hopper = _mlp_params((14, 200, 200, 200, 200))
-            scale = (cfg.adapt.batch_size / 256) * (cfg.model.ensemble_size / 7) * (
-                _mlp_params((d_in, *cfg.model.hidden_sizes)) / hopper)
-            total += steps * chunks * _ADAPT_ITER_S_HOPPER * scale
-    return _COMPILE_S + total * seeds
+        total += (train * epochs + rollouts) * chunks / (rates["model_gflops"] * 1e9)
+        steps = sum(algorithms.adapt_steps(cfg, e) for e in range(epochs) if algorithms.adapting(cfg, e))
+        if steps:
+            measured = rates["adapt_iter_sizes"]  # hopper's, where adapt_iter_s_hopper was measured
+            scale = (cfg.adapt.batch_size / measured["batch"]) * (cfg.model.ensemble_size / measured["members"]) * (
+                _mlp_params((d_in, *cfg.model.hidden_sizes)) / _mlp_params((measured["in_dim"], *measured["hidden"])))
+            total += steps * chunks * rates["adapt_iter_s_hopper"] * scale
+    return rates["compile_s"] + total * seeds
 
 
 def status(cell_dir: str) -> tuple[str, int]:
