@@ -31,3 +31,28 @@ def test_import_turns_off_the_concurrent_cpu_scheduler_unless_told_otherwise():
     assert run({}) == "--xla_cpu_enable_concurrency_optimized_scheduler=false"
     assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x --xla_cpu_enable_concurrency_optimized_scheduler=false"
     assert run({"AMPO_JAX_CONCURRENT_SCHEDULER": "1"}) == ""
+
+
+def test_importing_the_package_plot_and_rundir_loads_no_jax_but_jax_then_uses_the_cache(tmp_path):
+    probe = ("import sys, ampo_jax, ampo_jax.rundir, ampo_jax.algorithms, ampo_jax.plot; "
+             "print(sorted(m for m in ('jax', 'jaxlib', 'flax', 'optax') if m in sys.modules)); "
+             "import jax; print(jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)")
+    env = {k: v for k, v in os.environ.items() if k not in ("AMPO_JAX_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR",
+                                                            "AMPO_JAX_OWN_CACHE_DIR")}
+    out = subprocess.run([sys.executable, "-c", probe], env={**env, "AMPO_JAX_CACHE_DIR": str(tmp_path / "c")},
+                         capture_output=True, text=True, check=True).stdout.strip().splitlines()
+    assert out == ["[]", f"{tmp_path / 'c'} 0.5"]
+
+
+def test_a_child_with_its_own_cache_folder_gets_it_not_the_parents(tmp_path):
+    parent = ("import ampo_jax, os, subprocess, sys; env = dict(os.environ, AMPO_JAX_CACHE_DIR=sys.argv[1]); "
+              "subprocess.run([sys.executable, '-c', sys.argv[2]], env=env, check=True)")
+    env = {k: v for k, v in os.environ.items() if k not in ("AMPO_JAX_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR",
+                                                            "AMPO_JAX_OWN_CACHE_DIR")}
+    env["AMPO_JAX_CACHE_DIR"] = str(tmp_path / "parent")
+    for child_dir, expected in ((str(tmp_path / "child"), str(tmp_path / "child")), ("off", "None")):
+        out = subprocess.run([sys.executable, "-c", parent, child_dir, PROBE], env=env, capture_output=True,
+                             text=True, check=True).stdout.strip().splitlines()
+        assert out[-1] == expected
+    # a folder set through JAX's own variable is left alone
+    assert _cache_dir({"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_own")}) == str(tmp_path / "jax_own")

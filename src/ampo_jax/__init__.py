@@ -4,6 +4,10 @@ Importing the package turns on JAX's persistent compilation cache, so a second r
 program skips XLA compilation. The cache folder is ``$AMPO_JAX_CACHE_DIR`` if set (set it to an empty
 string or ``off`` to disable the cache), else ``$XDG_CACHE_HOME/ampo_jax/jax`` (``~/.cache/ampo_jax/jax``).
 A cache directory already configured through JAX's own ``JAX_COMPILATION_CACHE_DIR`` is left alone.
+Where jax is not imported yet, the setting goes through JAX's environment variables (which jax reads
+when it is imported), so importing the package does not import jax: ``ampo_jax.plot``,
+``ampo_jax.rundir`` and ``ampo_jax.algorithms`` stay light. ``AMPO_JAX_OWN_CACHE_DIR`` marks the
+variable as ours, so a child process with its own ``AMPO_JAX_CACHE_DIR`` still gets that one.
 
 It also adds ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (unless
 ``XLA_FLAGS`` already sets it, or ``AMPO_JAX_CONCURRENT_SCHEDULER=1``). With XLA's default CPU
@@ -16,24 +20,42 @@ CPU client, so import ampo_jax before running any JAX code.
 """
 
 import os
+import sys
 
 __version__ = "0.1.0"
 
 
-def _enable_compilation_cache() -> None:
-    import jax
+_OWN = "AMPO_JAX_OWN_CACHE_DIR"  # equals JAX_COMPILATION_CACHE_DIR where this package set that
 
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return
+
+def _cache_path():
+    """The cache folder ``AMPO_JAX_CACHE_DIR`` asks for (or the per-user default); None for off."""
     path = os.environ.get("AMPO_JAX_CACHE_DIR")
     if path is None:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
         path = os.path.join(base, "ampo_jax", "jax")
-    if path.strip().lower() in ("", "off", "none", "0"):
+    return None if path.strip().lower() in ("", "off", "none", "0") else path
+
+
+def _enable_compilation_cache() -> None:
+    jax_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if jax_dir and os.environ.get(_OWN) != jax_dir:
+        return  # configured through JAX's own variable
+    path = _cache_path()
+    if "jax" in sys.modules:  # jax has read its environment already: set its config
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", path)
+        if path is not None:
+            # Cache every program that took at least half a second to compile (JAX's default is 1 s).
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         return
-    jax.config.update("jax_compilation_cache_dir", path)
-    # Cache every program that took at least half a second to compile (JAX's default is 1 s).
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    if path is None:
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+        os.environ.pop(_OWN, None)
+        return
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_OWN] = path
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
 def _avoid_cpu_pool_deadlock() -> None:
