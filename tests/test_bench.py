@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import algorithms, config as config_lib, dynamics, envs, loop
+from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop
 from ampo_jax.bench import epochs, harness, reference, report, units
 
 
@@ -87,7 +87,7 @@ def test_adaptation_iterations_are_adapts_loop():
     adapted = jax.jit(lambda ts: program.steps.adapt(ts, jnp.int32(g2), window, key)[0])(ts)
     k_iterations = jax.random.split(key)[0]  # adapt keeps the second half for its closing check
     it = jax.jit(units.make_units(cfg, program, window).adapt_iteration)
-    c = units.iteration_start(ts.adapt, ts.model.params)
+    c = adaptation.iteration_start(ts.adapt, ts.model.params)
     for i in range(g2):
         c = it(c, jnp.int32(i), ts, k_iterations)
     for a, b in zip(jax.tree.leaves(c.sim), jax.tree.leaves(adapted.model.params.features)):
@@ -95,8 +95,8 @@ def test_adaptation_iterations_are_adapts_loop():
 
 
 def test_model_training_units_are_dynamics_train():
-    """A one-pass training driven unit by unit (``training_data``, ``pass_rows``, the minibatch unit x
-    ``num_minibatches``, ``finish_training``) gives ``dynamics.train``'s model (one pass: the best pass
+    """A one-pass training driven unit by unit (``training_data``, ``dynamics.pass_rows``, the minibatch
+    unit x ``num_minibatches``, ``dynamics.trained_state``) gives ``dynamics.train``'s model (one pass: the best pass
     is the last one)."""
     cfg = config_lib.resolve("inverted_pendulum", "ampo", "smoke", {"model.max_passes": "1"})
     _, program, ts = _explored("ampo")
@@ -104,13 +104,13 @@ def test_model_training_units_are_dynamics_train():
     trained, m = jax.jit(lambda ts: dynamics.train(ts.model, ts.buffer.data, size, key, dc))(ts)
     assert int(m["passes"]) == 1
     d = jax.jit(lambda data: units.training_data(data, size, key, dc))(ts.buffer.data)
-    k_shuffle = jax.random.split(units.training_keys(key)[1])[1]
-    rows = jax.jit(lambda d: units.pass_rows(d, k_shuffle, dc))(d)
+    k_shuffle = jax.random.split(dynamics.training_keys(key)[1])[1]
+    rows = jax.jit(lambda d: dynamics.pass_rows(d, k_shuffle, dc))(d)
     step = jax.jit(units.make_units(cfg, program, 0).model_step)
     c = (ts.model.params, ts.model.opt_state)
     for b in range(int(dynamics.num_minibatches(d, dc))):
         c = step(c, jnp.int32(b), d.x, d.y, rows, d.n_train)
-    mine = jax.jit(lambda c, d: units.finish_training(*c, d, dc))(c, d)
+    mine = jax.jit(lambda c, d: dynamics.trained_state(*c, d, dc)[0])(c, d)
     for a, b in zip(jax.tree.leaves((mine.params, mine.normalizer)), jax.tree.leaves((trained.params,
                                                                                        trained.normalizer))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

@@ -305,19 +305,29 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     MMD^2 between the real and simulated features of one fresh batch after the last iteration;
     ``adapt_steps``, the extractor steps taken; the last critic loss and extractor loss.
     """
-    nan = jnp.full((), jnp.nan)
-    start = model_params.features
     key, k_eval = jax.random.split(key)
     iteration = make_iteration(model_params, sample_real, sample_sim, key, config, variant)
-    c = jax.lax.fori_loop(0, steps, iteration, IterationCarry(state, start, start, nan, nan, nan))
+    c = jax.lax.fori_loop(0, steps, iteration, iteration_start(state, model_params))
     state, real, sim = c.state, c.real, c.sim
-
-    k_r, k_s = jax.random.split(k_eval)
-    h_r, h_s = dynamics.features(real, sample_real(k_r)), dynamics.features(sim, sample_sim(k_s))
-    metrics = dict(wasserstein=c.w1, mmd=jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas)),
+    metrics = dict(wasserstein=c.w1, mmd=feature_mmd(real, sim, sample_real, sample_sim, k_eval, config),
                    adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
                    critic_loss=c.critic_loss, extractor_loss=c.extractor_loss)
     return state, (real, sim), metrics
+
+
+def iteration_start(state: AdaptState, model_params: dynamics.ModelParams) -> IterationCarry:
+    """The carry ``adapt``'s loop starts from: both extractors at the model's features, no losses yet."""
+    nan = jnp.full((), jnp.nan)
+    return IterationCarry(state, model_params.features, model_params.features, nan, nan, nan)
+
+
+def feature_mmd(real: tuple, sim: tuple, sample_real: Callable, sample_sim: Callable, key: jax.Array,
+                config: AdaptConfig) -> jax.Array:
+    """``adapt``'s closing measure: MMD^2 between the real and simulated extractors' features of one
+    fresh batch per domain, the mean over members."""
+    k_r, k_s = jax.random.split(key)
+    h_r, h_s = dynamics.features(real, sample_real(k_r)), dynamics.features(sim, sample_sim(k_s))
+    return jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas))
 
 
 class Adaptation(NamedTuple):

@@ -368,12 +368,24 @@ def num_minibatches(d: TrainingData, config: DynamicsConfig) -> jax.Array:
     return (d.n_train + config.batch_size - 1) // config.batch_size
 
 
+def training_keys(key: jax.Array) -> tuple[tuple, jax.Array]:
+    """``train``'s split of its key: ((k_perm, k_boot) for ``prepare``, the passes' key)."""
+    k_perm, k_boot, k_loop = jax.random.split(key, 3)
+    return (k_perm, k_boot), k_loop
+
+
+def pass_rows(d: TrainingData, key: jax.Array, config: DynamicsConfig) -> jax.Array:
+    """The bootstrap rows [E, N] one pass walks in minibatches: each member's bootstrap in a fresh
+    order (``shuffle_order``; only the first n_train entries are used)."""
+    order = shuffle_order(key, config.ensemble_size, d.x.shape[0], d.n_train)
+    return jnp.take_along_axis(d.train_rows, order, axis=-1)
+
+
 def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, config: DynamicsConfig):
     """One pass (step 4 of ``train``): every member walks a fresh shuffle of its bootstrap in
-    minibatches. Returns (params, opt_state, mean minibatch NLL [E])."""
-    E, N = config.ensemble_size, d.x.shape[0]
-    order = shuffle_order(key, E, N, d.n_train)  # only the first n_train entries are used
-    rows = jnp.take_along_axis(d.train_rows, order, axis=-1)
+    minibatches (``pass_rows``). Returns (params, opt_state, mean minibatch NLL [E])."""
+    E = config.ensemble_size
+    rows = pass_rows(d, key, config)
     num_batches = num_minibatches(d, config)
 
     def step(b, carry):
@@ -412,8 +424,8 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
     E, K = config.ensemble_size, config.num_elites
     if state.params.decoder["w"].shape[0] != E or state.elites.shape[0] != K:
         raise ValueError("state was not initialized with this config (ensemble_size / num_elites)")
-    k_perm, k_boot, k_loop = jax.random.split(key, 3)
-    d = prepare(data, size, (k_perm, k_boot), config)
+    prepare_keys, k_loop = training_keys(key)
+    d = prepare(data, size, prepare_keys, config)
 
     def one_pass(c):
         key, k_shuf = jax.random.split(c["key"])
@@ -452,9 +464,8 @@ def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
     """Step 5 of ``train``: each member's best weights (a member that never had a finite holdout MSE
     keeps its warm-start weights; the shared log-variance bounds in best_params are the last pass's),
     the elites, the metrics."""
-    params = c["best_params"]
-    mse = holdout_mse(params, d.xh, d.yh, d.n_hold)
-    elites = jnp.argsort(mse)[:config.num_elites].astype(jnp.int32)
+    new_state, mse = trained_state(c["best_params"], c["opt_state"], d, config)
+    elites = new_state.elites
     metrics = dict(
         passes=c["passes"], grad_steps=c["passes"] * num_minibatches(d, config),
         stopped_early=c["since"] > config.patience, n_train=d.n_train, n_holdout=d.n_hold,
@@ -463,8 +474,15 @@ def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
     )
     if config.history_length > 0:
         metrics["holdout_mse_history"] = c["history"]
-    new_state = ModelState(params=params, opt_state=c["opt_state"], normalizer=d.normalizer, elites=elites)
     return new_state, metrics
+
+
+def trained_state(params: ModelParams, opt_state, d: TrainingData, config: DynamicsConfig):
+    """The model state a training ends in with these ``params``: the refit normalizer and the
+    ``num_elites`` members of lowest holdout MSE as elites. Returns (state, holdout MSE [E])."""
+    mse = holdout_mse(params, d.xh, d.yh, d.n_hold)
+    elites = jnp.argsort(mse)[:config.num_elites].astype(jnp.int32)
+    return ModelState(params=params, opt_state=opt_state, normalizer=d.normalizer, elites=elites), mse
 
 
 # ----------------------------------------------------------------------------------------------

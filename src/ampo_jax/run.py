@@ -343,7 +343,7 @@ def _run_epochs(s: _Session, checkpoint_every: int, resume: bool) -> Optional[st
             out_times.write([timing])
             s.times.append(timing)
             _log_tensorboard(writer, cfg, metrics, series, env_steps)
-            s.log(_epoch_line(cfg, metrics, e, epoch_s, epoch_times))
+            s.log(_epoch_line(cfg, metrics, e, env_steps, epoch_s, epoch_times))
             s.done = e + 1
             if interrupt.requested or s.done == cfg.epochs or (checkpoint_every and s.done % checkpoint_every == 0):
                 s.save(s.done)
@@ -377,7 +377,8 @@ def _log_tensorboard(writer, cfg: config_lib.Config, metrics: dict, series: list
     writer.flush()
 
 
-def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, epoch_s: float, epoch_times: list) -> str:
+def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, env_steps: int, epoch_s: float,
+                epoch_times: list) -> str:
     """The log line of epoch ``e``: eval return over the seeds, the model's and the critic's numbers
     for the algorithms that have them, and the ETA from the recent epochs."""
     ret = np.asarray(metrics["eval_return"])
@@ -387,7 +388,7 @@ def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, epoch_s: float, e
     for name, shown in (("wasserstein", "W1"), ("mmd", "MMD^2")) if cfg.adaptation_phase else ():
         if np.isfinite(metrics[name]).any():  # empty after the stop epoch
             model += f" | {shown} {np.nanmean(metrics[name]):.4g}"
-    return (f"epoch {e + 1}/{cfg.epochs} | env steps {(e + 1) * cfg.loop.epoch_length} | eval return "
+    return (f"epoch {e + 1}/{cfg.epochs} | env steps {env_steps} | eval return "
             f"{ret.mean():.1f} +- {ret.std():.1f} over {cfg.seeds} seed(s){model} | {epoch_s:.1f} s/epoch | "
             f"ETA {rundir.format_duration(eta)}")
 

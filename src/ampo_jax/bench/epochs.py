@@ -56,12 +56,13 @@ class PerStepEpoch:
 
         def shuffle(d, key):  # one pass's key and rows, as dynamics.train draws them
             key, k_shuffle = jax.random.split(key)
-            return key, units_lib.pass_rows(d, k_shuffle, dc)
+            return key, dynamics.pass_rows(d, k_shuffle, dc)
 
         self.prepare = jax.jit(lambda data, size, key: units_lib.training_data(data, size, key, dc))
         self.shuffle = jax.jit(shuffle)
         self.holdout = jax.jit(dynamics.holdout_mse)
-        self.finish = jax.jit(lambda params, opt_state, d: units_lib.finish_training(params, opt_state, d, dc))
+        # the final params: the per-step epoch does not restore each member's best pass
+        self.finish = jax.jit(lambda params, opt_state, d: dynamics.trained_state(params, opt_state, d, dc)[0])
         if program.model is not None:  # the model buffer moves into the rollout's carry
             self.rollout_start = jax.jit(program.model.rollout_start, donate_argnums=1)
         self.adapt_check = jax.jit(self._adapt_check)
@@ -69,13 +70,10 @@ class PerStepEpoch:
         self.eval_step = jax.jit(self._eval_step)
 
     def _adapt_check(self, ts, c: adaptation.IterationCarry, key):
-        """``adaptation.adapt``'s closing check: the MMD of one fresh batch's features."""
-        sample_real, sample_sim = self.program.model.input_samplers(ts.model, ts.buffer, ts.model_buffer,
-                                                                    self.window, self.cfg.adapt.batch_size)
-        k_r, k_s = jax.random.split(key)
-        h_r = dynamics.features(c.real, sample_real(k_r))
-        h_s = dynamics.features(c.sim, sample_sim(k_s))
-        return jnp.mean(adaptation.mmd_members(h_r, h_s, self.cfg.adapt.mmd_sigmas))
+        """``adaptation.adapt``'s closing check (``adaptation.feature_mmd``)."""
+        samplers = self.program.model.input_samplers(ts.model, ts.buffer, ts.model_buffer, self.window,
+                                                     self.cfg.adapt.batch_size)
+        return adaptation.feature_mmd(c.real, c.sim, *samplers, key, self.cfg.adapt)
 
     def _eval_step(self, agent_state, states, alive):
         states = jax.vmap(self.env.step)(states, self.program.agent.act_deterministic(agent_state, states.obs))
@@ -85,7 +83,7 @@ class PerStepEpoch:
         """A model training of ``max_passes`` passes (patience = cap: every training runs its cap)."""
         dc = self.cfg.model
         d = self.prepare(ts.buffer.data, size, key)
-        k_loop = units_lib.training_keys(key)[1]
+        k_loop = dynamics.training_keys(key)[1]
         num_batches = int(dynamics.num_minibatches(d, dc))  # the while loop's trip count, read by the host
         c = (ts.model.params, ts.model.opt_state)
         for _ in range(dc.max_passes):
@@ -103,7 +101,7 @@ class PerStepEpoch:
 
     def adapt(self, ts, key):
         k_iterations, k_check = jax.random.split(key)
-        c = harness.copy(units_lib.iteration_start(ts.adapt, ts.model.params))  # donated: must alias nothing
+        c = harness.copy(adaptation.iteration_start(ts.adapt, ts.model.params))  # donated: must alias nothing
         for i in range(self.g2):
             c = self.step["adapt_iteration"](c, jnp.int32(i), ts, k_iterations)
         self.adapt_check(ts, c, k_check).block_until_ready()

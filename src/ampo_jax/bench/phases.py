@@ -23,7 +23,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import algorithms, config as config_lib, dynamics, envs, loop, sac
+from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, sac
 from ampo_jax.bench import harness, units as units_lib
 from ampo_jax.bench.report import PHASE_NAMES, fmt_s
 
@@ -106,7 +106,7 @@ class PhaseBench:
         d = jax.jit(functools.partial(units_lib.training_data, config=dc))(
             ts.buffer.data, jnp.int32(rows), jax.random.PRNGKey(5))
         per_pass = int(dynamics.num_minibatches(d, dc))
-        order = jax.jit(functools.partial(units_lib.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
+        order = jax.jit(functools.partial(dynamics.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
         unit = self.units.model_step
 
         def model_unit(c, i, x, y, order, n_train):
@@ -198,7 +198,7 @@ class PhaseBench:
             return steps.adapt(ts, jnp.int32(n_c), window, key)[0]
 
         def unit_start(ts):
-            return units_lib.iteration_start(ts.adapt, ts.model.params), (ts, key)
+            return adaptation.iteration_start(ts.adapt, ts.model.params), (ts, key)
 
         self.ts, _, eager_s, ps, comp = self.three_modes("adapt_iteration", adapt_phase, n_c, self.ts, (),
                                                          self.units.adapt_iteration, unit_start)

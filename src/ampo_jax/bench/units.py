@@ -12,9 +12,9 @@ it draws, or the minibatch index of a model-training step):
   model phase's input samplers.
 
 A model training is driven as ``dynamics.train`` runs it: ``training_data`` (``dynamics.prepare`` on
-``train``'s key split), per pass ``pass_rows`` (each member's fresh shuffle of its bootstrap rows)
-and ``num_minibatches`` minibatch steps, then ``dynamics.holdout_mse``; ``finish_training`` makes the
-model state (the refit normalizer, the elites).
+``dynamics.training_keys``), per pass ``dynamics.pass_rows`` (each member's fresh shuffle of its
+bootstrap rows) and ``num_minibatches`` minibatch steps, then ``dynamics.holdout_mse``;
+``dynamics.trained_state`` makes the model state (the refit normalizer, the elites).
 """
 
 from __future__ import annotations
@@ -22,9 +22,8 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import jax
-import jax.numpy as jnp
 
-from ampo_jax import adaptation, dynamics
+from ampo_jax import dynamics
 from ampo_jax.bench.report import PHASES
 from ampo_jax.config import Config
 
@@ -68,34 +67,6 @@ def make_units(cfg: Config, program, window) -> Units:
     return Units(env_step, sac_update, model_step, rollout_step, adapt_iteration)
 
 
-def iteration_start(adapt_state, model_params) -> adaptation.IterationCarry:
-    """The carry ``adaptation.adapt`` starts its loop from: both extractors at the model's features."""
-    nan = jnp.full((), jnp.nan)
-    features = model_params.features
-    return adaptation.IterationCarry(adapt_state, features, features, nan, nan, nan)
-
-
-def training_keys(key) -> tuple[tuple, jax.Array]:
-    """``dynamics.train``'s split of its key: ((k_perm, k_boot) for ``prepare``, the passes' key)."""
-    k_perm, k_boot, k_loop = jax.random.split(key, 3)
-    return (k_perm, k_boot), k_loop
-
-
 def training_data(data, size, key, config: dynamics.DynamicsConfig) -> dynamics.TrainingData:
     """``dynamics.prepare`` as ``dynamics.train(state, data, size, key, config)`` calls it."""
-    return dynamics.prepare(data, size, training_keys(key)[0], config)
-
-
-def pass_rows(d: dynamics.TrainingData, key, config: dynamics.DynamicsConfig) -> jax.Array:
-    """The bootstrap rows [E, N] one pass walks in minibatches: each member's bootstrap in a fresh
-    order (``dynamics.shuffle_order``, as ``dynamics.train_pass`` draws it from ``key``)."""
-    order = dynamics.shuffle_order(key, config.ensemble_size, d.x.shape[0], d.n_train)
-    return jnp.take_along_axis(d.train_rows, order, axis=-1)
-
-
-def finish_training(params, opt_state, d: dynamics.TrainingData, config: dynamics.DynamicsConfig) -> dynamics.ModelState:
-    """The trained model: the final params (the per-step epoch does not restore each member's best
-    pass), the refit normalizer, the elites by holdout MSE."""
-    mse = dynamics.holdout_mse(params, d.xh, d.yh, d.n_hold)
-    elites = jnp.argsort(mse)[:config.num_elites].astype(jnp.int32)
-    return dynamics.ModelState(params=params, opt_state=opt_state, normalizer=d.normalizer, elites=elites)
+    return dynamics.prepare(data, size, dynamics.training_keys(key)[0], config)
