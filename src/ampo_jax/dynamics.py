@@ -496,6 +496,9 @@ def predict_all(state: ModelState, obs: jax.Array, act: jax.Array) -> tuple[jax.
     return apply(state.params, normalize(state.normalizer, model_inputs(obs, act)))
 
 
+STEP_BLOCK = 1024  # rows per elite per block in ``step`` (``nets.map_blocks``)
+
+
 def _split_sample(obs, sample):
     """sample [..., 1 + obs_dim] in target space -> (next_obs = obs + ds, reward = r)."""
     return obs + sample[..., 1:], sample[..., 0]
@@ -517,9 +520,17 @@ def step(state: ModelState, obs: jax.Array, act: jax.Array, key: jax.Array) -> t
     x = normalize(state.normalizer, model_inputs(obs, act))
     x = jnp.pad(x, ((0, P - B), (0, 0)))
     perm = jax.random.permutation(k_perm, P)  # slot s holds sample perm[s]; slot s is in group s // G
-    mean, logvar = apply(_gather_members(state.params, state.elites), x[perm].reshape(K, G, -1))
-    sample = mean + jnp.exp(0.5 * logvar) * jax.random.normal(k_noise, mean.shape)  # [K, G, D]
-    sample = jnp.zeros((P, mean.shape[-1]), mean.dtype).at[perm].set(sample.reshape(P, -1))[:B]
+    elites = _gather_members(state.params, state.elites)
+    D = elites.decoder["b"].shape[-1] // 2
+    noise = jax.random.normal(k_noise, (K, G, D))
+
+    def sample_rows(x, noise):  # [K, rows, in], [K, rows, D] -> next-state samples [K, rows, D]
+        mean, logvar = apply(elites, x)
+        return mean + jnp.exp(0.5 * logvar) * noise
+
+    # in blocks of STEP_BLOCK rows per elite: the same numbers, activations kept in cache
+    sample = nets.map_blocks(sample_rows, (x[perm].reshape(K, G, -1), noise), STEP_BLOCK, axis=1)
+    sample = jnp.zeros((P, D), sample.dtype).at[perm].set(sample.reshape(P, -1))[:B]
     return _split_sample(obs, sample)
 
 

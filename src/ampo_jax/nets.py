@@ -71,6 +71,38 @@ def mlp_apply(layers, x: jax.Array, activation: Callable, final_activation: Opti
     return h
 
 
+def map_blocks(fn: Callable, args: tuple, block: int, axis: int = 0):
+    """``fn(*args)`` for a row-wise ``fn`` (row i of every output depends only on row i of every
+    argument, along ``axis``), computed ``block`` rows at a time in a ``lax.map``.
+
+    Every block's intermediate activations stay in cache: on a CPU, a 100,000-row forward pass
+    through 200-wide layers otherwise streams each [100000, 200] activation through memory once per
+    elementwise op (blocks made the rollout's model forward 1.7x faster on 2 cores). Each row's
+    arithmetic is that of one call as long as the matmul kernel does not change with the row count:
+    on XLA:CPU, blocks of 64 rows or more give bit-identical results (tests/test_nets.py), tiny blocks
+    can differ in the last bit. Rows are padded up to a multiple of ``block`` (the pad rows' outputs
+    are dropped); inputs of at most ``block`` rows go through ``fn`` directly.
+    """
+    n = args[0].shape[axis]
+    if n <= block:
+        return fn(*args)
+    nb = -(-n // block)
+
+    def split(x):  # [..., n, ...] -> [nb, ..., block, ...]
+        pad = [(0, 0)] * x.ndim
+        pad[axis] = (0, nb * block - n)
+        x = jnp.pad(x, pad)
+        return jnp.moveaxis(x.reshape(x.shape[:axis] + (nb, block) + x.shape[axis + 1:]), axis, 0)
+
+    def join(y):  # [nb, ..., block, ...] -> [..., n, ...]
+        y = jnp.moveaxis(y, 0, axis)
+        y = y.reshape(y.shape[:axis] + (nb * block,) + y.shape[axis + 2:])
+        return jax.lax.slice_in_dim(y, 0, n, axis=axis)
+
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(split(x) for x in args))
+    return jax.tree.map(join, out)
+
+
 def apply_gradients(optimizer: optax.GradientTransformation, grads, opt_state, params):
     """The optimizer's update applied to ``params``: (params, opt_state)."""
     updates, opt_state = optimizer.update(grads, opt_state, params)

@@ -37,6 +37,10 @@ from flax import struct
 from ampo_jax import nets
 from ampo_jax.buffers import Transition
 
+# Rows per block when the policy acts on many states at once (a model rollout's F = 100,000): small
+# enough that a block's 256-wide activations stay in a core's cache (``nets.map_blocks``).
+ACT_BLOCK = 2048
+
 # ----------------------------------------------------------------------------------------------
 # Config, data, state
 # ----------------------------------------------------------------------------------------------
@@ -152,13 +156,18 @@ def act(state_or_actor_params, obs: jax.Array, key: jax.Array | None = None, *, 
     Accepts a ``SACState`` or its ``actor`` params; ``config`` supplies only the log-std clip.
     """
     params = state_or_actor_params.actor if isinstance(state_or_actor_params, SACState) else state_or_actor_params
-    mean, log_std = actor_forward(params, obs, config)
     if isinstance(deterministic, bool) and deterministic:
-        return jnp.tanh(mean)
-    sample = jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype))
-    if isinstance(deterministic, bool):
-        return sample
-    return jnp.where(deterministic, jnp.tanh(mean), sample)
+        return jnp.tanh(actor_forward(params, obs, config)[0])
+    noise = jax.random.normal(key, obs.shape[:-1] + (params[-1]["w"].shape[-1] // 2,), obs.dtype)
+
+    def policy(obs, noise):
+        mean, log_std = actor_forward(params, obs, config)
+        sample = jnp.tanh(mean + jnp.exp(log_std) * noise)
+        return sample if isinstance(deterministic, bool) else jnp.where(deterministic, jnp.tanh(mean), sample)
+
+    if obs.ndim == 2:  # a rollout's 100,000 states: in cache-sized blocks (same numbers)
+        return nets.map_blocks(policy, (obs, noise), ACT_BLOCK)
+    return policy(obs, noise)
 
 
 # ----------------------------------------------------------------------------------------------
