@@ -276,23 +276,43 @@ def shuffle_order(key: jax.Array, num_members: int, capacity: int, n) -> jax.Arr
     whatever n is (measured on 2 CPU cores with the sort: 0.65 s per pass over 5,000 rows at the
     paper's 305k-row hopper capacity against 0.56 s at a 15k capacity), so the order is a random
     affine permutation ``t -> (a t + c) mod n`` with a random stride a coprime to n and a random
-    offset c, per member: O(capacity), no sort. Each member's bootstrap rows are i.i.d. draws, so
-    walking them in any order that changes every pass gives minibatches with the same distribution
-    as a uniformly random shuffle. Capacities of 2^20 rows or more fall back to the sort.
+    offset c, per member (``_affine_params``, ``_affine_order``): no sort. Each member's bootstrap
+    rows are i.i.d. draws, so walking them in any order that changes every pass gives minibatches
+    with the same distribution as a uniformly random shuffle. Capacities of 2^20 rows or more fall
+    back to the sort.
     """
     if capacity >= _AFFINE_LIMIT:
         u = jax.random.uniform(key, (num_members, capacity))
         return jnp.argsort(jnp.where(jnp.arange(capacity) < n, u, 2.0), axis=-1).astype(jnp.int32)
+    a, c, n = _affine_params(key, num_members, n)
+    return _affine_order(a, c, n, jnp.arange(capacity, dtype=jnp.int32)[None, :])
+
+
+def _affine_params(key: jax.Array, num_members: int, n):
+    """``shuffle_order``'s random stride a [E] (coprime to n) and offset c [E], and n (at least 1)."""
     n = jnp.maximum(jnp.asarray(n, jnp.int32), 1)
     k_a, k_c = jax.random.split(key)
     candidates = jax.random.randint(k_a, (num_members, 32), 1, jnp.maximum(n, 2))
     coprime = jnp.gcd(candidates, n) == 1
     a = jnp.where(jnp.any(coprime, axis=-1), candidates[jnp.arange(num_members), jnp.argmax(coprime, axis=-1)], 1)
     c = jax.random.randint(k_c, (num_members,), 0, n)
-    t = jnp.arange(capacity, dtype=jnp.int32)
+    return a, c, n
+
+
+def _affine_order(a: jax.Array, c: jax.Array, n: jax.Array, t: jax.Array) -> jax.Array:
+    """Positions t [1 or E, T] of each member's order: (a t + c) mod n, exact in int32 -> [E, T]."""
     hi, lo = t >> 10, t & 1023  # a * t mod n = ((a * hi mod n) * 1024 + a * lo) mod n, all < 2^31
     at = (((a[:, None] * hi) % n) * 1024 % n + (a[:, None] * lo) % n) % n
     return (at + c[:, None]) % n
+
+
+def _rows_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows_b: jax.Array, valid: jax.Array,
+               config: DynamicsConfig):
+    """One Adam step of all members on their minibatches ``x[rows_b], y[rows_b]`` (rows_b [E, bs]),
+    positions where ``valid`` [bs] is false masked out. Returns (params, opt_state, nll [E])."""
+    params, opt_state, _, nll = nets.gradient_step(_optimizer(config), model_loss, params, opt_state, x[rows_b],
+                                                   y[rows_b], valid, config)
+    return params, opt_state, nll
 
 
 def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows: jax.Array, b, n_train,
@@ -302,10 +322,7 @@ def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, r
     last, partial minibatch) are masked out. Returns (params, opt_state, nll [E])."""
     bs, N = config.batch_size, x.shape[0]
     p = b * bs + jnp.arange(bs)
-    rows_b = rows[:, jnp.minimum(p, N - 1)]  # [E, bs]
-    params, opt_state, _, nll = nets.gradient_step(_optimizer(config), model_loss, params, opt_state, x[rows_b],
-                                                   y[rows_b], p < n_train, config)
-    return params, opt_state, nll
+    return _rows_step(params, opt_state, x, y, rows[:, jnp.minimum(p, N - 1)], p < n_train, config)
 
 
 class TrainingData(NamedTuple):
@@ -383,17 +400,28 @@ def pass_rows(d: TrainingData, key: jax.Array, config: DynamicsConfig) -> jax.Ar
 
 def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, config: DynamicsConfig):
     """One pass (step 4 of ``train``): every member walks a fresh shuffle of its bootstrap in
-    minibatches (``pass_rows``). Returns (params, opt_state, mean minibatch NLL [E])."""
-    E = config.ensemble_size
-    rows = pass_rows(d, key, config)
+    minibatches (the rows of ``pass_rows``). Returns (params, opt_state, mean minibatch NLL [E]).
+
+    Below 2^20 buffer rows each minibatch's rows are computed from the affine shuffle directly (the
+    same rows ``pass_rows`` lists, so the same numbers), rather than listing all [E, capacity] of
+    them every pass: that per-pass work grew with the buffer's capacity, not with its fill."""
+    E, bs, N = config.ensemble_size, config.batch_size, d.x.shape[0]
     num_batches = num_minibatches(d, config)
+    if N >= _AFFINE_LIMIT:
+        rows = pass_rows(d, key, config)
+        minibatch = lambda b: rows[:, jnp.minimum(b * bs + jnp.arange(bs), N - 1)]
+    else:
+        a, c, n = _affine_params(key, E, d.n_train)
+        minibatch = lambda b: jnp.take_along_axis(
+            d.train_rows, _affine_order(a, c, n, jnp.minimum(b * bs + jnp.arange(bs), N - 1)[None, :]), axis=-1)
 
     def step(b, carry):
-        params, opt_state, nll_sum, rows = carry
-        params, opt_state, nll = minibatch_step(params, opt_state, d.x, d.y, rows, b, d.n_train, config)
-        return params, opt_state, nll_sum + nll, rows
+        params, opt_state, nll_sum = carry
+        valid = b * bs + jnp.arange(bs) < d.n_train
+        params, opt_state, nll = _rows_step(params, opt_state, d.x, d.y, minibatch(b), valid, config)
+        return params, opt_state, nll_sum + nll
 
-    params, opt_state, nll_sum, _ = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, jnp.zeros((E,)), rows))
+    params, opt_state, nll_sum = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, jnp.zeros((E,))))
     return params, opt_state, nll_sum / num_batches
 
 
