@@ -2,6 +2,7 @@
 public functions, driven one call at a time, reproduce what the compiled phases compute), its
 targets and reference data, its CLI, and the quick bench end to end (valid JSON, no timing asserts)."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -12,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop
-from ampo_jax.bench import epochs, harness, reference, report, units
+from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, sac
+from ampo_jax.bench import epochs, harness, phases, reference, report, units
 
 
 def _toy_step(c, i, w):
@@ -142,34 +143,55 @@ def test_per_step_epoch_runs():
     assert (r["k"], r["chunks"], r["model_passes"]) == (1, 2, cfg.model.max_passes) and r["g2"] > 0
 
 
-def _result():
+def _result(ratio=2.0):
+    """A result with every measured target met; PyTorch ratios ``ratio`` (None: torch not installed)."""
     ph = {name: dict(compiled_over_per_step=5.0, compiled_gflops=60.0) for name in report.PHASES}
     ph["rollout_step"]["members"] = dict(step_member_passes=1.02, all_members_passes=7.1)
-    return dict(phases=dict(phases=ph), matmul=dict(large=dict(gflops=80.0)),
+    pt = dict(s=1.0, reason=None) if ratio is not None else dict(s=None, reason="not installed")
+    for name in phases.PEER_UNITS:
+        ph[name].update(compiled_over_pytorch=ratio, pytorch=pt)
+    ph["model_step"]["training_pass_over_pytorch"] = ratio
+    epoch = dict(chunks=4, model_passes=phases.EPOCH_MODEL_PASSES, mbpo_over_pytorch=ratio)
+    return dict(phases=dict(env="hopper", phases=ph, paper_epoch=epoch), matmul=dict(large=dict(gflops=80.0)),
                 epochs=dict(compiled_over_per_step=2.0, seeds=[dict(seeds=1, epoch_over_one_seed=1.0),
                                                                dict(seeds=4, epoch_over_one_seed=3.5)]))
 
 
 def test_targets_report_met_and_missed():
     met = {t["target"]: t["met"] for t in report.targets(_result())}
-    assert all(met.values()) and len(met) == 6
+    assert all(met.values()) and len(met) == 11
     assert "SAC phase >= 60% of the large-matmul GFLOP/s" in met and "4 vmapped seeds <= 4x one seed" in met
+    assert "JAX compiled >= 1.3x PyTorch: SAC update" in met
+    assert "JAX compiled >= 1.5x PyTorch: hopper paper-preset MBPO epoch (4 trainings x 20 passes)" in met
     r = _result()
     r["phases"]["phases"]["sac_update"]["compiled_gflops"] = 47.0  # 59% of 80
     r["phases"]["phases"]["rollout_step"]["compiled_over_per_step"] = 1.03
     r["epochs"]["seeds"][1]["epoch_over_one_seed"] = 4.2
+    r["phases"]["phases"]["adapt_iteration"]["compiled_over_pytorch"] = 1.49
+    r["phases"]["phases"]["sac_update"]["compiled_over_pytorch"] = 1.31  # its bar is 1.3x
     missed = [t["target"] for t in report.targets(r) if not t["met"]]
-    assert len(missed) == 3
-    assert any("SAC" in t for t in missed) and any("rollout step" in t for t in missed)
-    assert any("4 vmapped seeds" in t for t in missed)
+    assert len(missed) == 4
+    assert any("SAC phase" in t for t in missed) and any("rollout step" in t for t in missed)
+    assert any("4 vmapped seeds" in t for t in missed) and any("PyTorch: adaptation iteration" in t for t in missed)
+
+
+def test_pytorch_targets_without_torch_are_not_measured():
+    """Without PyTorch times the five PyTorch targets read "not measured" with the reason, met None
+    (bench.md: n/a), and the others are unchanged."""
+    rows = report.targets(_result(ratio=None))
+    pt = [t for t in rows if "PyTorch" in t["target"]]
+    assert len(pt) == 5 and all(t["met"] is None and t["value"] == "not measured (not installed)" for t in pt)
+    assert all(t["met"] for t in rows if t not in pt)
 
 
 def test_targets_come_from_the_reference_file():
     limits = reference.section("targets")
     limits["sac_matmul_share_min"] = 0.9
+    limits["pytorch_sac_update_min"] = 2.5
     rows = {t["target"]: t["met"] for t in report.targets(_result(), limits)}
     assert rows["SAC phase >= 90% of the large-matmul GFLOP/s"] is False
-    assert sum(rows.values()) == 5
+    assert rows["JAX compiled >= 2.5x PyTorch: SAC update"] is False
+    assert sum(rows.values()) == 9
     assert reference.section("targets")["sac_matmul_share_min"] == 0.6  # load() hands out fresh copies
 
 
@@ -231,8 +253,188 @@ def test_quick_bench_writes_valid_json_and_a_table(tmp_path):
     cfg = epochs.epoch_config("inverted_pendulum", 1)
     assert (ps["k"], ps["chunks"]) == (algorithms.rollout_length(cfg, 0), algorithms.chunks_per_epoch(cfg))
     assert result["machine"]["versions"]["jax"] == jax.__version__
-    assert len(result["targets"]) == 5  # no 4-seed point in --quick
+    assert len(result["targets"]) == 10  # no 4-seed point in --quick
+    for name in phases.PEER_UNITS:
+        assert set(phases.PYTORCH_NULL) <= set(result["phases"]["phases"][name]["pytorch"])
     table = (out / "bench.md").read_text()
-    assert "| SAC update |" in table and "## Targets" in table
+    assert "| SAC update |" in table and "## Targets" in table and "## JAX compiled vs PyTorch" in table
     assert f"{reference.section('pytorch_mbpo_hopper')['seconds_per_1000_steps']} s per 1000 steps" in table
     assert not [name for name in os.listdir(out) if name.endswith(".tmp")]
+
+
+# ----------------------------------------------------------------------------------------------
+# The PyTorch references (ampo_jax.bench.peer)
+# ----------------------------------------------------------------------------------------------
+
+
+def _peer_sizes():
+    """The bench's peer sizes at the smoke preset (tiny), with a real buffer of 300 rows."""
+    cfg = config_lib.resolve("inverted_pendulum", "ampo", "smoke", {})
+    return cfg, phases.peer_sizes(cfg, envs.make(cfg.env), real_rows=300, pool_rows=200)
+
+
+def _torch_tree(tree):
+    """A pytree of jax arrays as the same nesting of float32 torch tensors (tuples become lists)."""
+    import torch
+
+    if isinstance(tree, dict):
+        return {k: _torch_tree(v) for k, v in tree.items()}
+    if isinstance(tree, (tuple, list)):
+        return [_torch_tree(v) for v in tree]
+    return torch.tensor(np.asarray(tree))
+
+
+@pytest.fixture
+def torch_1():
+    """torch on one thread (restored after): tiny ops on every core of a loaded 2-core machine take
+    100 times as long."""
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield torch
+    torch.set_num_threads(threads)
+
+
+def _close(ours, theirs, rtol=1e-5):
+    np.testing.assert_allclose(np.asarray(theirs.detach()), np.asarray(ours), rtol=rtol, atol=1e-6)
+
+
+def test_peer_units_time_every_unit_at_tiny_sizes(torch_1):
+    """Each reference runs at the smoke sizes and returns finite positive times and its keys."""
+    from ampo_jax.bench import peer
+
+    cfg, sizes = _peer_sizes()
+    counts = dict(units=2, repeats=1, passes=1)
+    for unit in phases.PEER_UNITS:
+        r = peer.measure(dict(unit=unit, sizes=sizes, counts=counts))
+        assert set(phases.PYTORCH_NULL) <= set(r) and r["unit"] == unit and r["reason"] is None, unit
+        assert np.isfinite(r["s"]) and r["s"] > 0 and r["units_per_s"] == pytest.approx(1 / r["s"]), unit
+        assert r["threads"] >= 1 and r["torch"]
+    r = peer.measure(dict(unit="model_step", sizes=sizes, counts=counts))
+    n_train = 300 - int(300 * cfg.model.holdout_ratio)
+    assert r["training_pass_s"] > 0 and r["steps_per_pass"] == -(-n_train // cfg.model.batch_size)
+    with pytest.raises(ValueError, match="unknown unit"):
+        peer.measure(dict(unit="nope", sizes=sizes, counts=counts))
+
+
+def test_peer_process_prints_one_json_row():
+    """The launcher runs the reference in its own process and reads its JSON line; a failing child
+    gives a null row whose reason is its last line of stderr."""
+    pytest.importorskip("torch")
+    _, sizes = _peer_sizes()
+    counts = dict(units=2, repeats=1, passes=1)
+    r = phases.pytorch_row("adapt_iteration", sizes, counts, threads=1)
+    assert r["reason"] is None and r["s"] > 0 and r["wall_s"] > 0 and (r["pool_rows"], r["threads"]) == (200, 1)
+    bad = phases.pytorch_row("nope", sizes, counts, threads=1)
+    assert bad["s"] is None and bad["reason"].startswith("failed: ValueError: unknown unit 'nope'")
+
+
+def test_peer_without_torch_gives_null_rows(tmp_path, monkeypatch):
+    """Where torch cannot be imported, the reference's row is null with the reason "not installed",
+    its ratios are None, and the report reads "not installed" and n/a without failing."""
+    (tmp_path / "torch.py").write_text("raise ImportError(\"No module named 'torch'\")\n")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    _, sizes = _peer_sizes()
+    row = phases.pytorch_row("sac_update", sizes, dict(units=2, repeats=1, passes=1))
+    assert row["reason"] == report.NOT_INSTALLED
+    assert all(row[k] is None for k in ("s", "units_per_s", "threads", "torch"))
+    assert phases.over_pytorch(0.01, row["s"]) is None
+    result = _result(ratio=None)
+    for name in phases.PEER_UNITS:
+        result["phases"]["phases"][name].update(compiled_s=0.01, pytorch=row)
+    result["phases"]["phases"]["model_step"]["training_pass_s"] = 0.5
+    lines = report._pytorch(result)
+    assert "| SAC update | 10.00 ms | not installed | n/a |" in lines
+    assert any("not installed (`pip install -e '.[peer]'`)" in line for line in lines)
+
+
+def test_peer_ensemble_loss_is_dynamics_model_loss(torch_1):
+    """The PyTorch ensemble loss (NLL, soft log-variance bounds, weight decay, bound penalty) equals
+    ``dynamics.model_loss`` on the same weights and batch; masked-out rows are the rows the PyTorch
+    step leaves out of its (shorter) last minibatch."""
+    from ampo_jax.bench import peer
+
+    cfg = dynamics.DynamicsConfig(ensemble_size=3, num_elites=2, hidden_sizes=(8, 8), weight_decays=(0.1, 0.2, 0.3))
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(3, 10, 6)).astype(np.float32), rng.normal(size=(3, 10, 5)).astype(np.float32)
+
+    @jax.jit
+    def ours(x, y):
+        params = dynamics.init(jax.random.PRNGKey(0), 4, 2, cfg).params
+        d = params.decoder
+        params = params.replace(decoder=dict(d, max_logvar=d["max_logvar"] - 0.3, min_logvar=d["min_logvar"] + 2.0))
+        return params, dynamics.model_loss(params, x, y, jnp.arange(10) < 7, cfg)
+
+    params, (total, nll) = ours(x, y)
+    tp = dict(features=_torch_tree(params.features), decoder=_torch_tree(params.decoder))
+    t_total, t_nll = peer.model_loss(tp, _torch_tree(x)[:, :7], _torch_tree(y)[:, :7], dataclasses.asdict(cfg))
+    _close(total, t_total)
+    _close(nll, t_nll)
+
+
+def test_peer_sac_and_adaptation_losses_are_ours(torch_1):
+    """With the same weights and inputs: the actor's forward, the tanh-Gaussian log-probability and
+    the twin critics' loss equal ``sac``'s; the WGAN-GP critic loss (with the interpolation weights
+    ours draws from its key) equals ``adaptation.critic_loss``'s."""
+    from ampo_jax.bench import peer
+
+    sc = sac.SACConfig(hidden_sizes=(16, 16), log_std_min=-1.0, log_std_max=0.5)
+    ac = adaptation.AdaptConfig(critic_hidden=6, critic_weight_decay=0.01)
+    rng = np.random.default_rng(0)
+    obs, act, target = (rng.normal(size=shape).astype(np.float32) for shape in ((9, 5), (9, 2), (9,)))
+    h_real, h_sim = (rng.normal(size=(3, 10, 8)).astype(np.float32) for _ in range(2))
+    key = jax.random.PRNGKey(7)
+
+    @jax.jit
+    def ours(obs, act, target, h_real, h_sim):
+        st = sac.init(jax.random.PRNGKey(0), 5, 2, sc)
+        mean, log_std = sac.actor_forward(st.actor, obs, sc)
+        critic = adaptation.critic_init(jax.random.PRNGKey(4), 3, 8, ac.critic_hidden)
+        return dict(actor=st.actor, critic=st.critic, mean=mean, log_std=log_std,
+                    log_prob=sac.tanh_gaussian_log_prob(mean + 0.7, mean, log_std),
+                    q_loss=sac.critic_loss(st.critic, obs, act, target)[0], adapt_critic=critic,
+                    adapt_loss=adaptation.critic_loss(critic, h_real, h_sim, key, ac)[0],
+                    u=jax.random.uniform(key, (3, 10, 1)))  # gradient_penalty's draw
+
+    o = ours(obs, act, target, h_real, h_sim)
+    t_mean, t_log_std = peer.actor_forward(_torch_tree(o["actor"]), _torch_tree(obs), dataclasses.asdict(sc))
+    _close(o["mean"], t_mean)
+    _close(o["log_std"], t_log_std)
+    _close(o["log_prob"], peer.tanh_gaussian_log_prob(t_mean + 0.7, t_mean, t_log_std))
+    _close(o["q_loss"], peer.critic_loss(_torch_tree(o["critic"]), _torch_tree(obs), _torch_tree(act),
+                                         _torch_tree(target)))
+    tc = [{k: v.requires_grad_() for k, v in layer.items()} for layer in _torch_tree(o["adapt_critic"])]
+    _close(o["adapt_loss"], peer.adapt_critic_loss(tc, _torch_tree(h_real), _torch_tree(h_sim), _torch_tree(o["u"]),
+                                                   dataclasses.asdict(ac)))
+
+
+def test_peer_rollout_pieces_are_ours(torch_1):
+    """Every env's PyTorch termination function equals its ``termination_fn``; the ring-buffer store
+    writes what ``buffers.add_masked`` writes (wrapping included)."""
+    from ampo_jax import buffers
+    from ampo_jax.bench import peer
+
+    assert set(peer.TERMINATIONS) == set(envs.ENV_NAMES)
+    rng = np.random.default_rng(0)
+    for name in envs.ENV_NAMES:
+        env = envs.make(name)
+        obs = rng.uniform(-1.5, 2.5, size=(400, env.spec.obs_dim)).astype(np.float32)
+        obs[::7, 1], obs[::11, -1], obs[3, 2] = 0.0, 150.0, np.nan
+        np.testing.assert_array_equal(np.asarray(peer.TERMINATIONS[name](_torch_tree(obs))),
+                                      np.asarray(jax.jit(env.termination_fn)(obs)), err_msg=name)
+    example = loop.transition_example(3, 2)
+    items = jax.tree.map(lambda x: rng.normal(size=(4,) + x.shape).astype(np.float32), example)
+    keep = np.array([True, False, True, True])
+
+    @jax.jit
+    def ours(items, keep):  # a full buffer of 5 with its pointer at 3, then the masked store
+        full = buffers.add_masked(buffers.init(5, example), jax.tree.map(lambda x: jnp.ones((3,) + x.shape), example),
+                                  jnp.ones(3, bool))
+        return full, buffers.add_masked(full, items, keep)
+
+    full, stored = ours(items, keep)
+    theirs = dict(data=_torch_tree(full.data._asdict()), ptr=int(full.ptr), size=int(full.size), capacity=5)
+    peer.store(theirs, _torch_tree(items._asdict()), _torch_tree(keep))
+    assert (theirs["ptr"], theirs["size"]) == (int(stored.ptr), int(stored.size)) == (1, 5)
+    for name, value in stored.data._asdict().items():
+        _close(value, theirs["data"][name])

@@ -12,18 +12,28 @@ runs it through the components' public functions:
 - env steps: a ``lax.scan`` of real steps;
 - SAC: ``Steps.sac_updates`` scans (G3 updates each);
 - adaptation: ``Steps.adapt`` (its loop of iterations and the closing MMD check).
+
+Right after each JAX unit but the env step, its PyTorch reference (``peer``) runs in a child process at
+the same sizes (``peer_sizes``: from the same config), and the row gets ``pytorch`` (that process's
+result, or null values and a reason) and ``compiled_over_pytorch`` (units per second, JAX compiled over
+PyTorch). ``paper_epoch`` composes a paper-preset epoch from the JAX compiled unit times and the same
+epoch from the PyTorch ones.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
+import subprocess
+import sys
 import time
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, sac
+from ampo_jax import adaptation, algorithms, buffers, config as config_lib, dynamics, envs, loop, sac
 from ampo_jax.bench import harness, units as units_lib
 from ampo_jax.bench.report import PHASE_NAMES, fmt_s
 
@@ -35,6 +45,21 @@ QUICK_COUNTS = dict(
 FULL_COUNTS = dict(
     env_step=(3, 1000, 5000), sac_update=(3, 500, 2000), model_step=(3, 200, 320), rollout_step=(2, 10, 10),
     adapt_iteration=(2, 20, 40), model_passes=5)
+# The PyTorch references: per unit (units per timed call, timed calls after one warm-up call), and the
+# passes of their timed training. --quick keeps them short: each starts a process and imports torch.
+PEER_QUICK = dict(sac_update=(40, 2), model_step=(16, 2), rollout_step=(2, 1), adapt_iteration=(3, 2),
+                  model_passes=1)
+PEER_FULL = dict(sac_update=(500, 3), model_step=(64, 3), rollout_step=(5, 3), adapt_iteration=(10, 3),
+                 model_passes=5)
+PEER_UNITS = ("sac_update", "model_step", "rollout_step", "adapt_iteration")  # the env step has none
+PEER_SAC_BUFFER_ROWS = 100_000  # the PyTorch SAC draws its batches from a buffer of this many rows
+PEER_TIMEOUT_S = 1800  # a reference that takes longer reads "failed"; the bench goes on
+# A PyTorch row without a measurement: torch not installed, or its process failed (``reason``).
+PYTORCH_NULL = dict(s=None, units_per_s=None, threads=None, torch=None, reason=None)
+# Passes per model training in the composed paper-preset epoch: a warm-started hopper training's
+# typical count (the metrics.csv column ``model_passes``: MBPO's hopper trainings took 16-56 passes
+# in docs/results.md). The bench times a pass; how many a training takes is data-dependent.
+EPOCH_MODEL_PASSES = 20
 
 
 def phase_config(env_name: str, overrides: dict | None = None) -> config_lib.Config:
@@ -56,12 +81,55 @@ def phase_row(eager_s, per_step: tuple, compiled: tuple, note: str, wall_s: floa
                 compiled_gflops=flops / c_s / 1e9, per_step_gflops=flops / ps_s / 1e9, wall_s=wall_s)
 
 
+def peer_sizes(cfg: config_lib.Config, env, real_rows: int, pool_rows: int) -> dict:
+    """What the PyTorch references need, all from ``cfg`` and ``env`` (JSON-ready): the ``sac``,
+    ``model`` and ``adapt`` tables, the env's name and dimensions, F, the model buffer's capacity, the
+    real buffer's filled rows and the model pool's rows that adaptation samples."""
+    return dict(env=cfg.env, obs_dim=env.spec.obs_dim, act_dim=env.spec.act_dim, sac=dataclasses.asdict(cfg.sac),
+                model=dataclasses.asdict(cfg.model), adapt=dataclasses.asdict(cfg.adapt),
+                rollout_batch_size=cfg.mbpo.rollout_batch_size,
+                model_buffer_capacity=algorithms.model_buffer_capacity(cfg), real_rows=real_rows,
+                pool_rows=max(pool_rows, 1), sac_buffer_rows=PEER_SAC_BUFFER_ROWS)
+
+
+def peer_counts(counts: dict, unit: str) -> dict:
+    """A reference's counts from ``PEER_QUICK`` or ``PEER_FULL``."""
+    units, repeats = counts[unit]
+    return dict(units=units, repeats=repeats, passes=counts["model_passes"])
+
+
+def pytorch_row(unit: str, sizes: dict, counts: dict, threads: int | None = None) -> dict:
+    """The PyTorch reference of ``unit`` in its own process (``python -m ampo_jax.bench.peer``) on
+    ``threads`` threads (None: every core, as the bench runs it): its result (``PYTORCH_NULL``'s keys
+    and the unit's extras), or null values with a reason ("not installed", or "failed: " and the
+    child's last line of stderr), and ``wall_s``, that process's wall time."""
+    spec = json.dumps(dict(unit=unit, sizes=sizes, counts=counts, threads=threads))
+    t = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, "-m", "ampo_jax.bench.peer"], input=spec, capture_output=True,
+                           text=True, timeout=PEER_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return dict(PYTORCH_NULL, reason=f"failed: no result in {PEER_TIMEOUT_S} s", wall_s=PEER_TIMEOUT_S)
+    wall_s = time.perf_counter() - t
+    lines = p.stdout.strip().splitlines()
+    if p.returncode != 0 or not lines:
+        last = (p.stderr.strip().splitlines() or [f"exit status {p.returncode}, no output"])[-1]
+        return dict(PYTORCH_NULL, reason=f"failed: {last}", wall_s=wall_s)
+    return dict(PYTORCH_NULL, **json.loads(lines[-1]), wall_s=wall_s)
+
+
+def over_pytorch(ours_s: float, pytorch_s: float | None) -> float | None:
+    """JAX over PyTorch in units per second (> 1: JAX faster); None without a PyTorch time."""
+    return None if pytorch_s is None else pytorch_s / ours_s
+
+
 class PhaseBench:
     """The phase timings on one training state (``ts``, advanced by every phase in turn)."""
 
     def __init__(self, env_name: str, quick: bool, repeats: int, log: Callable[[str], None]):
         self.env_name, self.repeats, self.log = env_name, repeats, log
         self.counts = QUICK_COUNTS if quick else FULL_COUNTS
+        self.peer_counts = PEER_QUICK if quick else PEER_FULL
         self.cfg = phase_config(env_name)
         self.env = envs.make(env_name)
         self.program = loop.make_train(self.cfg, self.env)
@@ -99,6 +167,21 @@ class PhaseBench:
                  f"{row['wall_s']:.0f} s")
         return row
 
+    def pytorch(self, name: str, pool_rows: int = 0) -> None:
+        """``name``'s PyTorch reference at this config's sizes, into its row (after ``record``)."""
+        row = self.out[name]
+        sizes = peer_sizes(self.cfg, self.env, int(self.ts.buffer.size), pool_rows)
+        pt = pytorch_row(name, sizes, peer_counts(self.peer_counts, name))
+        row.update(pytorch=pt, compiled_over_pytorch=over_pytorch(row["compiled_s"], pt["s"]))
+        if name == "model_step":
+            row["training_pass_over_pytorch"] = over_pytorch(row["training_pass_s"], pt.get("training_pass_s"))
+        if pt["s"] is None:
+            self.log(f"  PyTorch: {pt['reason']}")
+        else:
+            self.log(f"  PyTorch ({pt['threads']} threads): {fmt_s(pt['s'])} per unit; JAX compiled "
+                     f"{row['compiled_over_pytorch']:.2f}x PyTorch; {pt['wall_s']:.0f} s")
+        self.clock = time.perf_counter()  # the next phase's wall time leaves this process out
+
     def model_step(self) -> None:
         """Minibatch steps on the exploration data, then a whole training at a fixed pass count."""
         dc, ts, n_c = self.cfg.model, self.ts, self.counts["model_step"][2]
@@ -126,6 +209,7 @@ class PhaseBench:
                           f"shuffle and the holdout check) takes {t_pass:.3f} s, "
                           f"{t_pass / (per_pass * comp[1]):.2f}x its steps")
         row.update(steps_per_pass=per_pass, training_pass_s=t_pass, training_compile_s=t_compile, rows=rows)
+        self.pytorch("model_step")
 
     def whole_training(self, rows: int) -> tuple[float, float]:
         """(compile s, s per pass) of ``ModelPhase.train`` held at exactly ``model_passes`` passes."""
@@ -160,6 +244,7 @@ class PhaseBench:
                           f"({members['step_member_passes']:.2f} member-forwards per sample by XLA's count; "
                           f"{members['all_members_passes']:.2f} when every member runs), termination, masked store")
         row["members"] = members
+        self.pytorch("rollout_step")
 
     def env_step(self) -> None:
         n_c, unit = self.counts["env_step"][2], self.units.env_step
@@ -188,6 +273,7 @@ class PhaseBench:
                           f"batch {cfg.sac.batch_size} ({algorithms.real_batch_size(cfg)} real + model), 2 x "
                           f"{cfg.sac.hidden_sizes[0]} MLPs, twin critics; compiled = the epoch's G3 = {g3} scans")
         row["analytic_matmul_flops"] = sac.flops_per_update(self.env.spec.obs_dim, self.env.spec.act_dim, cfg.sac)
+        self.pytorch("sac_update")
 
     def adapt_iteration(self) -> None:
         """Adaptation iterations (critic steps + 1 extractor step); compiled = ``Steps.adapt``."""
@@ -206,6 +292,7 @@ class PhaseBench:
                     f"{cfg.adapt.critic_steps} WGAN-GP critic steps + 1 extractor step, {cfg.model.ensemble_size} "
                     f"members x batch {cfg.adapt.batch_size}; compiled = adapt's loop of {n_c} (its closing MMD "
                     "check included)")
+        self.pytorch("adapt_iteration", int(buffers.recent_size(self.ts.model_buffer, window)))
 
 
 def bench_phases(env_name: str, quick: bool, repeats: int, log: Callable[[str], None]) -> dict:
@@ -235,19 +322,40 @@ def rollout_members(model: dynamics.ModelState, env, cfg: config_lib.Config) -> 
                 ensemble_size=dc.ensemble_size)
 
 
-def paper_epoch(cfg: config_lib.Config, phases: dict) -> dict:
-    """A paper-preset epoch (epoch 0) at k = 1 from the compiled per-unit times: G3 x epoch_length SAC
-    updates, epoch_length env steps, one rollout step per chunk, and G2 adaptation iterations per chunk
-    (``algorithms.adapt_steps``, if ``algorithms.adapting``). Model training is given per pass only:
-    how many passes a training takes is data-dependent."""
-    lc = cfg.loop
-    chunks = algorithms.chunks_per_epoch(cfg)
-    sac_s = lc.epoch_length * lc.updates_per_step * phases["sac_update"]["compiled_s"]
-    env_s = lc.epoch_length * phases["env_step"]["compiled_s"]
-    roll_s = chunks * phases["rollout_step"]["compiled_s"]
+def epoch_parts(cfg: config_lib.Config, unit_s: dict) -> dict:
+    """Seconds of each part of a paper-preset epoch 0 at k = 1 from seconds per unit (``unit_s``: the
+    phases' names and ``training_pass``): G3 x epoch_length SAC updates, epoch_length env steps, one
+    rollout step and one training of ``EPOCH_MODEL_PASSES`` passes per chunk, and G2 adaptation
+    iterations per chunk (``algorithms.adapt_steps``, if ``algorithms.adapting``). ``mbpo_s``: the
+    epoch without adaptation; ``ampo_s``: with it."""
+    lc, chunks = cfg.loop, algorithms.chunks_per_epoch(cfg)
     g2 = algorithms.adapt_steps(cfg, 0) if algorithms.adapting(cfg, 0) else 0
-    adapt_s = chunks * g2 * phases["adapt_iteration"]["compiled_s"]
-    return dict(epoch_length=lc.epoch_length, updates_per_step=lc.updates_per_step, chunks=chunks, sac_s=sac_s,
-                env_s=env_s, rollout_s=roll_s, adapt_s_epoch0=adapt_s, g2=g2,
-                mbpo_without_model_training_s=sac_s + env_s + roll_s,
-                model_pass_s=phases["model_step"]["training_pass_s"])
+    parts = dict(sac_s=lc.epoch_length * lc.updates_per_step * unit_s["sac_update"],
+                 env_s=lc.epoch_length * unit_s["env_step"], rollout_s=chunks * unit_s["rollout_step"],
+                 model_training_s=chunks * EPOCH_MODEL_PASSES * unit_s["training_pass"],
+                 adapt_s_epoch0=chunks * g2 * unit_s["adapt_iteration"])
+    parts["mbpo_s"] = parts["sac_s"] + parts["env_s"] + parts["rollout_s"] + parts["model_training_s"]
+    parts["ampo_s"] = parts["mbpo_s"] + parts["adapt_s_epoch0"]
+    return parts
+
+
+def paper_epoch(cfg: config_lib.Config, phases: dict) -> dict:
+    """The paper-preset epoch (``epoch_parts``) from the compiled per-unit times, and ``pytorch``: the
+    same composition of the PyTorch references' times (the env step at the JAX time on both sides: it
+    has no reference), None where a reference is missing; with their ratios (> 1: JAX faster)."""
+    lc = cfg.loop
+    ours = {name: phases[name]["compiled_s"] for name in phases}
+    ours["training_pass"] = phases["model_step"]["training_pass_s"]
+    out = dict(epoch_length=lc.epoch_length, updates_per_step=lc.updates_per_step,
+               chunks=algorithms.chunks_per_epoch(cfg), model_passes=EPOCH_MODEL_PASSES,
+               g2=algorithms.adapt_steps(cfg, 0) if algorithms.adapting(cfg, 0) else 0,
+               model_pass_s=ours["training_pass"], **epoch_parts(cfg, ours))
+    out["mbpo_without_model_training_s"] = out["mbpo_s"] - out["model_training_s"]
+    pt = {name: phases[name].get("pytorch") or PYTORCH_NULL for name in PEER_UNITS}
+    theirs = {name: pt[name]["s"] for name in PEER_UNITS}
+    theirs.update(env_step=ours["env_step"], training_pass=pt["model_step"].get("training_pass_s"))
+    pytorch = None if None in theirs.values() else epoch_parts(cfg, theirs)
+    out["pytorch"] = pytorch
+    out["mbpo_over_pytorch"] = None if pytorch is None else pytorch["mbpo_s"] / out["mbpo_s"]
+    out["ampo_over_pytorch"] = None if pytorch is None else pytorch["ampo_s"] / out["ampo_s"]
+    return out

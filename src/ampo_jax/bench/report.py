@@ -8,9 +8,19 @@ import os
 
 from ampo_jax.bench import reference
 
+NOT_INSTALLED = "not installed"  # a PyTorch row's reason where the peer process cannot import torch
 PHASES = ("env_step", "sac_update", "model_step", "rollout_step", "adapt_iteration")
 PHASE_NAMES = dict(env_step="real env step", sac_update="SAC update", model_step="model-training minibatch step",
                    rollout_step="model rollout step", adapt_iteration="adaptation iteration")
+# The rows of "JAX compiled vs PyTorch": (label, phase, the JAX row's seconds, the PyTorch row's
+# seconds, the ratio's key in the phase's row).
+PYTORCH_ROWS = (
+    ("SAC update", "sac_update", "compiled_s", "s", "compiled_over_pytorch"),
+    ("model-training minibatch step", "model_step", "compiled_s", "s", "compiled_over_pytorch"),
+    ("model-training pass", "model_step", "training_pass_s", "training_pass_s", "training_pass_over_pytorch"),
+    ("model rollout step", "rollout_step", "compiled_s", "s", "compiled_over_pytorch"),
+    ("adaptation iteration", "adapt_iteration", "compiled_s", "s", "compiled_over_pytorch"),
+)
 
 
 def fmt_s(s: float | None) -> str:
@@ -25,6 +35,17 @@ def fmt_mib(n: int | None) -> str:
 
 def fmt_x(ratio: float | None) -> str:
     return "not run" if ratio is None else f"{ratio:.0f}x"
+
+
+def pytorch_of(phase_row: dict) -> dict:
+    """A phase's PyTorch row; ``{"s": None, "reason": "not run"}`` where it has none."""
+    return phase_row.get("pytorch") or dict(s=None, reason="not run")
+
+
+def not_measured(pt: dict) -> str:
+    """What a PyTorch cell reads without a time: the reason up to its first colon ("not installed",
+    "failed")."""
+    return (pt.get("reason") or "not run").split(":")[0]
 
 
 def targets(result: dict, limits: dict | None = None) -> list[dict]:
@@ -58,7 +79,24 @@ def targets(result: dict, limits: dict | None = None) -> list[dict]:
         rows.append(dict(target=f"{n} vmapped seeds <= {ratio:g}x one seed",
                          value=f"{scaled[0]['epoch_over_one_seed']:.2f}x",
                          met=scaled[0]["epoch_over_one_seed"] <= ratio))
-    return rows
+    return rows + pytorch_targets(result["phases"], t)
+
+
+def pytorch_targets(phases: dict, t: dict) -> list[dict]:
+    """JAX compiled over PyTorch per unit and for the composed paper-preset MBPO epoch; ``met`` is None
+    (and the value says why) where a PyTorch time is missing."""
+    ph, e = phases["phases"], phases["paper_epoch"]
+    checks = [("model-training pass", "model_step", "training_pass_over_pytorch", t["pytorch_model_pass_min"]),
+              ("rollout step", "rollout_step", "compiled_over_pytorch", t["pytorch_rollout_step_min"]),
+              ("adaptation iteration", "adapt_iteration", "compiled_over_pytorch", t["pytorch_adapt_iteration_min"]),
+              ("SAC update", "sac_update", "compiled_over_pytorch", t["pytorch_sac_update_min"])]
+    rows = [(what, ph[name].get(key), not_measured(pytorch_of(ph[name])), x) for what, name, key, x in checks]
+    missing = next((why for _, r, why, _ in rows if r is None), None)
+    rows.append((f"{phases['env']} paper-preset MBPO epoch ({e['chunks']} trainings x {e['model_passes']} passes)",
+                 e.get("mbpo_over_pytorch"), missing, t["pytorch_epoch_min"]))
+    return [dict(target=f"JAX compiled >= {x:g}x PyTorch: {what}",
+                 value=f"not measured ({why})" if r is None else f"{r:.2f}x", met=None if r is None else r >= x)
+            for what, r, why, x in rows]
 
 
 def _header(result: dict) -> list[str]:
@@ -89,21 +127,62 @@ def _phases(result: dict) -> list[str]:
     return lines + [""] + [f"- {PHASE_NAMES[n]}: {ph['phases'][n]['note']}" for n in PHASES]
 
 
+def _pytorch(result: dict) -> list[str]:
+    """JAX compiled against the PyTorch references, unit by unit."""
+    ph = result["phases"]["phases"]
+    lines = ["", "## JAX compiled vs PyTorch", "",
+             "Each unit's PyTorch reference (`ampo_jax.bench.peer`: eager PyTorch at the same sizes, in its own "
+             "process right after the JAX unit). The ratio is in units per second: above 1, JAX is faster.", "",
+             "| unit | JAX compiled | PyTorch | JAX compiled / PyTorch |", "|---|---|---|---|"]
+    for label, name, ours, theirs, ratio in PYTORCH_ROWS:
+        r, pt = ph[name], pytorch_of(ph[name])
+        cell = not_measured(pt) if pt.get(theirs) is None else fmt_s(pt[theirs])
+        shown = "n/a" if r.get(ratio) is None else f"{r[ratio]:.2f}x"
+        lines.append(f"| {label} | {fmt_s(r[ours])} | {cell} | {shown} |")
+    pts = {name: pytorch_of(ph[name]) for _, name, *_ in PYTORCH_ROWS}
+    measured = [pt for pt in pts.values() if pt["s"] is not None]
+    if measured:
+        lines += ["", f"- torch {measured[0]['torch']}, {measured[0]['threads']} threads "
+                      "(`torch.set_num_threads(os.cpu_count())`)"]
+    model, roll = pts["model_step"], pts["rollout_step"]
+    if model["s"] is not None:
+        n = model["training_passes"]
+        lines.append(f"- model-training pass: {model['rows']:,} rows, {model['steps_per_pass']} steps and the holdout "
+                     f"check; the mean pass of a training held at {n} pass{'es' if n != 1 else ''}, as the JAX pass")
+    if roll["s"] is not None:
+        lines.append(f"- rollout step: {roll['elites']}")
+    for why in sorted({pt["reason"] for pt in pts.values() if pt["s"] is None}):
+        lines.append(f"- PyTorch references: {why}" + (" (`pip install -e '.[peer]'`)" if why == NOT_INSTALLED else ""))
+    return lines
+
+
 def _paper_epoch(result: dict, pt: dict) -> list[str]:
-    """The paper-preset epoch from the phases, and the PyTorch reference (``reference.toml``) for scale."""
+    """The paper-preset epoch from the phases, the same epoch from the PyTorch references, and MBPO's
+    PyTorch reference implementation (``reference.toml``) for scale."""
     ph = result["phases"]
     e = ph["paper_epoch"]
-    return ["", f"## A paper-preset {ph['env']} epoch from these numbers (k = 1)", "",
-            f"- SAC: {e['epoch_length']} x G3 {e['updates_per_step']} updates = {e['sac_s']:.1f} s "
-            f"({1 / ph['phases']['sac_update']['compiled_s']:.1f} updates/s)",
-            f"- env steps: {e['env_s']:.2f} s; rollouts ({e['chunks']} x one step of F): {e['rollout_s']:.2f} s",
-            f"- MBPO's epoch without model training: **{e['mbpo_without_model_training_s']:.1f} s**; model training "
-            f"{e['model_pass_s']:.2f} s per pass on {ph['rows_for_model']:,} rows, passes per training are "
-            "data-dependent",
-            f"- AMPO adds {e['g2']} adaptation iterations per chunk while it adapts: {e['adapt_s_epoch0']:.1f} s",
-            f"- For scale, a PyTorch MBPO on 2 CPU cores (hopper, G3 20, F 100,000, k 1): {pt['seconds_per_1000_steps']} s "
-            f"per 1000 steps, of which SAC {pt['sac_s']:.0f} s ({pt['sac_updates_per_s']:.0f} updates/s), model "
-            f"training {pt['model_training_s_per_call']} s per call, a rollout step {pt['rollout_step_s']} s"]
+    lines = ["", f"## A paper-preset {ph['env']} epoch from these numbers (k = 1)", "",
+             f"- SAC: {e['epoch_length']} x G3 {e['updates_per_step']} updates = {e['sac_s']:.1f} s "
+             f"({1 / ph['phases']['sac_update']['compiled_s']:.1f} updates/s)",
+             f"- env steps: {e['env_s']:.2f} s; rollouts ({e['chunks']} x one step of F): {e['rollout_s']:.2f} s",
+             f"- model training: {e['model_pass_s']:.2f} s per pass on {ph['rows_for_model']:,} rows; at "
+             f"{e['model_passes']} passes per training (a typical warm-started count: passes are data-dependent), "
+             f"{e['chunks']} trainings: {e['model_training_s']:.1f} s",
+             f"- MBPO's epoch: **{e['mbpo_s']:.1f} s** ({e['mbpo_without_model_training_s']:.1f} s without model "
+             "training)",
+             f"- AMPO adds {e['g2']} adaptation iterations per chunk while it adapts: {e['adapt_s_epoch0']:.1f} s"]
+    their = e.get("pytorch")
+    if their is None:
+        lines.append("- the same epoch from the PyTorch references: not measured")
+    else:
+        lines.append(f"- the same epoch from the PyTorch references (env steps at the JAX time on both sides): "
+                     f"SAC {their['sac_s']:.1f} s, rollouts {their['rollout_s']:.2f} s, model training "
+                     f"{their['model_training_s']:.1f} s: MBPO **{their['mbpo_s']:.1f} s, JAX compiled "
+                     f"{e['mbpo_over_pytorch']:.2f}x**; AMPO {their['ampo_s']:.1f} s, {e['ampo_over_pytorch']:.2f}x")
+    return lines + [
+        f"- For scale, a PyTorch MBPO on 2 CPU cores (hopper, G3 20, F 100,000, k 1): {pt['seconds_per_1000_steps']} s "
+        f"per 1000 steps, of which SAC {pt['sac_s']:.0f} s ({pt['sac_updates_per_s']:.0f} updates/s), model "
+        f"training {pt['model_training_s_per_call']} s per call, a rollout step {pt['rollout_step_s']} s"]
 
 
 def _epochs(result: dict) -> list[str]:
@@ -132,12 +211,13 @@ def _epochs(result: dict) -> list[str]:
 
 
 def markdown(result: dict) -> str:
-    """bench.md: the machine, the matmul limit, the phases, the paper-preset epoch, the epochs and the
-    seeds scaling, the targets."""
-    lines = _header(result) + _phases(result) + _paper_epoch(result, reference.section("pytorch_mbpo_hopper"))
-    lines += _epochs(result)
+    """bench.md: the machine, the matmul limit, the phases, JAX compiled vs PyTorch, the paper-preset
+    epoch, the epochs and the seeds scaling, the targets."""
+    lines = _header(result) + _phases(result) + _pytorch(result)
+    lines += _paper_epoch(result, reference.section("pytorch_mbpo_hopper")) + _epochs(result)
     lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
-    lines += [f"| {t['target']} | {t['value']} | {'yes' if t['met'] else 'no'} |" for t in result["targets"]]
+    met = {True: "yes", False: "no", None: "n/a"}
+    lines += [f"| {t['target']} | {t['value']} | {met[t['met']]} |" for t in result["targets"]]
     return "\n".join(lines) + "\n"
 
 
