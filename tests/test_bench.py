@@ -286,8 +286,8 @@ def _torch_tree(tree):
 
 @pytest.fixture
 def torch_1():
-    """torch on one thread (restored after): tiny ops on every core of a loaded 2-core machine take
-    100 times as long."""
+    """torch on one thread (restored after): on every core of a loaded 2-core machine the references'
+    tiny units took 20 to 100 times as long."""
     torch = pytest.importorskip("torch")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
