@@ -22,13 +22,14 @@ def test_host_and_traced_schedules_agree_at_every_epoch(algo):
 
 
 def test_adaptation_runs_while_epoch_le_stop_except_for_nostop_and_never_without_a_phase():
-    on = {name: [algorithms.adapting(C.resolve("hopper", name, "paper", {"adapt.stop_epoch": "3"}), e)
+    monitored = {"adapt.stop_epoch": "3", "adapt.monitor": "true"}
+    on = {name: [algorithms.adapting(C.resolve("hopper", name, "paper", monitored), e)
                  for e in range(6)] for name in algorithms.NAMES}
     assert on["sac"] == [False] * 6
     assert on["ampo-nostop"] == [True] * 6
     for name in ("mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda"):
         assert on[name] == [True] * 4 + [False] * 2, name
-    no_monitor = C.resolve("hopper", "mbpo", "paper", {"adapt.monitor": "false"})
+    no_monitor = C.resolve("hopper", "mbpo", "paper")  # the default
     assert algorithms.adaptation_variant(no_monitor) is None and not algorithms.adapting(no_monitor, 0)
 
 

@@ -77,9 +77,9 @@ def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(am
 
 def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training():
     """mbpo trains a critic alongside for the W1 metric; the agent, the model and the data are the
-    same bit for bit as with the monitor off."""
-    _, _, watched, m_watched = _run_epochs("mbpo", 1)
-    _, _, plain, m_plain = _run_epochs("mbpo", 1, {"adapt.monitor": "false"})
+    same bit for bit as with the monitor off (the default)."""
+    _, _, watched, m_watched = _run_epochs("mbpo", 1, {"adapt.monitor": "true"})
+    _, _, plain, m_plain = _run_epochs("mbpo", 1)
     assert np.isfinite(m_watched[0]["wasserstein"]) and m_watched[0]["adapt_steps"] == 0
     assert "wasserstein" not in m_plain[0] and plain[1].adapt is None
     for field in ("agent", "model", "buffer", "model_buffer", "env_state", "key"):

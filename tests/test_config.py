@@ -81,10 +81,10 @@ def test_adaptation_presets_follow_the_ampo_table_and_the_mmd_overrides():
     assert (mmd.adapt.steps, mmd.adapt.stop_epoch, mmd.mbpo.rollout_schedule) == ((1000,), 45, (5, 45, 1, 15))
     ant = C.resolve("ant", "ampo-mmd", "paper")
     assert (ant.mbpo.model_train_freq, ant.mbpo.real_ratio, ant.adapt.steps) == (200, 0.1, (2000,))
-    # mbpo's monitoring critic uses the same numbers; sac has no adaptation phase
+    # mbpo's monitoring critic (off by default) uses the same numbers; sac has no adaptation phase
     assert C.resolve("hopper", "mbpo", "paper").adapt == hopper.adapt
-    assert C.resolve("hopper", "mbpo", "paper").adaptation_phase
-    assert not C.resolve("hopper", "mbpo", "paper", {"adapt.monitor": "false"}).adaptation_phase
+    assert C.resolve("hopper", "mbpo", "paper", {"adapt.monitor": "true"}).adaptation_phase
+    assert not C.resolve("hopper", "mbpo", "paper").adaptation_phase
     assert not C.resolve("hopper", "sac", "paper").adaptation_phase
     assert C.resolve("hopper", "ampo", "paper", {"adapt.steps": "0,30,100,1000"}).adapt.schedule == (0, 30, 100, 1000)
 

@@ -155,20 +155,20 @@ def test_formatting():
 # ----------------------------------------------------------------------------------------------
 
 
-def test_metric_columns_are_todays_for_sac_mbpo_without_monitor_and_ampo():
+def test_metric_columns_are_todays_for_sac_mbpo_and_ampo():
     from ampo_jax import config
 
     assert rundir.metric_columns(False, False) == BASE == golden_header("inverted_pendulum-sac")
     assert rundir.metric_columns(True, False) == BASE + MODEL
     assert rundir.metric_columns(True, True) == BASE + MODEL + ADAPT == golden_header("inverted_pendulum-ampo")
-    assert golden_header("inverted_pendulum-mbpo") == BASE + MODEL + ADAPT  # the smoke preset monitors W1
+    assert golden_header("inverted_pendulum-mbpo") == BASE + MODEL  # the W1 monitor is off by default
     # and the flags that select them, as run.py reads them from the config
     flags = {}
-    for algo, overrides in (("sac", {}), ("mbpo", {"adapt.monitor": "false"}), ("mbpo", {}), ("ampo", {})):
+    for algo, overrides in (("sac", {}), ("mbpo", {"adapt.monitor": "true"}), ("mbpo", {}), ("ampo", {})):
         cfg = config.resolve("inverted_pendulum", algo, "smoke", overrides)
         flags[algo, bool(overrides)] = (cfg.model_based, cfg.adaptation_phase)
-    assert flags == {("sac", False): (False, False), ("mbpo", True): (True, False),
-                     ("mbpo", False): (True, True), ("ampo", False): (True, True)}
+    assert flags == {("sac", False): (False, False), ("mbpo", True): (True, True),
+                     ("mbpo", False): (True, False), ("ampo", False): (True, True)}
 
 
 def test_metric_names_are_the_epoch_programs_of_before():

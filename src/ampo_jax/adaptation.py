@@ -66,7 +66,9 @@ class AdaptConfig:
     mmd_beta1: float = 0.5
     mmd_sigmas: tuple[float, ...] = MMD_SIGMAS
     mmd_floor: float = 1e-6  # the MMD objective is sqrt(max(sum MMD^2, floor))
-    monitor: bool = True  # mbpo: train a critic alongside (never adapting) to log the W1 estimate
+    # mbpo: train a critic alongside (never adapting) to log the W1 estimate. A diagnostic that doubles
+    # an MBPO epoch while it runs, so off unless a sweep needs MBPO's W1 (experiments/main.toml).
+    monitor: bool = False
 
     def __post_init__(self):
         s = self.steps

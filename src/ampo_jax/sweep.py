@@ -9,7 +9,7 @@ A sweep file (``experiments/*.toml``)::
     seed = 0                    # optional: the first seed
     preset = "paper"            # optional: paper (default), mbpo or smoke
     epochs = 100                # optional: the preset's otherwise
-    set = {"adapt.monitor" = false}           # optional: --set overrides for every cell
+    set = {"adapt.monitor" = true}            # optional: --set overrides for every cell
     env_set.hopper = {"loop.updates_per_step" = 10}  # optional: per env
 
     [[variants]]                # optional: one cell per variant (and env and algo)
