@@ -438,3 +438,18 @@ def test_peer_rollout_pieces_are_ours(torch_1):
     assert (theirs["ptr"], theirs["size"]) == (int(stored.ptr), int(stored.size)) == (1, 5)
     for name, value in stored.data._asdict().items():
         _close(value, theirs["data"][name])
+
+
+def test_rollout_flops_are_counted_with_the_blocks_off():
+    """The model step runs F samples in blocks (a loop XLA's cost analysis counts once): the bench's
+    count of member forwards per sample must still come out near 1 (one elite per sample), and near
+    E when every member runs, at a batch many blocks long."""
+    from ampo_jax.bench import phases
+
+    cfg = config_lib.resolve("hopper", "ampo", "smoke", {"mbpo.rollout_batch_size": "30000"}, seeds=1)
+    env = envs.make("hopper")
+    model = dynamics.init(jax.random.PRNGKey(0), env.spec.obs_dim, env.spec.act_dim, cfg.model)
+    assert cfg.mbpo.rollout_batch_size > 4 * cfg.model.num_elites * dynamics.STEP_BLOCK  # 5 elites
+    members = phases.rollout_members(model, env, cfg)
+    assert 0.9 < members["step_member_passes"] < 1.3
+    assert cfg.model.ensemble_size * 0.9 < members["all_members_passes"] < cfg.model.ensemble_size * 1.3

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import os
 import platform
@@ -24,6 +25,8 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ampo_jax import dynamics, sac
 
 # ----------------------------------------------------------------------------------------------
 # Blocking, compiling, timing
@@ -130,6 +133,25 @@ def matmul_gflops(n: int, chain: int, repeats: int) -> dict:
     s = median(time_calls(lambda: compiled(x, w), repeats))
     gflop = 2.0 * n**3 * chain / 1e9
     return dict(n=n, chain=chain, gflop=gflop, s=s, gflops=gflop / s)
+
+
+@contextlib.contextmanager
+def unblocked():
+    """Programs traced inside run big batches in one piece, not in ``nets.map_blocks`` blocks (the
+    policy's ``sac.ACT_BLOCK``, the model step's ``dynamics.STEP_BLOCK``): XLA's cost analysis counts
+    a loop body once, so the FLOPs of a blocked program would come out per block."""
+    saved = sac.ACT_BLOCK, dynamics.STEP_BLOCK
+    sac.ACT_BLOCK = dynamics.STEP_BLOCK = 1 << 62
+    try:
+        yield
+    finally:
+        sac.ACT_BLOCK, dynamics.STEP_BLOCK = saved
+
+
+def unit_flops(step: Callable, carry, consts: tuple) -> float:
+    """XLA's FLOP count of one ``step(carry, i, *consts)`` traced ``unblocked``."""
+    with unblocked():
+        return xla_flops(compile_timed(step, carry, jnp.int32(0), *consts)[0])
 
 
 def xla_flops(compiled) -> float:

@@ -238,6 +238,8 @@ class PhaseBench:
         ts, carry, eager_s, ps, comp = self.three_modes("rollout_step", rollout_phase, n_c, self.ts,
                                                         (jnp.int32(n_c),), self.units.rollout_step, unit_start)
         self.ts = ts.replace(model_buffer=carry.buffer)
+        # the per-step program runs the rollout in blocks: count its FLOPs with the blocks off
+        ps = ps[:2] + (harness.unit_flops(self.units.rollout_step, carry, (self.ts.model, self.ts.agent)),)
         members = rollout_members(self.ts.model, self.env, self.cfg)
         row = self.record("rollout_step", eager_s, ps, comp,
                           f"F = {self.cfg.mbpo.rollout_batch_size:,} samples: policy, one elite per sample "
@@ -315,8 +317,9 @@ def rollout_members(model: dynamics.ModelState, env, cfg: config_lib.Config) -> 
     key = jax.random.PRNGKey(0)
     sizes = [env.spec.obs_dim + env.spec.act_dim, *dc.hidden_sizes, 2 * (1 + env.spec.obs_dim)]
     one = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-    step = harness.xla_flops(harness.compile_timed(dynamics.step, model, obs, act, key)[0])
-    every = harness.xla_flops(harness.compile_timed(dynamics.step_all_members, model, obs, act, key)[0])
+    with harness.unblocked():  # XLA counts a loop body once: count the step unblocked
+        step = harness.xla_flops(harness.compile_timed(dynamics.step, model, obs, act, key)[0])
+        every = harness.xla_flops(harness.compile_timed(dynamics.step_all_members, model, obs, act, key)[0])
     return dict(analytic_member_flops=one, step_flops_per_sample=step / F, all_members_flops_per_sample=every / F,
                 step_member_passes=step / F / one, all_members_passes=every / F / one,
                 ensemble_size=dc.ensemble_size)
