@@ -30,7 +30,7 @@ def epoch_seconds(algo, env_name, preset, overrides, epochs, repeats):
     cfg = C.resolve(env_name, algo, preset, overrides)
     trainer = loop.Trainer(cfg, envs.make(env_name))
     ts = ready(trainer.start())
-    program, compile_s = call_timed(lambda: trainer.epoch.lower(ts, np.int32(0)).compile())
+    program, compile_s = call_timed(lambda: trainer.compile(ts))  # the epoch and its evaluation
     out = {}
     for e in epochs:
         best = float("inf")

@@ -112,7 +112,7 @@ def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted
 
 
 def test_live_progress_reports_each_chunk_phase_from_inside_the_epoch(tmp_path):
-    cfg = config.resolve("inverted_pendulum", "mbpo", "smoke", seeds=1, epochs=2)
+    cfg = config.resolve("inverted_pendulum", "mbpo", "smoke", {"adapt.monitor": "true"}, seeds=1, epochs=2)
     lines = []
     run.train(cfg, str(tmp_path / "live"), log=lines.append, progress=True, progress_every_s=0.0)
     live = [line for line in lines if line.startswith("  epoch")]

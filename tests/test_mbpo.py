@@ -139,7 +139,7 @@ def test_the_epoch_compiles_once_while_k_and_the_fill_levels_change():
     ts = jax.jit(jax.vmap(lambda k: explore(init(k))))(loop.seed_keys(0, 2))
     ks, sizes, real = [], [], []
     for e in range(4):
-        ts, m = program(ts, jnp.int32(e))
+        ts, m, _ = program(ts, jnp.int32(e))
         ks.append(float(m["rollout_length"][0]))
         sizes.append(float(m["model_buffer_size"][0]))
         real.append(int(ts.buffer.size[0]))

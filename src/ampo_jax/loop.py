@@ -6,13 +6,18 @@ if it has one) and returns a ``Program`` of pure functions of one seed's ``Train
 
 - ``init(key) -> TrainState``: env, agent, replay buffer(s), dynamics model, RNG;
 - ``explore(ts) -> ts``: ``loop.init_steps`` uniform random actions, stored (one ``lax.scan``);
-- ``epoch(ts, epoch_index) -> (ts, metrics)``: ``loop.epoch_length`` real steps in chunks of
+- ``epoch(ts, epoch_index) -> (ts, metrics, eval_key)``: ``loop.epoch_length`` real steps in chunks of
   ``mbpo.model_train_freq`` (E) steps. A model-based chunk starts with the model phase (train on all
   real data, roll the policy out for k = ``algorithms.rollout_length`` steps), then the adaptation
   phase if ``algorithms.adapting`` (a ``lax.cond`` on the unbatched epoch index, G2 =
   ``algorithms.adapt_steps`` a traced loop count); each real step is followed by G3 =
   ``loop.updates_per_step`` SAC updates on batches of ``real_ratio`` real and the rest model data
-  (all real for SAC). Then ``loop.eval_episodes`` deterministic episodes.
+  (all real for SAC);
+- ``evaluate_metrics(agent_state, eval_key) -> metrics``: then ``loop.eval_episodes`` deterministic
+  episodes, in a program of their own (``Trainer``): the epoch program then holds one copy of the
+  env's step rather than two (compiling MuJoCo's step is most of an epoch's compile time), and the
+  evaluation program, which depends only on the env, the policy's sizes and the episode counts, is
+  compiled once for all algorithms of a sweep through the persistent cache.
 
 Shapes never depend on the schedules: the model buffer is allocated once for the largest k, the
 rollout loop count and every fill level are traced values, so a run compiles its epoch once.
@@ -24,6 +29,7 @@ per-epoch scalars per seed; ``nonfinite_<phase>`` flags feed the host's NaN guar
 from __future__ import annotations
 
 import functools
+import time
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -88,6 +94,7 @@ class Program(NamedTuple):
     init: Callable
     explore: Callable
     epoch: Callable
+    evaluate_metrics: Callable
     steps: Steps
     agent: sac.Agent
     model: Optional[model_phase.ModelPhase]
@@ -143,9 +150,10 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         return (ts.replace(agent=agent_state), sums), None
 
     steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt)
-    epoch = _make_epoch(config, model, adapt, evaluate, real_step, progress)
-    return Program(init=init, explore=explore, epoch=epoch, steps=steps, agent=agent, model=model,
-                   adaptation=adapter, evaluate=evaluate)
+    epoch = _make_epoch(config, model, adapt, real_step, progress)
+    return Program(init=init, explore=explore, epoch=epoch,
+                   evaluate_metrics=lambda agent_state, key: eval_metrics(evaluate(agent_state, key)),
+                   steps=steps, agent=agent, model=model, adaptation=adapter, evaluate=evaluate)
 
 
 def _make_env_steps(env: MjxEnv, init_steps: int):
@@ -229,8 +237,9 @@ def _adaptation_switch(adapt: Callable, ts: TrainState, active, steps, window, k
     return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
 
 
-def _make_epoch(config: Config, model, adapt, evaluate, real_step, progress):
-    """The epoch program: chunks of (model phase, adaptation phase, E real steps), then evaluation."""
+def _make_epoch(config: Config, model, adapt, real_step, progress):
+    """The epoch program: chunks of (model phase, adaptation phase, E real steps); it returns the key
+    of the evaluation that follows (``evaluate_metrics``)."""
     n_chunks = algorithms.chunks_per_epoch(config)
     chunk_len = config.loop.epoch_length // n_chunks
 
@@ -274,8 +283,7 @@ def _make_epoch(config: Config, model, adapt, evaluate, real_step, progress):
         trained = ts.model.params.features if adapt is not None else None
         (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), jnp.arange(n_chunks))
         key, eval_key = jax.random.split(ts.key)
-        returns = evaluate(ts.agent, eval_key)
-        metrics = _epoch_metrics(config, ts, sums, returns)
+        metrics = _epoch_metrics(config, ts, sums)
         if model is not None:
             # the compounding error of the model as the epoch's last training left it, before any
             # adaptation: the one whose rollouts SAC learned from, comparable with MBPO's
@@ -287,25 +295,29 @@ def _make_epoch(config: Config, model, adapt, evaluate, real_step, progress):
             # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
             metrics.update({name: chunk_stats[f"adapt_{name}"][-1] for name in ADAPT_METRICS})
             metrics["adapt_steps"] = jnp.sum(chunk_stats["adapt_adapt_steps"])
-        return ts.replace(key=key), metrics
+        return ts.replace(key=key), metrics, eval_key
 
     return epoch
 
 
-def _epoch_metrics(config: Config, ts: TrainState, sums: dict, returns: jax.Array) -> dict:
-    """Every algorithm's per-epoch metrics: eval and training returns, SAC means, NaN-guard flags."""
+def eval_metrics(returns: jax.Array) -> dict:
+    """The evaluation's metrics from its episodes' returns: mean, std and the NaN guard's eval flag."""
+    return dict(eval_return=returns.mean(), eval_return_std=returns.std(),
+                nonfinite_eval=1.0 - jnp.all(jnp.isfinite(returns)).astype(jnp.float32))
+
+
+def _epoch_metrics(config: Config, ts: TrainState, sums: dict) -> dict:
+    """Every algorithm's per-epoch metrics but the evaluation's: training returns, SAC means, NaN-guard
+    flags."""
     sac_means = sums["sac"] / config.loop.epoch_length
     ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"], adapt=sums["adapt_ok"],
-              sac=sums["sac_ok"] & finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha)),
-              eval=jnp.all(jnp.isfinite(returns)))
+              sac=sums["sac_ok"] & finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha)))
     return dict(
-        eval_return=returns.mean(),
-        eval_return_std=returns.std(),
         train_return=jnp.where(sums["episodes"] > 0, sums["train_return"] / sums["episodes"], jnp.nan),
         train_episodes=sums["episodes"],
         env_steps_total=ts.env_steps,
         **{f"sac_{name}": sac_means[i] for i, name in enumerate(SAC_METRICS)},
-        **{f"nonfinite_{phase}": 1.0 - ok[phase].astype(jnp.float32) for phase in PHASES},
+        **{f"nonfinite_{phase}": 1.0 - ok[phase].astype(jnp.float32) for phase in PHASES if phase in ok},
     )
 
 
@@ -329,6 +341,22 @@ def seed_keys(base_seed: int, num_seeds: int) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(base_seed + i) for i in range(num_seeds)])
 
 
+class CompiledEpoch(NamedTuple):
+    """A run's two per-epoch programs compiled (``Trainer.compile``); calling it runs an epoch and its
+    evaluation: ``(ts, epoch_index) -> (ts, metrics)``. Seconds: the epoch's lowering and XLA compile,
+    the evaluation's lowering and compile together."""
+
+    epoch: Any
+    evaluate: Any
+    lower_s: float
+    compile_s: float
+    evaluate_compile_s: float
+
+    def __call__(self, ts, epoch_index):
+        ts, metrics, eval_keys = self.epoch(ts, epoch_index)
+        return ts, {**metrics, **self.evaluate(ts.agent, eval_keys)}
+
+
 class Trainer:
     """The host side: the vmapped-over-seeds, jitted-once functions of one run."""
 
@@ -338,6 +366,17 @@ class Trainer:
         self.init = jax.jit(jax.vmap(program.init))
         self.explore = jax.jit(jax.vmap(program.explore), donate_argnums=0)
         self.epoch = jax.jit(jax.vmap(program.epoch, in_axes=(0, None)), donate_argnums=0)
+        self.evaluate = jax.jit(jax.vmap(program.evaluate_metrics))
+
+    def compile(self, ts) -> CompiledEpoch:
+        """The epoch and evaluation programs for states shaped like ``ts``, compiled and timed."""
+        t = time.perf_counter()
+        lowered = self.epoch.lower(ts, jnp.int32(0))
+        t_lowered = time.perf_counter()
+        epoch = lowered.compile()
+        t_epoch = time.perf_counter()
+        evaluate = self.evaluate.lower(ts.agent, ts.key).compile()  # eval keys: shaped like the state's
+        return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch)
 
     def start(self) -> Any:
         ts = self.init(seed_keys(self.config.seed, self.config.seeds))
@@ -348,4 +387,6 @@ class Trainer:
         return jax.eval_shape(self.start)
 
     def run_epoch(self, ts, epoch_index: int):
-        return self.epoch(ts, jnp.asarray(epoch_index, jnp.int32))
+        """One epoch and its evaluation -> (ts, metrics)."""
+        ts, metrics, eval_keys = self.epoch(ts, jnp.asarray(epoch_index, jnp.int32))
+        return ts, {**metrics, **self.evaluate(ts.agent, eval_keys)}

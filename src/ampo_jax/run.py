@@ -269,10 +269,12 @@ class _Session:
                 self.log(f"{self.out_dir} has no checkpoint yet: starting the run from the beginning")
             self._start()
         t_compile = time.perf_counter()
-        self.epoch_program = self.trainer.epoch.lower(self.ts, np.int32(0)).compile()
+        self.epoch_program = self.trainer.compile(self.ts)
         self.compile_s = time.perf_counter() - t_compile
         self.log(f"{'state restored' if self.restored else 'initial exploration done'} in "
-                 f"{t_compile - self.t_start:.1f} s; epoch program compiled in {self.compile_s:.1f} s")
+                 f"{t_compile - self.t_start:.1f} s; epoch program compiled in "
+                 f"{self.epoch_program.lower_s + self.epoch_program.compile_s:.1f} s, its evaluation in "
+                 f"{self.epoch_program.evaluate_compile_s:.1f} s")
 
     def _restore(self, latest: int) -> None:
         saved = self.ckpt.read_meta(latest)

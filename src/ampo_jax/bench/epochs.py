@@ -149,13 +149,11 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
     return PerStepEpoch(cfg, env, epoch_index).time(ts)
 
 
-def compile_epoch(trainer: loop.Trainer, ts, index) -> tuple:
-    """(compiled epoch, lower s, compile s) of the trainer's epoch program."""
-    t = time.perf_counter()
-    lowered = trainer.epoch.lower(ts, index)
-    lower_s = time.perf_counter() - t
-    compiled = lowered.compile()
-    return compiled, lower_s, time.perf_counter() - t - lower_s
+def compile_epoch(trainer: loop.Trainer, ts) -> tuple:
+    """(``loop.CompiledEpoch``, lower s, compile s) of the trainer's epoch program (its evaluation's
+    compile is ``evaluate_compile_s``)."""
+    compiled = trainer.compile(ts)
+    return compiled, compiled.lower_s, compiled.compile_s
 
 
 def worker(spec: dict) -> dict:
@@ -169,11 +167,11 @@ def worker(spec: dict) -> dict:
     ts = harness.ready(trainer.start())
     start_s = time.perf_counter() - t
     index = np.int32(0)
-    compiled, lower_s, compile_s = compile_epoch(trainer, ts, index)
+    compiled, lower_s, compile_s = compile_epoch(trainer, ts)
     cached = {}
     if spec.get("cached_compile"):  # the same program again: now a persistent-cache read
-        _, cached["lower_s"], cached["compile_s"] = compile_epoch(trainer, ts, index)
-    xla_mem = harness.xla_memory(compiled)
+        _, cached["lower_s"], cached["compile_s"] = compile_epoch(trainer, ts)
+    xla_mem = harness.xla_memory(compiled.epoch)
     compile_peak = harness.peak_rss()
     reset = harness.reset_peak_rss()  # from here VmHWM is the peak of running the epochs (compiling took more)
     ts, _ = harness.ready(compiled(ts, index))  # warm-up
@@ -182,7 +180,8 @@ def worker(spec: dict) -> dict:
         t = time.perf_counter()
         ts, _ = harness.ready(compiled(ts, index))
         times.append(time.perf_counter() - t)
-    result = dict(seeds=spec["seeds"], lower_s=lower_s, compile_s=compile_s, cached=cached, start_s=start_s,
+    result = dict(seeds=spec["seeds"], lower_s=lower_s, compile_s=compile_s,
+                  evaluate_compile_s=compiled.evaluate_compile_s, cached=cached, start_s=start_s,
                   epoch_s=harness.median(times), epoch_s_all=times, xla_memory=xla_mem,
                   state_bytes=memory.nbytes(ts), peak_rss_bytes=harness.peak_rss() if reset else None,
                   peak_rss_with_compile_bytes=max(compile_peak, harness.peak_rss()))
@@ -228,7 +227,8 @@ def bench_epochs(env_name: str, seeds_list: tuple, repeats: int, log: Callable[[
         r["epoch_over_one_seed"] = r["epoch_s"] / base
         r["per_seed_s"] = r["epoch_s"] / r["seeds"]
     return dict(config=f"{env_name} ampo smoke preset, model trainings at their {ps['model_passes']}-pass cap",
-                lower_s=cold["lower_s"], compile_cold_s=cold["compile_s"], compile_cached_s=warm["compile_s"],
+                lower_s=cold["lower_s"], compile_cold_s=cold["compile_s"],
+                evaluate_compile_cold_s=cold["evaluate_compile_s"], compile_cached_s=warm["compile_s"],
                 lower_cached_run_s=warm["lower_s"],
                 compiled_epoch_s=cold["epoch_s"], per_step_epoch_s=ps["seconds"],
                 per_step_first_epoch_s=ps["first_with_compiles_s"],

@@ -192,7 +192,8 @@ def _epochs(result: dict) -> list[str]:
              f"{ep['per_step_epoch_s']:.3f} s: **compiled {ep['compiled_over_per_step']:.1f}x faster**",
              f"- epoch program: tracing and lowering {ep['lower_s']:.1f} s (done by every run: not cached), then "
              f"the XLA compile **cold {ep['compile_cold_s']:.1f} s, from the persistent cache "
-             f"{ep['compile_cached_s']:.2f} s**; the per-step epoch's first call, its units compiling: "
+             f"{ep['compile_cached_s']:.2f} s**; its evaluation program (lowering and compile, cold) "
+             f"{ep['evaluate_compile_cold_s']:.1f} s; the per-step epoch's first call, its units compiling: "
              f"{ep['per_step_first_epoch_s']:.1f} s", "",
              "| seeds | s per epoch | vs 1 seed | s per seed | compile s | peak RSS running | peak RSS with the compile "
              "| XLA temp MiB | state MiB |",
