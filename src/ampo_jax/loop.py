@@ -5,7 +5,8 @@ names (always the SAC agent and the evaluation; the model phase if model-based; 
 if it has one) and returns a ``Program`` of pure functions of one seed's ``TrainState``:
 
 - ``init(key) -> TrainState``: env, agent, replay buffer(s), dynamics model, RNG;
-- ``explore(ts) -> ts``: ``loop.init_steps`` uniform random actions, stored (one ``lax.scan``);
+- ``explore(ts) -> ts``: ``loop.init_steps`` uniform random actions, stored (one ``lax.scan``;
+  ``Trainer.start`` runs it on ``explored_part(ts)``, so its program is shared across algorithms);
 - ``epoch(ts, epoch_index) -> (ts, metrics, eval_key)``: ``loop.epoch_length`` real steps in chunks of
   ``mbpo.model_train_freq`` (E) steps. A model-based chunk starts with the model phase (train on all
   real data, roll the policy out for k = ``algorithms.rollout_length`` steps), then the adaptation
@@ -28,6 +29,7 @@ per-epoch scalars per seed; ``nonfinite_<phase>`` flags feed the host's NaN guar
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import Any, Callable, NamedTuple, Optional
@@ -341,6 +343,17 @@ def seed_keys(base_seed: int, num_seeds: int) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(base_seed + i) for i in range(num_seeds)])
 
 
+EXPLORED = ("env_state", "buffer", "key", "episode_return", "env_steps")  # what explore reads and writes
+
+
+def explored_part(ts: TrainState) -> TrainState:
+    """``ts`` with only the ``EXPLORED`` fields (the agent, the model, its buffer and the adaptation
+    state None). Explored on its own, its program depends only on the env, the exploration steps and
+    the replay capacity, so one compile serves every algorithm of a sweep through the persistent
+    cache."""
+    return ts.replace(**{f.name: None for f in dataclasses.fields(ts) if f.name not in EXPLORED})
+
+
 class CompiledEpoch(NamedTuple):
     """A run's two per-epoch programs compiled (``Trainer.compile``); calling it runs an epoch and its
     evaluation: ``(ts, epoch_index) -> (ts, metrics)``. Seconds: the epoch's lowering and XLA compile,
@@ -364,7 +377,7 @@ class Trainer:
         self.config = config
         program = make_train(config, env, progress)
         self.init = jax.jit(jax.vmap(program.init))
-        self.explore = jax.jit(jax.vmap(program.explore), donate_argnums=0)
+        self.explore = jax.jit(jax.vmap(program.explore), donate_argnums=0)  # on explored_part(ts)
         self.epoch = jax.jit(jax.vmap(program.epoch, in_axes=(0, None)), donate_argnums=0)
         self.evaluate = jax.jit(jax.vmap(program.evaluate_metrics))
 
@@ -380,7 +393,8 @@ class Trainer:
 
     def start(self) -> Any:
         ts = self.init(seed_keys(self.config.seed, self.config.seeds))
-        return self.explore(ts)
+        explored = self.explore(explored_part(ts))
+        return ts.replace(**{name: getattr(explored, name) for name in EXPLORED})
 
     def state_shapes(self) -> Any:
         """The shapes and dtypes of ``start()``'s state, computed without running it."""
