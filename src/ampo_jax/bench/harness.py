@@ -149,9 +149,10 @@ def unblocked():
 
 
 def unit_flops(step: Callable, carry, consts: tuple) -> float:
-    """XLA's FLOP count of one ``step(carry, i, *consts)`` traced ``unblocked``."""
+    """XLA's FLOP count of one ``step(carry, i, *consts)`` traced ``unblocked`` (through a new
+    function: jit's trace cache would otherwise hand back the blocked trace of ``step``)."""
     with unblocked():
-        return xla_flops(compile_timed(step, carry, jnp.int32(0), *consts)[0])
+        return xla_flops(compile_timed(lambda *args: step(*args), carry, jnp.int32(0), *consts)[0])
 
 
 def xla_flops(compiled) -> float:
