@@ -4,21 +4,28 @@ import jax
 import jax.numpy as jnp
 
 
+def rollout_inputs(key, bias, n_steps):
+    """What ``random_policy_rollout(env, key, bias, n_steps)`` draws: the reset key of each env slot
+    [n_envs] and the actions clip(U(-1, 1) + bias) of each step [n_steps, n_envs, act_dim]."""
+    reset_key, act_key = jax.random.split(key)
+    uniform = jax.vmap(lambda k: jax.random.uniform(k, bias.shape, minval=-1.0, maxval=1.0))
+    actions = jnp.clip(uniform(jax.random.split(act_key, n_steps)) + bias, -1, 1)
+    return jax.random.split(reset_key, bias.shape[0]), actions
+
+
 def random_policy_rollout(env, key, bias, n_steps):
     """Roll out ``bias.shape[0]`` env slots for ``n_steps`` with actions clip(U(-1, 1) + bias).
 
     bias: [n_envs, act_dim]. Returns the stacked step states, leaves [n_steps, n_envs, ...].
     """
-    n_envs = bias.shape[0]
-    reset_key, act_key = jax.random.split(key)
-    states = jax.vmap(env.reset)(jax.random.split(reset_key, n_envs))
+    reset_keys, actions = rollout_inputs(key, bias, n_steps)
+    states = jax.vmap(env.reset)(reset_keys)
 
-    def body(states, k):
-        action = jnp.clip(jax.random.uniform(k, bias.shape, minval=-1.0, maxval=1.0) + bias, -1, 1)
+    def body(states, action):
         states = jax.vmap(env.step)(states, action)
         return states, states
 
-    _, traj = jax.lax.scan(body, states, jax.random.split(act_key, n_steps))
+    _, traj = jax.lax.scan(body, states, actions)
     return traj
 
 

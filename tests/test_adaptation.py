@@ -101,17 +101,39 @@ def _samplers(shift):
 
 
 @functools.lru_cache(maxsize=None)
-def _adapted(loss, extractors, steps):
+def _adapt_program(loss, extractors):
+    """One compiled adaptation per variant: the step count is an argument (traced, as in the epoch)."""
     model = D.init(jax.random.PRNGKey(6), 3, 2, DC)
     variant = algorithms.Variant(loss, extractors)
-    state = A.init(jax.random.PRNGKey(7), model.params, CFG, variant)
     sample_real, sample_sim = _samplers(2.0)
-    run = jax.jit(lambda state, key: A.adapt(state, model.params, sample_real, sample_sim, steps, key, CFG, variant))
-    return model, state, run(state, jax.random.PRNGKey(8))
+    run = jax.jit(lambda state, steps, key: A.adapt(state, model.params, sample_real, sample_sim, steps, key, CFG,
+                                                    variant))
+    return model, variant, run
+
+
+@functools.lru_cache(maxsize=None)
+def _adapted(loss, extractors, steps):
+    model, variant, run = _adapt_program(loss, extractors)
+    state = A.init(jax.random.PRNGKey(7), model.params, CFG, variant)
+    return model, state, run(state, jnp.int32(steps), jax.random.PRNGKey(8))
 
 
 def _same(a, b):
     return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _fresh_critic(real, sim, state, n_steps):
+    """``n_steps`` critic steps from ``state`` on fixed extractors ``real`` and ``sim`` (arguments, so
+    one compile serves every pair of extractors)."""
+    sample_real, sample_sim = _samplers(2.0)
+
+    def body(state, k):
+        k_r, k_s, k_gp = jax.random.split(k, 3)
+        h_real, h_sim = D.features(real, sample_real(k_r)), D.features(sim, sample_sim(k_s))
+        return A.critic_step(state, h_real, h_sim, k_gp, CFG)[0], None
+
+    return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(10), n_steps))[0]
 
 
 def fresh_critic_estimates(real, sim, steps=300):
@@ -121,19 +143,9 @@ def fresh_critic_estimates(real, sim, steps=300):
     sample_real, sample_sim = _samplers(2.0)
     critic = A.critic_init(jax.random.PRNGKey(9), 3, DC.hidden_sizes[-1], CFG.critic_hidden)
     state = A.AdaptState(critic=critic, critic_opt=optax.adam(CFG.learning_rate).init(critic), real_opt=(), sim_opt=())
-    h_real = lambda k: D.features(real, sample_real(k))
-    h_sim = lambda k: D.features(sim, sample_sim(k))
-
-    @jax.jit
-    def train(state):
-        def body(state, k):
-            k_r, k_s, k_gp = jax.random.split(k, 3)
-            return A.critic_step(state, h_real(k_r), h_sim(k_s), k_gp, CFG)[0], None
-        return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(10), steps * CFG.critic_steps))[0]
-
-    state = train(state)
+    state = _fresh_critic(real, sim, state, steps * CFG.critic_steps)
     k_r, k_s = jax.random.split(jax.random.PRNGKey(11))
-    hr, hs = h_real(k_r), h_sim(k_s)
+    hr, hs = D.features(real, sample_real(k_r)), D.features(sim, sample_sim(k_s))
     w1 = float(jnp.mean(A.wasserstein_loss(A.critic_apply(state.critic, hr), A.critic_apply(state.critic, hs))))
     return w1, float(jnp.mean(A.mmd_members(hr, hs, CFG.mmd_sigmas)))
 

@@ -7,35 +7,14 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from ampo_jax import algorithms, cli, loop, rundir
-from ampo_jax import config as C
 from ampo_jax import envs
+from smoke_runs import ARGS, run_epochs
 
 
 def _same(a, b):
     return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-
-
-def _run_epochs(algo, epochs, overrides=None):
-    """One seed of the smoke preset (adaptation in epoch 0 only: stop_epoch 0, G2 2, 2 chunks):
-    the state before each epoch, the metrics of each, and the compiled program."""
-    cfg = C.resolve("inverted_pendulum", algo, "smoke", overrides)
-    trainer = loop.Trainer(cfg, envs.make(cfg.env))
-    ts = trainer.start()
-    states, metrics = [], []
-    for e in range(epochs):
-        states.append(jax.tree.map(np.asarray, ts))
-        ts, m = trainer.run_epoch(ts, e)
-        metrics.append(jax.tree.map(lambda x: float(x[0]), m))
-    states.append(jax.tree.map(np.asarray, ts))
-    return cfg, trainer, states, metrics
-
-
-@pytest.fixture(scope="module")
-def ampo_run():
-    return _run_epochs("ampo", 2)
 
 
 def test_adaptation_runs_up_to_the_stop_epoch_and_not_after_in_one_compiled_program(ampo_run):
@@ -53,7 +32,7 @@ def test_adaptation_runs_up_to_the_stop_epoch_and_not_after_in_one_compiled_prog
 
 
 def test_adaptation_never_stops_for_ampo_nostop():
-    cfg, _, states, metrics = _run_epochs("ampo-nostop", 2)
+    cfg, _, states, metrics = run_epochs("ampo-nostop", 2)
     assert [m["adapt_steps"] for m in metrics] == [4.0, 4.0]
     assert np.isfinite(metrics[1]["wasserstein"])
     assert not _same(states[2].adapt.critic, states[1].adapt.critic)
@@ -75,11 +54,11 @@ def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(am
     assert _same(adapted.buffer, ts.buffer) and _same(adapted.agent, ts.agent)
 
 
-def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training():
+def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training(mbpo_run):
     """mbpo trains a critic alongside for the W1 metric; the agent, the model and the data are the
     same bit for bit as with the monitor off (the default)."""
-    _, _, watched, m_watched = _run_epochs("mbpo", 1, {"adapt.monitor": "true"})
-    _, _, plain, m_plain = _run_epochs("mbpo", 1)
+    _, _, watched, m_watched = run_epochs("mbpo", 1, {"adapt.monitor": "true"})
+    _, _, plain, m_plain = mbpo_run
     assert np.isfinite(m_watched[0]["wasserstein"]) and m_watched[0]["adapt_steps"] == 0
     assert "wasserstein" not in m_plain[0] and plain[1].adapt is None
     for field in ("agent", "model", "buffer", "model_buffer", "env_state", "key"):
@@ -89,12 +68,10 @@ def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training():
 
 def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
     out = str(tmp_path / "mmd")
-    argv = ["train", "--env", "inverted_pendulum", "--algo", "ampo-mmd", "--preset", "smoke", "--seeds", "2",
-            "--out", out]
-    assert cli.main(argv) == 0
+    assert cli.main(["train", *ARGS, "--algo", "ampo-mmd", "--out", out]) == 0
     with open(os.path.join(out, "metrics.csv")) as f:
         rows = list(csv.DictReader(f))
-    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
+    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(s, e) for e in range(4) for s in range(2)]
     for r in rows:
         assert set(rundir.ADAPT_METRICS) <= set(r)
         assert r["wasserstein"] == "" and r["critic_loss"] == ""  # the MMD variant trains no critic

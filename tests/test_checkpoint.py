@@ -12,12 +12,14 @@ import jax
 import numpy as np
 import pytest
 
-from ampo_jax import checkpoint, cli, config, envs, loop, run, rundir
+from ampo_jax import checkpoint, cli, rundir, run
+import smoke_runs
 
 # AMPO carries the most state (model, both buffers, critic and its optimizers); epoch 0 adapts and
-# the later ones do not, so a resume crosses the adaptation switch.
-ARGS = ["--env", "inverted_pendulum", "--algo", "ampo", "--preset", "smoke", "--seeds", "2", "--epochs", "4"]
-CFG = config.resolve("inverted_pendulum", "ampo", "smoke", seeds=2, epochs=4)
+# the later ones do not, so a resume crosses the adaptation switch. The shared smoke run (2 seeds,
+# 4 epochs): its programs are compiled once for the suite.
+ARGS = [*smoke_runs.ARGS, "--algo", "ampo"]
+CFG = smoke_runs.smoke_config("ampo")
 
 
 def text(run_dir, name="metrics.csv"):
@@ -54,10 +56,10 @@ def test_uninterrupted_run_leaves_one_checkpoint_of_the_last_epoch(uninterrupted
     assert len(text(uninterrupted, "times.csv").splitlines()) == 1 + 4
 
 
-def test_checkpoint_restores_every_leaf_of_the_state(tmp_path):
-    trainer = loop.Trainer(CFG, envs.make(CFG.env))
-    ts = trainer.start()
-    ts, _ = trainer.run_epoch(ts, 0)  # the model, both buffers and the critic are all non-trivial now
+def test_checkpoint_restores_every_leaf_of_the_state(ampo_run, tmp_path):
+    cfg, trainer, states, _ = ampo_run  # the shared run: CFG, driven epoch by epoch
+    assert cfg == CFG
+    ts = jax.device_put(states[1])  # after epoch 0: the model, both buffers and the critic are all non-trivial
     ckpt = checkpoint.Checkpointer(str(tmp_path))
     ckpt.save(1, ts, {"rows": []})
     back = ckpt.restore(1, trainer.state_shapes())
@@ -112,17 +114,18 @@ def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted
 
 
 def test_live_progress_reports_each_chunk_phase_from_inside_the_epoch(tmp_path):
-    cfg = config.resolve("inverted_pendulum", "mbpo", "smoke", {"adapt.monitor": "true"}, seeds=1, epochs=2)
+    cfg = smoke_runs.smoke_config("mbpo", {"adapt.monitor": "true"})
     lines = []
     run.train(cfg, str(tmp_path / "live"), log=lines.append, progress=True, progress_every_s=0.0)
     live = [line for line in lines if line.startswith("  epoch")]
     # two chunks of 25 steps per 50-step epoch: the model phase, then the real steps, of each
-    assert [line.split(" | ")[0:2] for line in live[4:]] == [
-        ["  epoch 2/2: model training, rollouts, W1 critic", "env steps 50"],
-        ["  epoch 2/2: env steps, SAC updates", "env steps 50"],
-        ["  epoch 2/2: model training, rollouts, W1 critic", "env steps 75"],
-        ["  epoch 2/2: env steps, SAC updates", "env steps 75"]]
-    assert "epoch ETA" in live[-1] and "run ETA" in live[-1]
+    assert len(live) == 4 * cfg.epochs
+    assert [line.split(" | ")[0:2] for line in live[4:8]] == [
+        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 50"],
+        ["  epoch 2/4: env steps, SAC updates", "env steps 50"],
+        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 75"],
+        ["  epoch 2/4: env steps, SAC updates", "env steps 75"]]
+    assert "epoch ETA" in live[-1] and "run ETA" in live[-1] and "run ETA" in live[7]
     assert "ETA" not in live[4]  # the epoch's first point: nothing to extrapolate from yet
     assert json.load(open(tmp_path / "live" / "config.json"))["progress"] is True
 

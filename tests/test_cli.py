@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from ampo_jax import cli, rundir
+from smoke_runs import ENV, EPOCHS, PRESET
 
-SMOKE = ["train", "--env", "inverted_pendulum", "--preset", "smoke", "--epochs", "2"]
+# SAC (the default algo) at the shared smoke size: 4 epochs; 2 seeds (or 1, where a test says)
+SMOKE = ["train", "--env", ENV, "--preset", PRESET, "--epochs", str(EPOCHS)]
 
 
 def read_metrics(path):
@@ -48,7 +50,7 @@ def test_smoke_run_writes_the_run_directory(two_seed_run):
     assert meta["device"]["platform"] == "cpu"
     rows = read_metrics(two_seed_run)
     assert list(rows[0]) == list(rundir.METRIC_COLUMNS)
-    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
+    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(s, e) for e in range(EPOCHS) for s in range(2)]
     init, length = meta["config"]["loop"]["init_steps"], meta["config"]["loop"]["epoch_length"]
     for r in rows:
         assert int(r["env_steps"]) == (int(r["epoch"]) + 1) * length
@@ -62,7 +64,7 @@ def test_two_seed_run_seed_1_equals_one_seed_run_of_seed_1(two_seed_run, tmp_pat
     assert cli.main(SMOKE + ["--seeds", "1", "--seed", "1", "--out", out]) == 0
     single = read_metrics(out)
     paired = [r for r in read_metrics(two_seed_run) if r["seed"] == "1"]
-    assert len(single) == len(paired) == 2
+    assert len(single) == len(paired) == EPOCHS
     for a, b in zip(single, paired):
         for name in a:
             np.testing.assert_allclose(float(a[name]), float(b[name]), rtol=1e-5, atol=1e-6, err_msg=name)

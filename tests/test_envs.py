@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import envs
-from rollout_utils import mixed_biases, random_policy_rollout
+from rollout_utils import mixed_biases, random_policy_rollout, rollout_inputs
 
 # (obs_dim, act_dim) from PAPER_SETTINGS' environment table.
 DIMS = {
@@ -24,6 +24,7 @@ DIMS = {
 }
 TERMINATING = ("inverted_pendulum", "hopper", "walker2d", "ant", "humanoid")
 N_ENVS, N_STEPS = 64, 48  # 3072 transitions per env, half random, half random with a bias
+ROLLOUT_KEY = 1  # jax.random.key of every env's random rollouts
 
 
 @functools.lru_cache(maxsize=None)
@@ -56,13 +57,17 @@ def test_spec_and_shapes(name):
     assert (env.spec.obs_dim, env.spec.act_dim) == (obs_dim, act_dim)
     assert env.spec.episode_length == 1000
     assert (env.spec.action_low, env.spec.action_high) == (-1.0, 1.0)
-    state = env.reset(jax.random.key(0))
+    # one unbatched reset and step, by the shapes and dtypes they trace to (no compile: the random
+    # rollouts below run the same functions, vmapped, and their values are checked there)
+    state = jax.eval_shape(env.reset, jax.random.key(0))
     chex.assert_shape([state.obs, state.next_obs], (obs_dim,))
     chex.assert_shape([state.reward, state.terminated, state.truncated, state.t], ())
-    state = env.step(state, jnp.zeros(act_dim))
+    state = jax.eval_shape(env.step, state, jnp.zeros(act_dim))
     chex.assert_shape([state.obs, state.next_obs], (obs_dim,))
     assert state.terminated.dtype == jnp.bool_ and state.truncated.dtype == jnp.bool_
-    assert np.isfinite(np.asarray(state.obs)).all()
+    traj = real_transitions(name)  # 3072 steps, vmapped
+    assert traj.obs.shape == (N_STEPS, N_ENVS, obs_dim) and traj.terminated.dtype == np.bool_
+    assert np.isfinite(traj.obs).all() and np.isfinite(traj.next_obs).all() and np.isfinite(traj.reward).all()
 
 
 def test_action_of_wrong_shape_fails_at_trace_time_naming_the_expected_shape():
@@ -83,32 +88,30 @@ def test_reset_is_deterministic_in_its_key():
     assert not np.allclose(a.data.qvel, c.data.qvel)
 
 
-@pytest.mark.parametrize("name", ["hopper", "swimmer"])
-def test_vmapped_stepping_equals_sequential_stepping(name):
-    env = make(name)
-    n, steps = 4, 5
-    keys = jax.random.split(jax.random.key(7), n)
-    actions = jax.random.uniform(jax.random.key(8), (steps, n, env.spec.act_dim), minval=-1, maxval=1)
-    batched = jax.vmap(env.reset)(keys)
-    for t in range(steps):
-        batched = jax.vmap(env.step)(batched, actions[t])
-    for i in range(n):
-        single = env.reset(keys[i])
-        for t in range(steps):
-            single = env.step(single, actions[t, i])
-        one = jax.tree.map(lambda x: x[i], batched)
-        chex.assert_trees_all_close(one.obs, single.obs, atol=1e-5, rtol=1e-5)
-        chex.assert_trees_all_close(one.reward, single.reward, atol=1e-4, rtol=1e-5)
-        assert bool(one.terminated) == bool(single.terminated)
-
-
 @functools.lru_cache(maxsize=None)
 def real_transitions(name):
     """3072 real transitions of ``name`` under random and biased-random policies (host arrays)."""
     env = make(name)
     rollout = jax.jit(lambda k, b: random_policy_rollout(env, k, b, N_STEPS))
-    traj = rollout(jax.random.key(1), mixed_biases(N_ENVS, env.spec.act_dim))
+    traj = rollout(jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, env.spec.act_dim))
     return jax.tree.map(np.asarray, traj.replace(data=None, key=None))
+
+
+@pytest.mark.parametrize("name", ["hopper", "swimmer"])
+def test_vmapped_stepping_equals_sequential_stepping(name):
+    """The random rollouts (reset and step vmapped over 64 slots, in one compiled scan) against four of
+    their slots stepped one at a time, unbatched, from the same keys with the same actions."""
+    env = make(name)
+    traj = real_transitions(name)
+    reset_keys, actions = rollout_inputs(jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, env.spec.act_dim), N_STEPS)
+    for i in (0, 1, N_ENVS // 2 + 1, N_ENVS - 1):  # unbiased, unbiased, biased +, biased -
+        single = env.reset(reset_keys[i])
+        for t in range(5):
+            single = env.step(single, actions[t, i])
+            np.testing.assert_allclose(traj.obs[t, i], single.obs, atol=1e-5, rtol=1e-5)
+            np.testing.assert_allclose(traj.reward[t, i], single.reward, atol=1e-4, rtol=1e-5)
+            assert bool(traj.terminated[t, i]) == bool(single.terminated)
+    assert not np.allclose(traj.obs[4, 0], traj.obs[4, 1])  # the slots are not copies of one another
 
 
 @pytest.mark.parametrize("name", sorted(DIMS))

@@ -14,6 +14,7 @@ from ampo_jax import algorithms, buffers, cli, dynamics, loop, memory, run
 from ampo_jax import config as C
 from ampo_jax import envs
 from ampo_jax.buffers import Transition
+from smoke_runs import ARGS
 
 
 def reference_rollout_length(schedule, epoch):
@@ -124,27 +125,14 @@ def test_the_sac_batch_mixes_real_and_model_data_at_real_ratio(ip):
 # ---------------------------------------------------------------------------------------------
 
 
-def test_the_epoch_compiles_once_while_k_and_the_fill_levels_change():
-    cfg = C.resolve("inverted_pendulum", "mbpo", "smoke", {"mbpo.rollout_schedule": "0,2,1,3"}, seeds=2, epochs=4)
-    env = envs.make(cfg.env)
-    program = loop.make_train(cfg, env)
-    init, explore, epoch = program.init, program.explore, program.epoch
-    traces = []
-
-    def counted(ts, e):
-        traces.append(e)
-        return epoch(ts, e)
-
-    program = jax.jit(jax.vmap(counted, in_axes=(0, None)), donate_argnums=0)
-    ts = jax.jit(jax.vmap(lambda k: explore(init(k))))(loop.seed_keys(0, 2))
-    ks, sizes, real = [], [], []
-    for e in range(4):
-        ts, m, _ = program(ts, jnp.int32(e))
-        ks.append(float(m["rollout_length"][0]))
-        sizes.append(float(m["model_buffer_size"][0]))
-        real.append(int(ts.buffer.size[0]))
+def test_the_epoch_compiles_once_while_k_and_the_fill_levels_change(mbpo_run):
+    cfg, trainer, states, metrics = mbpo_run  # 2 seeds, 4 epochs, k from 1 to 3 over epochs 0-2
+    assert cfg.mbpo.rollout_schedule == (0, 2, 1, 3) and cfg.seeds == 2
+    ks = [m["rollout_length"] for m in metrics]
+    sizes = [m["model_buffer_size"] for m in metrics]
+    real = [int(ts.buffer.size[0]) for ts in states[1:]]
     assert ks == [1.0, 2.0, 3.0, 3.0]
-    assert len(traces) == 1 and program._cache_size() == 1
+    assert trainer.epoch._cache_size() == 1
     assert real == [150, 200, 250, 300] and sizes[0] < sizes[1] < sizes[2]
     # the epoch's model trainings take the fill level from unbatched counts: it must be the buffer's
     assert real == [int(loop.real_rows(cfg, e + 1, 0)) for e in range(4)]
@@ -157,16 +145,16 @@ def read_rows(path):
         return list(csv.DictReader(f))
 
 
-SMOKE = ["train", "--env", "inverted_pendulum", "--algo", "mbpo", "--preset", "smoke"]
+SMOKE = ["train", *ARGS, "--algo", "mbpo"]  # the shared smoke run: 2 seeds, 4 epochs
 
 
 def test_smoke_preset_runs_end_to_end_for_two_seeds(tmp_path, capsys):
     out = str(tmp_path / "mbpo")
-    assert cli.main(SMOKE + ["--seeds", "2", "--out", out]) == 0
+    assert cli.main(SMOKE + ["--out", out]) == 0
     text = capsys.readouterr().out
     assert "memory per seed: real buffer" in text and "2 seed(s):" in text
     rows = read_rows(out)
-    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(0, 0), (1, 0), (0, 1), (1, 1)]
+    assert [(int(r["seed"]), int(r["epoch"])) for r in rows] == [(s, e) for e in range(4) for s in range(2)]
     cfg = json.load(open(os.path.join(out, "config.json")))["config"]
     for r in rows:
         assert float(r["rollout_length"]) == algorithms.schedule_value(cfg["mbpo"]["rollout_schedule"], int(r["epoch"]))
@@ -192,7 +180,7 @@ def test_nan_guard_stops_after_the_epoch_and_names_seed_phase_epoch(tmp_path, mo
 
     monkeypatch.setattr(loop.Trainer, "start", poisoned_start)
     out = str(tmp_path / "nan")
-    assert cli.main(SMOKE + ["--seeds", "2", "--out", out]) == cli.EXIT_NONFINITE
+    assert cli.main(SMOKE + ["--out", out]) == cli.EXIT_NONFINITE
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "seed 1," in err and "phase model" in err and "epoch 0" in err and "seed 0" not in err

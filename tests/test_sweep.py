@@ -17,7 +17,7 @@ envs = ["inverted_pendulum"]
 algos = ["sac"]
 seeds = 2
 preset = "smoke"
-epochs = 2
+epochs = 4  # the shared smoke size (tests/smoke_runs.py): test_cli's SAC programs
 
 [[variants]]
 name = "seeds0-1"
@@ -137,13 +137,13 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
     assert [r["cell"] for r in summary] == cells
     for r in summary:  # the summary equals the cell's own metrics, by hand
         rows = read_rows(os.path.join(out, r["cell"], "metrics.csv"))
-        last = [float(x["eval_return"]) for x in rows if x["epoch"] == "1"]
+        last = [float(x["eval_return"]) for x in rows if x["epoch"] == "3"]
         best = [max(float(x["eval_return"]) for x in rows if x["seed"] == s) for s in {x["seed"] for x in rows}]
         assert float(r["final_mean"]) == pytest.approx(np.mean(last), abs=0.01)
         assert float(r["final_std"]) == pytest.approx(np.std(last), abs=0.01)
         assert float(r["best_mean"]) == pytest.approx(np.mean(best), abs=0.01)
-        assert r["epochs_done"] == "2" and r["status"] == "done"
-    assert "| inverted_pendulum-sac-seeds5-6 | inverted_pendulum | sac | seeds5-6 | 2 | 2/2 |" in open(
+        assert r["epochs_done"] == "4" and r["status"] == "done"
+    assert "| inverted_pendulum-sac-seeds5-6 | inverted_pendulum | sac | seeds5-6 | 2 | 4/4 |" in open(
         os.path.join(out, "summary.md")).read()
     assert run.load_run_config(os.path.join(out, cells[1])).seed == 5
     assert {r["seed"] for r in read_rows(os.path.join(out, cells[1], "metrics.csv"))} == {"5", "6"}

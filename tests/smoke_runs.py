@@ -1,0 +1,41 @@
+"""The smoke runs the fast tests share: inverted_pendulum, the smoke preset, 2 seeds, 4 epochs.
+
+Most of ``make test``'s time is XLA compiling. A program's compile is paid once per process for a
+jitted function and once per machine through the persistent compilation cache for the same program,
+so every test that trains an algorithm end to end uses the one config below (whether it drives the
+epochs itself through ``loop.Trainer``, calls ``run.train`` or the CLI): each algorithm's init and
+epoch programs are then compiled once for the whole suite, and the exploration and evaluation
+programs (which depend only on the env, the seeds, the replay capacity and the policy's sizes) once
+for every algorithm. The replay capacity is clipped to the run's length, so the number of epochs is
+part of the programs' shapes: a test that needs fewer epochs runs fewer of the same 4-epoch config.
+"""
+
+import jax
+import numpy as np
+
+from ampo_jax import config, envs, loop
+
+ENV, PRESET, SEEDS, EPOCHS = "inverted_pendulum", "smoke", 2, 4
+# the same, as `ampo train` arguments (add --algo and --out)
+ARGS = ["--env", ENV, "--preset", PRESET, "--seeds", str(SEEDS), "--epochs", str(EPOCHS)]
+
+
+def smoke_config(algo: str, overrides: dict | None = None, **top) -> config.Config:
+    """The shared smoke config of ``algo`` (``top``: seeds, epochs or seed, where a test needs others)."""
+    return config.resolve(ENV, algo, PRESET, overrides, **{"seeds": SEEDS, "epochs": EPOCHS, **top})
+
+
+def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
+    """The first ``epochs`` epochs of ``algo``'s shared smoke run, driven one at a time: the config,
+    the trainer, the state (host copy) before each epoch and after the last, and each epoch's metrics
+    of seed 0."""
+    cfg = smoke_config(algo, overrides)
+    trainer = loop.Trainer(cfg, envs.make(cfg.env))
+    ts = trainer.start()
+    states, metrics = [], []
+    for e in range(epochs):
+        states.append(jax.tree.map(np.asarray, ts))
+        ts, m = trainer.run_epoch(ts, e)
+        metrics.append(jax.tree.map(lambda x: float(x[0]), m))
+    states.append(jax.tree.map(np.asarray, ts))
+    return cfg, trainer, states, metrics
