@@ -3,7 +3,12 @@
 import csv
 import dataclasses
 import glob
+import json
 import os
+import socket
+import subprocess
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -169,3 +174,79 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
         cli.main(["sweep", changed, "--out", out])
     assert exit_.value.code == 2 and "another config" in capsys.readouterr().err
     assert open(os.path.join(out, cells[1], "metrics.csv")).read() == before[cells[1]]
+
+
+def test_workers_train_the_same_cells_as_one_process(tmp_path, capsys):
+    """--workers 2: each cell in an `ampo sweep --cell` process of its own, both at once; every
+    metrics.csv equals the one-process sweep's, byte for byte, and the summary is the same."""
+    path = write(tmp_path, SWEEP)
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    assert cli.main(["sweep", path, "--out", one]) == 0
+    assert cli.main(["sweep", path, "--out", two, "--workers", "2"]) == 0
+    text = capsys.readouterr().out
+    cells = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]
+    for name in cells:
+        assert f"{name}: worker pid" in text and f"[{name}] " in text  # its output relayed, prefixed
+        assert open(os.path.join(two, name, "metrics.csv")).read() == open(os.path.join(one, name, "metrics.csv")).read()
+        assert not os.path.exists(sweep.lock_path(two, name))
+    assert open(os.path.join(two, "summary.md")).read() == open(os.path.join(one, "summary.md")).read()
+    capsys.readouterr()
+    assert cli.main(["sweep", path, "--out", two, "--workers", "2"]) == 0  # all done: no worker starts
+    text = capsys.readouterr().out
+    assert text.count("done, skipped") == 2 and "worker pid" not in text
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--workers", "0"], "--workers must be a positive integer, got 0"),
+    (["--cell", "nope"], "--cell 'nope' is not a cell of"),
+    (["--cell", "inverted_pendulum-sac-seeds0-1", "--workers", "2"], "--workers does not apply"),
+])
+def test_bad_workers_or_cell_are_one_line_errors(tmp_path, capsys, argv, message):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", write(tmp_path, SWEEP), "--out", str(out), *argv])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_lock_is_taken_by_exactly_one_of_many(tmp_path):
+    path = str(tmp_path / "cell.lock")
+    barrier, got = threading.Barrier(8), []
+
+    def race():
+        barrier.wait()
+        got.append(sweep.take_lock(path))
+
+    threads = [threading.Thread(target=race) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sum(g is None for g in got) == 1  # one winner; the others see its record
+    assert all(g["pid"] == os.getpid() for g in got if g is not None)
+    assert sorted(os.listdir(tmp_path)) == ["cell.lock"]  # no private files left behind
+    sweep.release_lock(path)
+    assert not os.path.exists(path)
+
+
+def test_a_live_lock_skips_the_cell_and_a_stale_one_is_taken_over(tmp_path, capsys):
+    path, out = write(tmp_path, SWEEP), str(tmp_path / "out")
+    name = "inverted_pendulum-sac-seeds0-1"
+    os.makedirs(out)
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        record = dict(host=socket.gethostname(), pid=holder.pid, started="2026-12-15T00:00:00")
+        with open(sweep.lock_path(out, name), "w") as f:
+            json.dump(record, f)
+        assert cli.main(["sweep", path, "--out", out, "--cell", name]) == 0
+        assert f"{name}: being trained by pid {holder.pid}" in capsys.readouterr().out
+        assert not os.path.exists(os.path.join(out, name))  # untouched
+    finally:
+        holder.kill()
+        holder.wait()
+    # its process is gone: the lock is stale, taken over, and the cell trains (then the lock goes)
+    assert cli.main(["sweep", path, "--out", out, "--cell", name]) == 0
+    assert f"{name}: starting" in capsys.readouterr().out
+    assert rundir.read_summary(os.path.join(out, name))["complete"]
+    assert not os.path.exists(sweep.lock_path(out, name))
+    assert not os.path.exists(os.path.join(out, "inverted_pendulum-sac-seeds5-6"))  # --cell: that one only

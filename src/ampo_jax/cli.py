@@ -90,6 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="checkpoint every N epochs (default: 1)")
     sweep.add_argument("--progress", default="auto", choices=("auto", "on", "off"),
                        help="live progress lines inside long epochs (default: auto, as for train)")
+    sweep.add_argument("--workers", type=int, default=1, metavar="N",
+                       help="train up to N cells at once, each in a process of its own (default: 1, one "
+                       "after another). On 2 CPU cores 2 workers finish small cells about 2x sooner")
+    sweep.add_argument("--cell", default=None, metavar="NAME",
+                       help="train only this cell (what each worker runs; also for spreading cells "
+                       "over machines that share --out: a cell being trained elsewhere is skipped)")
 
     plot = sub.add_parser("plot", help="PNG figures (learning curves, model losses, compounding error, "
                           "W1, time ratio) from run and sweep folders")
@@ -170,7 +176,7 @@ def _sweep(parser, args, argv) -> int:
             print(sweep.format_plan(sweep.plan(cells, args.out)))
         else:
             sweep.run_sweep(args.file, args.out, size=args.size, progress=args.progress,
-                            checkpoint_every=args.checkpoint_every)
+                            checkpoint_every=args.checkpoint_every, workers=args.workers, cell=args.cell)
 
     return _carry_out(parser, action, (config_lib.ConfigError, sweep.SweepError, run.RunDirError,
                                        run.MemoryLimitError, checkpoint.CheckpointError),

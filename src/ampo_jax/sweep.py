@@ -33,9 +33,16 @@ checkpointed: the same command resumes the sweep.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
 import tomllib
 from typing import Any, Callable, Optional
 
@@ -44,6 +51,7 @@ import numpy as np
 from ampo_jax import config as config_lib
 from ampo_jax import algorithms, envs, memory, run, rundir, sac
 from ampo_jax.bench import reference
+from ampo_jax.cli import EXIT_INTERRUPTED, EXIT_NONFINITE
 
 SIZES = ("full", "smoke")
 _KEYS = {"description", "envs", "algos", "seeds", "seed", "preset", "epochs", "set", "env_set", "variants",
@@ -279,36 +287,219 @@ def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
     return rows
 
 
+LOCK_SUFFIX = ".lock"  # OUT/<cell>.lock: held while a process trains the cell
+
+
+def lock_path(out_dir: str, name: str) -> str:
+    return os.path.join(out_dir, name + LOCK_SUFFIX)
+
+
+def _read_lock(path: str) -> Optional[dict]:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return {"host": "?", "pid": -1, "started": "?"}  # unreadable: treated as held
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # alive, another user's
+    return True
+
+
+def _stale(holder: dict) -> bool:
+    """A lock of this host whose process is gone (another host's lock cannot be checked: held)."""
+    return holder.get("host") == socket.gethostname() and isinstance(holder.get("pid"), int) \
+        and holder["pid"] > 0 and not _pid_alive(holder["pid"])
+
+
+def take_lock(path: str) -> Optional[dict]:
+    """Take a cell's lock file: None once taken, else the record (host, pid, started) of the live
+    process holding it. The record is written to a private file first and hard-linked into place,
+    which fails if the lock exists: of two processes exactly one gets it, and no reader ever sees half
+    a record. A stale lock (its process on this host is gone) is renamed aside, which only one of two
+    processes taking it over can do, and taken."""
+    me = dict(host=socket.gethostname(), pid=os.getpid(), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    mine = f"{path}.{me['host']}.{me['pid']}.{threading.get_ident()}"
+    with open(mine, "w") as f:
+        json.dump(me, f)
+    try:
+        for _ in range(5):
+            try:
+                os.link(mine, path)
+                return None
+            except FileExistsError:
+                pass
+            holder = _read_lock(path)
+            if holder is None:
+                continue  # released meanwhile
+            if not _stale(holder):
+                return holder
+            aside = f"{mine}.stale"
+            try:
+                os.rename(path, aside)
+            except FileNotFoundError:
+                continue  # another process took it over first
+            if _read_lock(aside) != holder:  # a fresh lock was moved: put it back
+                try:
+                    os.link(aside, path)
+                except FileExistsError:
+                    pass
+            os.remove(aside)
+        return _read_lock(path) or {"host": "?", "pid": -1, "started": "?"}
+    finally:
+        os.remove(mine)
+
+
+def release_lock(path: str) -> None:
+    """Remove the lock if this process holds it."""
+    holder = _read_lock(path)
+    if holder and holder.get("host") == socket.gethostname() and holder.get("pid") == os.getpid():
+        os.remove(path)
+
+
+def _train_cell(cell: Cell, path: str, out_dir: str, size: str, progress: str, checkpoint_every: int,
+                log: Callable[[str], None], label: str) -> None:
+    """Train one cell under its lock (a cell another live process holds is skipped, with who holds it)."""
+    cell_dir, lock = os.path.join(out_dir, cell.name), lock_path(out_dir, cell.name)
+    holder = take_lock(lock)
+    if holder is not None:
+        log(f"{label} {cell.name}: being trained by pid {holder['pid']} on {holder['host']} since "
+            f"{holder['started']}, skipped (remove {lock} if that process is gone)")
+        return
+    try:
+        state, _ = status(cell_dir)  # again, under the lock: another process may have finished it
+        if state in ("done", "stopped"):
+            log(f"{label} {cell.name}: {state}, skipped")
+            return
+        log(f"{label} {cell.name}: {'resuming' if state == 'resume' else 'starting'}")
+        run.train(cell.config, cell_dir, resume=state == "resume", checkpoint_every=checkpoint_every,
+                  progress=run.wants_progress(progress, cell.config), log=log,
+                  command=["ampo", "sweep", path, "--out", out_dir, "--size", size],
+                  sweep={"file": os.path.abspath(path), "cell": cell.name, "label": cell.label,
+                         "variant": cell.variant})
+    finally:
+        release_lock(lock)
+
+
+def _relay(proc: subprocess.Popen, name: str, log: Callable[[str], None], lock: threading.Lock) -> None:
+    for line in proc.stdout:
+        with lock:
+            log(f"[{name}] {line.rstrip()}")
+
+
+def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress: str, checkpoint_every: int,
+                 workers: int, log: Callable[[str], None]) -> tuple[list, list, bool]:
+    """Each cell not yet complete in its own ``ampo sweep --cell`` process, ``workers`` at a time.
+    Their output is relayed line by line, prefixed with the cell's name. A SIGINT is passed on to every
+    running cell once (each stops after its epoch, checkpointed; a second one stops them at once) and
+    no new cell starts. Returns (non-finite cells, other failures, interrupted)."""
+    todo = []
+    for i, cell in enumerate(cells):
+        state, _ = status(os.path.join(out_dir, cell.name))
+        if state in ("done", "stopped"):
+            log(f"[{i + 1}/{len(cells)}] {cell.name}: {state}, skipped")
+        else:
+            todo.append((i, cell))
+    running, out_lock, nonfinite, failed = {}, threading.Lock(), [], []
+    interrupted = False
+
+    def on_sigint(signum, frame):
+        nonlocal interrupted
+        interrupted = True
+        for proc in running:
+            proc.send_signal(signal.SIGINT)
+
+    # as in run.py: a driver started with SIGINT ignored (nohup, a background job) keeps ignoring it
+    # (and so do its workers, which inherit that)
+    hooked = threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    previous = signal.signal(signal.SIGINT, on_sigint) if hooked else None
+    try:
+        while running or (todo and not interrupted):
+            while todo and len(running) < workers and not interrupted:
+                i, cell = todo.pop(0)
+                cmd = [sys.executable, "-m", "ampo_jax", "sweep", path, "--out", out_dir, "--size", size,
+                       "--cell", cell.name, "--progress", progress, "--checkpoint-every", str(checkpoint_every)]
+                # its own session: a Ctrl-C reaches the driver only, which passes it on exactly once
+                proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                        bufsize=1, start_new_session=True)
+                relay = threading.Thread(target=_relay, args=(proc, cell.name, log, out_lock), daemon=True)
+                relay.start()
+                running[proc] = (i, cell, relay)
+                with out_lock:
+                    log(f"[{i + 1}/{len(cells)}] {cell.name}: worker pid {proc.pid}")
+            time.sleep(0.2)
+            for proc in [p for p in running if p.poll() is not None]:
+                i, cell, relay = running.pop(proc)
+                relay.join()
+                code = proc.returncode
+                if code == EXIT_NONFINITE:
+                    nonfinite.append(f"{cell.name}: stopped by the NaN guard")
+                elif code not in (0, EXIT_INTERRUPTED):
+                    failed.append(f"{cell.name} (exit {code})")
+                write_summary(cells, out_dir)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    return nonfinite, failed, interrupted
+
+
 def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "auto",
-              checkpoint_every: int = 1, log: Callable[[str], None] = print) -> list[dict]:
-    """Train every cell not yet complete; returns the summary rows. Raises ``run.Interrupted`` if a
-    SIGINT stopped a cell, ``run.NonFiniteError`` (after all other cells) if one went non-finite."""
+              checkpoint_every: int = 1, workers: int = 1, cell: Optional[str] = None,
+              log: Callable[[str], None] = print) -> list[dict]:
+    """Train every cell not yet complete, one after another, or ``workers`` at a time in processes
+    of their own; ``cell``: that cell only. Returns the summary rows. Raises ``run.Interrupted`` if a
+    SIGINT stopped a cell, ``run.NonFiniteError`` (after all other cells) if one went non-finite,
+    ``SweepError`` for a bad ``cell``/``workers`` or a worker that failed."""
     spec, cells = load(path, size)
+    if workers < 1:
+        raise SweepError(f"--workers must be a positive integer, got {workers}")
+    names = [c.name for c in cells]
+    if cell is not None and cell not in names:
+        raise SweepError(f"--cell {cell!r} is not a cell of {path} at size {size}; its cells: {', '.join(names)}")
+    if cell is not None and workers > 1:
+        raise SweepError("--cell trains one cell in this process: --workers does not apply to it")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise SweepError(f"--out {out_dir!r} exists and is not a directory")
     os.makedirs(out_dir, exist_ok=True)
-    rows = plan(cells, out_dir)
-    rundir.write_json(os.path.join(out_dir, rundir.PLAN), {
-        "file": os.path.abspath(path), "size": size, "description": spec.get("description", ""), "cells": rows})
-    log(format_plan(rows))
+    if cell is None:
+        rows = plan(cells, out_dir)
+        rundir.write_json(os.path.join(out_dir, rundir.PLAN), {
+            "file": os.path.abspath(path), "size": size, "description": spec.get("description", ""),
+            "cells": rows})
+        log(format_plan(rows))
     failed = []
-    for i, cell in enumerate(cells):
-        cell_dir = os.path.join(out_dir, cell.name)
-        state, _ = status(cell_dir)
-        if state in ("done", "stopped"):
-            log(f"[{i + 1}/{len(cells)}] {cell.name}: {state}, skipped")
-            continue
-        log(f"[{i + 1}/{len(cells)}] {cell.name}: {'resuming' if state == 'resume' else 'starting'}")
-        try:
-            run.train(cell.config, cell_dir, resume=state == "resume", checkpoint_every=checkpoint_every,
-                      progress=run.wants_progress(progress, cell.config), log=log,
-                      command=["ampo", "sweep", path, "--out", out_dir, "--size", size],
-                      sweep={"file": os.path.abspath(path), "cell": cell.name, "label": cell.label,
-                             "variant": cell.variant})
-        except run.NonFiniteError as err:
-            failed.append(f"{cell.name}: {err}")
-        finally:
-            write_summary(cells, out_dir)
+    if workers > 1:
+        failed, errors, interrupted = _run_workers(cells, path, out_dir, size, progress, checkpoint_every,
+                                                   workers, log)
+        write_summary(cells, out_dir)
+        if interrupted:
+            raise run.Interrupted("SIGINT: the running cells stopped after their epoch, checkpointed")
+        if errors:
+            raise SweepError(f"cells failed: {', '.join(errors)} (their output is above)")
+    else:
+        for i, c in enumerate(cells):
+            if cell is not None and c.name != cell:
+                continue
+            label = f"[{i + 1}/{len(cells)}]"
+            state, _ = status(os.path.join(out_dir, c.name))
+            if state in ("done", "stopped"):
+                log(f"{label} {c.name}: {state}, skipped")
+                continue
+            try:
+                _train_cell(c, path, out_dir, size, progress, checkpoint_every, log, label)
+            except run.NonFiniteError as err:
+                failed.append(f"{c.name}: {err}")
+            finally:
+                write_summary(cells, out_dir)
     summary = write_summary(cells, out_dir)
     log(f"summary: {os.path.join(out_dir, rundir.SWEEP_SUMMARY_MD)}")
     if failed:
