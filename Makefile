@@ -20,10 +20,11 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
-# The main job: a smoke sweep of AMPO vs MBPO on inverted_pendulum, 3 seeds per cell, then its
+# The main job: a smoke sweep of AMPO vs MBPO on inverted_pendulum, 3 seeds per cell (the two cells
+# at once, one process each: a cell uses about 1.4 of the 2 cores alone), then its
 # figures (README, "The two commands"). Finished cells are skipped, so a second call only redraws.
 run: $(STAMP)
-	$(BIN)/ampo sweep experiments/main.toml --size smoke --out runs/main_smoke
+	$(BIN)/ampo sweep experiments/main.toml --size smoke --out runs/main_smoke --workers 2
 	$(BIN)/ampo plot runs/main_smoke
 
 # Throughput per phase (eager / per-step jit / compiled), seeds scaling, compile times
