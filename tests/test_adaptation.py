@@ -1,6 +1,7 @@
 """AMPO's adaptation: the estimators against references, the critic against a known W1, and what each
 variant may and may not change."""
 
+import dataclasses
 import functools
 
 import jax
@@ -51,16 +52,80 @@ def test_gradient_penalty_zero_for_unit_norm_linear_critic_and_exact_otherwise()
     w = w / jnp.linalg.norm(w, axis=-1, keepdims=True)  # each member's critic h -> w_e . h, |w_e| = 1
     h_real, h_sim = jax.random.normal(k2, (E, B, F)), jax.random.normal(k3, (E, B, F)) + 3.0
     linear = lambda scale: (lambda h: scale * jnp.einsum("ebf,ef->eb", h, w))
-    np.testing.assert_allclose(A.gradient_penalty(linear(1.0), h_real, h_sim, k4), 0.0, atol=1e-5)
+    np.testing.assert_allclose(A.gradient_penalty(linear(1.0), h_real, h_sim, k4, "sample"), 0.0, atol=1e-5)
     # gradient norm 2 everywhere: (2 - 1)^2 = 1 for every sample
-    np.testing.assert_allclose(A.gradient_penalty(linear(2.0), h_real, h_sim, k4), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(A.gradient_penalty(linear(2.0), h_real, h_sim, k4, "sample"), 1.0, rtol=1e-5)
+    # the batch-axis norm of the same critic, by hand: feature f's gradient is scale * w_ef for all B
+    # interpolates, so its norm over the batch is scale * |w_ef| * sqrt(B)
+    for scale in (1.0, 2.0):
+        by_hand = np.mean((scale * np.abs(np.asarray(w)) * np.sqrt(B) - 1.0) ** 2, axis=-1)
+        np.testing.assert_allclose(A.gradient_penalty(linear(scale), h_real, h_sim, k4, "batch"), by_hand, rtol=1e-5)
 
 
-def test_critic_estimates_w1_between_shifted_gaussians_within_10_percent():
+@pytest.mark.parametrize("norm", A.GP_NORMS)
+def test_gradient_penalty_matches_per_interpolate_gradients_of_a_tiny_critic(norm):
+    """A 2-member critic 3 -> 4 ReLU -> 1 on 5 interpolates: each interpolate's gradient taken alone
+    (jax.grad of the one-row critic), then both norms in NumPy, against ``gradient_penalty``."""
+    E, B, F = 2, 5, 3
+    critic = A.critic_init(jax.random.PRNGKey(12), E, F, 4)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(13), 3)
+    h_real, h_sim = jax.random.normal(k1, (E, B, F)), jax.random.normal(k2, (E, B, F)) + 1.0
+    u = np.asarray(jax.random.uniform(k3, (E, B, 1)))  # gradient_penalty's draw from k3
+    h_hat = np.asarray(h_sim) + u * (np.asarray(h_real) - np.asarray(h_sim))
+    one_row = lambda e, h: A.critic_apply(jax.tree.map(lambda x: x[e:e + 1], critic), h[None, None])[0, 0]
+    g = np.array([[np.asarray(jax.grad(one_row, argnums=1)(e, h_hat[e, i])) for i in range(B)] for e in range(E)])
+    if norm == "sample":
+        expected = np.mean((np.sqrt(np.sum(g ** 2, axis=2)) - 1.0) ** 2, axis=1)  # over features, per sample
+    else:
+        expected = np.mean((np.sqrt(np.sum(g ** 2, axis=1)) - 1.0) ** 2, axis=1)  # over the batch, per feature
+    got = A.gradient_penalty(lambda h: A.critic_apply(critic, h), h_real, h_sim, k3, norm)
+    np.testing.assert_allclose(got, expected, rtol=1e-4)
+
+
+def test_critic_init_truncated_normal_is_the_reference_one():
+    """Weights within two std of 0, std 1 / (2 sqrt(fan_in)) before truncation (0.8796 of it after),
+    biases 0, members drawn independently; Glorot's are U(-l, l), l = sqrt(6 / (fan_in + fan_out))."""
+    glorot = A.critic_init(jax.random.PRNGKey(14), 7, 200, 100, "glorot")
+    for layer, (fan_in, fan_out) in zip(glorot, ((200, 100), (100, 1))):
+        lim = np.sqrt(6.0 / (fan_in + fan_out))
+        w = np.asarray(layer["w"])
+        assert np.abs(w).max() <= lim and np.abs(w).max() > 0.95 * lim
+        np.testing.assert_allclose(w.std(), lim / np.sqrt(3.0), rtol=0.05)
+    critic = A.critic_init(jax.random.PRNGKey(14), 7, 200, 100, "truncated_normal")
+    for layer, fan_in in zip(critic, (200, 100)):
+        w, std = np.asarray(layer["w"]), 1.0 / (2.0 * np.sqrt(fan_in))
+        assert np.abs(w).max() <= 2 * std * (1 + 1e-6)
+        np.testing.assert_allclose(w.std(), 0.8796 * std, rtol=0.05 if fan_in == 100 else 0.02)
+        assert not np.any(np.asarray(layer["b"]))
+    assert not np.array_equal(critic[0]["w"][0], critic[0]["w"][1])
+
+
+def test_critic_loss_is_the_mean_over_members_plus_decay():
+    cfg = A.AdaptConfig(critic_weight_decay=0.01)
+    critic = A.critic_init(jax.random.PRNGKey(15), 3, 4, 5)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(16), 3)
+    h_real, h_sim = jax.random.normal(k1, (3, 8, 4)), jax.random.normal(k2, (3, 8, 4)) - 0.5
+    total, (l_wd, gp) = A.critic_loss(critic, h_real, h_sim, k3, cfg)
+    per_member = cfg.gp_weight * np.asarray(gp) - np.asarray(l_wd)
+    decay = 0.01 * 0.5 * sum(float(np.sum(np.asarray(layer["w"]) ** 2)) for layer in critic)
+    np.testing.assert_allclose(float(total), per_member.mean() + decay, rtol=1e-5)
+
+
+def test_bad_gp_norm_or_critic_init_is_refused():
+    with pytest.raises(ValueError, match="adapt.gp_norm must be one of sample, batch, got 'l2'"):
+        A.AdaptConfig(gp_norm="l2")
+    with pytest.raises(ValueError, match="adapt.critic_init must be one of glorot, truncated_normal, got 'he'"):
+        A.AdaptConfig(critic_init="he")
+
+
+@pytest.mark.parametrize("norm", A.GP_NORMS)
+def test_critic_estimates_w1_between_shifted_gaussians_within_10_percent(norm):
     """Three members, each its own pair of 1-d Gaussians N(d, 1) vs N(0, 1) with d = 0.5, 1, 2:
-    W1 = d. Each member's critic must find its own d."""
+    W1 = d. Each member's critic must find its own d: with the paper's per-sample norm the estimate
+    is d; the reference code's batch-axis norm holds the gradient's norm over the B = 256
+    interpolates to 1, so its critic's slope is 1 / sqrt(B) and its estimate d / 16."""
     d = jnp.array([0.5, 1.0, 2.0])
-    cfg = A.AdaptConfig(learning_rate=1e-3)
+    cfg = A.AdaptConfig(learning_rate=1e-3, gp_norm=norm)
     critic = A.critic_init(jax.random.PRNGKey(3), 3, 1, 100)
     state = A.AdaptState(critic=critic, critic_opt=optax.adam(cfg.learning_rate).init(critic), real_opt=(), sim_opt=())
 
@@ -79,7 +144,7 @@ def test_critic_estimates_w1_between_shifted_gaussians_within_10_percent():
     state = train(state, jax.random.PRNGKey(4))
     h_r, h_s = sample(jax.random.PRNGKey(5), 20000)
     w1 = A.wasserstein_loss(A.critic_apply(state.critic, h_r), A.critic_apply(state.critic, h_s))
-    np.testing.assert_allclose(w1, d, rtol=0.10)
+    np.testing.assert_allclose(w1, d if norm == "sample" else d / 16.0, rtol=0.10)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -88,6 +153,10 @@ def test_critic_estimates_w1_between_shifted_gaussians_within_10_percent():
 
 DC = D.DynamicsConfig(hidden_sizes=(16, 16), weight_decays=(0.0, 0.0, 0.0), ensemble_size=3, num_elites=2)
 CFG = A.AdaptConfig(batch_size=64, critic_hidden=32, learning_rate=1e-3, mmd_learning_rate=1e-3)
+# the instrument that measures W1 before and after an adaptation: a fresh critic with the paper's
+# per-sample norm, whose estimate is W1 itself (the batch-axis norm's is W1 / sqrt(B)), set here
+# whatever the defaults are
+MEASURE = dataclasses.replace(CFG, gp_norm="sample", critic_init="glorot")
 
 
 def _samplers(shift):
@@ -131,7 +200,7 @@ def _fresh_critic(real, sim, state, n_steps):
     def body(state, k):
         k_r, k_s, k_gp = jax.random.split(k, 3)
         h_real, h_sim = D.features(real, sample_real(k_r)), D.features(sim, sample_sim(k_s))
-        return A.critic_step(state, h_real, h_sim, k_gp, CFG)[0], None
+        return A.critic_step(state, h_real, h_sim, k_gp, MEASURE)[0], None
 
     return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(10), n_steps))[0]
 
@@ -141,7 +210,7 @@ def fresh_critic_estimates(real, sim, steps=300):
     ``sim``, the W1 from a critic trained from scratch for ``steps`` x critic_steps steps on these
     fixed extractors (so that before/after comparisons do not depend on the adaptation's critic)."""
     sample_real, sample_sim = _samplers(2.0)
-    critic = A.critic_init(jax.random.PRNGKey(9), 3, DC.hidden_sizes[-1], CFG.critic_hidden)
+    critic = A.critic_init(jax.random.PRNGKey(9), 3, DC.hidden_sizes[-1], CFG.critic_hidden, MEASURE.critic_init)
     state = A.AdaptState(critic=critic, critic_opt=optax.adam(CFG.learning_rate).init(critic), real_opt=(), sim_opt=())
     state = _fresh_critic(real, sim, state, steps * CFG.critic_steps)
     k_r, k_s = jax.random.split(jax.random.PRNGKey(11))
@@ -212,3 +281,25 @@ def test_adapt_config_rejects_bad_values():
         A.AdaptConfig(batch_size=1)
     assert A.AdaptConfig(steps=(7,)).schedule == (0, 1, 7, 7)
     assert A.AdaptConfig(steps=(0, 30, 100, 1000)).schedule == (0, 30, 100, 1000)
+
+
+@pytest.mark.parametrize("loss", ["wgan", "mmd"])
+def test_the_extractor_step_reuses_the_last_critic_minibatch(loss):
+    """Each sampler runs once per WGAN iteration (the critic steps' stacked draw, whose last minibatch
+    the extractor step then uses, as the reference code) and once per MMD iteration."""
+    calls = {"real": 0, "sim": 0}
+    sample_real, sample_sim = _samplers(2.0)
+
+    def counted(name, sampler):
+        def sample(key):
+            calls[name] += 1  # at trace time: one call site per draw in the iteration
+            return sampler(key)
+        return sample
+
+    model = D.init(jax.random.PRNGKey(6), 3, 2, DC)
+    variant = algorithms.Variant(loss, "two")
+    state = A.init(jax.random.PRNGKey(7), model.params, CFG, variant)
+    iteration = A.make_iteration(model.params, counted("real", sample_real), counted("sim", sample_sim),
+                                 jax.random.PRNGKey(8), CFG, variant)
+    jax.eval_shape(lambda c: iteration(0, c), A.iteration_start(state, model.params))
+    assert calls == {"real": 1, "sim": 1}

@@ -406,6 +406,11 @@ def test_peer_sac_and_adaptation_losses_are_ours(torch_1):
     tc = [{k: v.requires_grad_() for k, v in layer.items()} for layer in _torch_tree(o["adapt_critic"])]
     _close(o["adapt_loss"], peer.adapt_critic_loss(tc, _torch_tree(h_real), _torch_tree(h_sim), _torch_tree(o["u"]),
                                                    dataclasses.asdict(ac)))
+    batch = dataclasses.replace(ac, gp_norm="batch")  # the reference code's norm, over the batch axis
+    ours_batch = jax.jit(lambda c, hr, hs: adaptation.critic_loss(c, hr, hs, key, batch)[0])
+    _close(ours_batch(o["adapt_critic"], h_real, h_sim),
+           peer.adapt_critic_loss(tc, _torch_tree(h_real), _torch_tree(h_sim), _torch_tree(o["u"]),
+                                  dataclasses.asdict(batch)))
 
 
 def test_peer_rollout_pieces_are_ours(torch_1):

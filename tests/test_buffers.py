@@ -54,3 +54,27 @@ def test_sample_recent_draws_only_from_the_newest_window():
     assert int(buffers.recent_size(buf, 15)) == 15 and int(buffers.recent_size(buf, 500)) == 50
     everything = np.asarray(buffers.sample_recent(buf, jax.random.PRNGKey(1), 4000, 10**6)["y"])
     assert everything.min() == 20 and everything.max() == 69
+
+
+def test_distinct_indices_are_uniform_subsets_without_replacement():
+    """Floyd's algorithm against the count of every subset: 20,000 groups of k = 2 from n = 5 hit
+    each of the 10 subsets about 2,000 times, and every group of a larger draw is distinct."""
+    draw = jax.jit(buffers.distinct_indices, static_argnums=(1, 2))
+    pairs = np.sort(np.asarray(draw(jax.random.PRNGKey(0), 20_000, 2, jnp.int32(5))), axis=-1)
+    assert np.all(pairs[:, 0] < pairs[:, 1]) and pairs.min() >= 0 and pairs.max() < 5
+    _, counts = np.unique(pairs[:, 0] * 5 + pairs[:, 1], return_counts=True)
+    assert len(counts) == 10 and np.all(np.abs(counts / 20_000 - 0.1) < 0.01), counts
+    big = np.asarray(draw(jax.random.PRNGKey(1), 7, 256, jnp.int32(300)))
+    assert all(len(np.unique(row)) == 256 for row in big) and big.min() >= 0 and big.max() < 300
+    small = np.asarray(draw(jax.random.PRNGKey(2), 3, 8, jnp.int32(4)))  # n < k: with replacement
+    assert small.min() >= 0 and small.max() < 4
+
+
+def test_sample_recent_distinct_stays_in_the_window_without_repeats():
+    buf = buffers.init(50, {"y": jnp.zeros((), jnp.int32)})
+    buf = buffers.add(buf, {"y": jnp.arange(40)})
+    buf = buffers.add(buf, {"y": jnp.arange(40, 70)})  # holds 20..69
+    rows = np.asarray(buffers.sample_recent_distinct(buf, jax.random.PRNGKey(3), 4, 15, 30)["y"]).reshape(4, 15)
+    assert rows.min() >= 40 and rows.max() <= 69 and all(len(np.unique(r)) == 15 for r in rows)
+    whole = np.asarray(buffers.sample_distinct(buf, jax.random.PRNGKey(4), 2, 50)["y"]).reshape(2, 50)
+    assert all(sorted(r.tolist()) == list(range(20, 70)) for r in whole)  # k = n: every item once

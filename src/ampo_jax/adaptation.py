@@ -19,8 +19,10 @@ env buffer and of simulated inputs from the model buffer become indistinguishabl
 Afterwards the ``sim`` extractor's weights become the model's features, so the next model training
 starts from them; the decoder and the log-variance bounds are never touched.
 
-Every ensemble member has its own critic, its own minibatches and its own objective (the members'
-losses are summed, so their gradients stay separate). Everything is a pure function of pytrees;
+Every ensemble member has its own critic, its own minibatches and its own objective (the critic's
+and the extractors' losses are the mean over members, as in the reference code; each member's
+parameters get only its own loss's gradient). The extractor step reuses the last critic step's
+minibatches, as the reference code does. Everything is a pure function of pytrees;
 ``adapt`` takes the input samplers as functions ``key -> x [E, B, in]`` so that the caller decides
 where the data comes from. ``make_adaptation(config, variant)`` binds both once and returns the
 phase's functions (``Adaptation``).
@@ -46,6 +48,8 @@ from ampo_jax.algorithms import Variant
 # ----------------------------------------------------------------------------------------------
 
 MMD_SIGMAS = (0.001, 0.005, 0.01, 0.05, 0.1, 1.0, 5.0, 10.0)  # the appendix's RBF bandwidths
+GP_NORMS = ("sample", "batch")  # adapt.gp_norm: the paper's formula, the reference code's
+CRITIC_INITS = ("glorot", "truncated_normal")  # adapt.critic_init: ours, the reference code's
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +63,13 @@ class AdaptConfig:
     batch_size: int = 256  # per member, real and simulated each
     critic_steps: int = 5  # WGAN-GP critic steps per extractor step
     gp_weight: float = 10.0
+    # the gradient penalty's norm: "sample", the paper's formula (over the features, per interpolate),
+    # or "batch", the reference code's (over the minibatch axis, per feature and member); and the
+    # critic's initial weights: "glorot" (uniform) or "truncated_normal", the reference code's. The
+    # defaults are not the reference's: in the synthetic test of docs/design.md ("The gradient
+    # penalty's norm") either reference choice made the adaptation raise W1 instead of lowering it.
+    gp_norm: str = "sample"
+    critic_init: str = "glorot"
     critic_hidden: int = 100
     critic_weight_decay: float = 1e-5  # L2 c * sum(W^2) / 2 on the critic's weights
     learning_rate: float = 1e-4  # Adam, critic and extractors (WGAN-GP)
@@ -81,6 +92,10 @@ class AdaptConfig:
             raise ValueError("adapt.critic_steps and adapt.critic_hidden must be positive integers")
         if not (self.learning_rate > 0 and self.mmd_learning_rate > 0):
             raise ValueError("adapt.learning_rate and adapt.mmd_learning_rate must be > 0")
+        if self.gp_norm not in GP_NORMS:
+            raise ValueError(f"adapt.gp_norm must be one of {', '.join(GP_NORMS)}, got {self.gp_norm!r}")
+        if self.critic_init not in CRITIC_INITS:
+            raise ValueError(f"adapt.critic_init must be one of {', '.join(CRITIC_INITS)}, got {self.critic_init!r}")
         if self.gp_weight < 0 or self.critic_weight_decay < 0:
             raise ValueError("adapt.gp_weight and adapt.critic_weight_decay must be >= 0")
         if not self.mmd_sigmas or min(self.mmd_sigmas) <= 0:
@@ -113,14 +128,17 @@ def _extractor_optimizer(config: AdaptConfig, variant: Variant):
     return optax.adam(config.learning_rate)
 
 
-def critic_init(key: jax.Array, num_members: int, feature_dim: int, hidden: int) -> tuple:
-    """Per-member critics ``feature_dim -> hidden ReLU -> 1``: weights Glorot-uniform, biases 0."""
-    return nets.mlp_init(key, (feature_dim, hidden, 1), nets.glorot_uniform_scaled, lead=(num_members,))
+def critic_init(key: jax.Array, num_members: int, feature_dim: int, hidden: int, init: str = "glorot") -> tuple:
+    """Per-member critics ``feature_dim -> hidden ReLU -> 1``, biases 0, weights Glorot-uniform
+    (``init="glorot"``) or from the reference code's truncated normal (``"truncated_normal"``: std
+    ``1 / (2 sqrt(fan_in))`` before truncation at two std)."""
+    draw = nets.glorot_uniform if init == "glorot" else nets.truncated_normal
+    return nets.mlp_init(key, (feature_dim, hidden, 1), draw, lead=(num_members,))
 
 
 def init(key: jax.Array, model_params: dynamics.ModelParams, config: AdaptConfig, variant: Variant) -> AdaptState:
     num_members, feature_dim = model_params.features[-1]["w"].shape[0], model_params.features[-1]["w"].shape[-1]
-    critic = critic_init(key, num_members, feature_dim, config.critic_hidden)
+    critic = critic_init(key, num_members, feature_dim, config.critic_hidden, config.critic_init)
     ext = _extractor_optimizer(config, variant)
     return AdaptState(critic=critic, critic_opt=_critic_optimizer(config).init(critic),
                       real_opt=ext.init(model_params.features), sim_opt=ext.init(model_params.features))
@@ -143,17 +161,20 @@ def wasserstein_loss(c_real: jax.Array, c_sim: jax.Array) -> jax.Array:
 
 
 def gradient_penalty(critic_fn: Callable[[jax.Array], jax.Array], h_real: jax.Array, h_sim: jax.Array,
-                     key: jax.Array) -> jax.Array:
+                     key: jax.Array, norm: str = "sample") -> jax.Array:
     """WGAN-GP's penalty per member (Gulrajani et al. 2017): h_real, h_sim [E, B, F] -> [E].
 
     ``critic_fn`` maps [E, B, F] -> [E, B], each output depending only on its own row, so the
-    gradient of the sum is every interpolate's own gradient.
+    gradient of the sum is every interpolate's own gradient g_i = grad_h C(h_hat_i) [F].
+    ``norm="sample"`` (the paper): GP = mean_i (||g_i||_2 - 1)^2, the norm of each interpolate's
+    gradient over its F features. ``norm="batch"`` (the reference code, whose norm runs over axis 1 of
+    the [E, B, F] gradient): GP = mean_f (sqrt(sum_i g_if^2) - 1)^2, for each feature f the norm over
+    the B interpolates.
     """
     u = jax.random.uniform(key, h_real.shape[:-1] + (1,))
     h_hat = h_sim + u * (h_real - h_sim)  # random points on the lines between the pairs
     grads = jax.grad(lambda h: jnp.sum(critic_fn(h)))(h_hat)
-    # GP = mean_i (||grad_h C(h_hat_i)||_2 - 1)^2, the norm over the feature axis of each sample
-    norms = jnp.sqrt(jnp.sum(jnp.square(grads), axis=-1) + 1e-12)
+    norms = jnp.sqrt(jnp.sum(jnp.square(grads), axis=-1 if norm == "sample" else -2) + 1e-12)
     return jnp.mean(jnp.square(norms - 1.0), axis=-1)
 
 
@@ -183,10 +204,11 @@ def critic_weight_decay(critic: tuple, config: AdaptConfig) -> jax.Array:
 
 
 def critic_loss(critic: tuple, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
-    """What the critic minimizes: sum_e -(L_WD_e - gp_weight * GP_e) + L2. Returns (total, (l_wd [E], gp [E]))."""
+    """What the critic minimizes: mean_e -(L_WD_e - gp_weight * GP_e) + L2 (the mean over members, as
+    the reference code). Returns (total, (l_wd [E], gp [E]))."""
     l_wd = wasserstein_loss(critic_apply(critic, h_real), critic_apply(critic, h_sim))
-    gp = gradient_penalty(lambda h: critic_apply(critic, h), h_real, h_sim, key)
-    return jnp.sum(config.gp_weight * gp - l_wd) + critic_weight_decay(critic, config), (l_wd, gp)
+    gp = gradient_penalty(lambda h: critic_apply(critic, h), h_real, h_sim, key, config.gp_norm)
+    return jnp.mean(config.gp_weight * gp - l_wd) + critic_weight_decay(critic, config), (l_wd, gp)
 
 
 def critic_step(state: AdaptState, h_real: jax.Array, h_sim: jax.Array, key: jax.Array, config: AdaptConfig):
@@ -236,9 +258,11 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
     sg = jax.lax.stop_gradient
 
     def critic_steps(state, real, sim, key):
-        """``critic_steps`` critic updates, each on its own fresh minibatches. The extractors do not
-        move during them, so all the steps' features come from one pass per domain over the
-        stacked minibatches (one larger matmul per layer runs faster than several small ones)."""
+        """``critic_steps`` critic updates, each on its own fresh minibatches; also returns the last
+        step's inputs (x_real, x_sim), on which the extractor step follows (as in the reference code).
+        The extractors do not move during the critic steps, so all the steps' features come from
+        one pass per domain over the stacked minibatches (one larger matmul per layer runs faster
+        than several small ones)."""
         n = config.critic_steps
         k_r, k_s, k_gp = jax.random.split(key, 3)
 
@@ -246,16 +270,16 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
             x = jax.vmap(sampler)(jax.random.split(k, n))  # [n, E, B, in]
             E, B = x.shape[1], x.shape[2]
             h = feats(params, jnp.swapaxes(x, 0, 1).reshape(E, n * B, -1))  # [E, n B, F]
-            return sg(jnp.swapaxes(h.reshape(E, n, B, -1), 0, 1))  # [n, E, B, F]
+            return sg(jnp.swapaxes(h.reshape(E, n, B, -1), 0, 1)), x[-1]  # [n, E, B, F], [E, B, in]
 
         def body(state, inputs):
             h_r, h_s, k = inputs
             state, (loss, l_wd) = critic_step(state, h_r, h_s, k, config)
             return state, (jnp.mean(loss), jnp.mean(l_wd))
 
-        h_r, h_s = stacked_features(real, sample_real, k_r), stacked_features(sim, sample_sim, k_s)
+        (h_r, x_r), (h_s, x_s) = stacked_features(real, sample_real, k_r), stacked_features(sim, sample_sim, k_s)
         state, (losses, w1) = jax.lax.scan(body, state, (h_r, h_s, jax.random.split(k_gp, n)))
-        return state, losses[-1], w1[-1]
+        return state, losses[-1], w1[-1], (x_r, x_s)
 
     def extractor_loss(params, critic, x_r, x_s):
         real, sim = params
@@ -266,17 +290,18 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
         h_r, h_s = feats(real, x_r), feats(sim, x_s)
         if variant.loss == "mmd":
             return mmd_objective(h_r, h_s, config)
-        return jnp.sum(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
+        return jnp.mean(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
 
     def iteration(i, c: IterationCarry) -> IterationCarry:
         state, real, sim = c.state, c.real, c.sim
         k_critic, k_r, k_s = jax.random.split(jax.random.fold_in(key, i), 3)
         c_loss = w1 = jnp.full((), jnp.nan)
         if wgan:
-            state, c_loss, w1 = critic_steps(state, real, sim, k_critic)
+            state, c_loss, w1, (x_r, x_s) = critic_steps(state, real, sim, k_critic)
+        else:
+            x_r, x_s = sample_real(k_r), sample_sim(k_s)
         if variant.loss == "monitor":
             return IterationCarry(state, real, sim, c_loss, jnp.full((), jnp.nan), w1)
-        x_r, x_s = sample_real(k_r), sample_sim(k_s)
         e_loss, (g_real, g_sim) = jax.value_and_grad(extractor_loss)((real, sim), sg(state.critic), x_r, x_s)
         sim, sim_opt = nets.apply_gradients(ext_opt, g_sim, state.sim_opt, sim)
         if variant.extractors == "two":
@@ -285,8 +310,6 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
         elif variant.extractors == "shared":
             real = sim
         state = state.replace(sim_opt=sim_opt)
-        if variant.loss == "wgan":
-            e_loss = e_loss / model_params.features[-1]["w"].shape[0]  # report the mean over members
         return IterationCarry(state, real, sim, c_loss, e_loss, w1)
 
     return iteration

@@ -70,6 +70,39 @@ def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
     return jax.tree.map(lambda buf: buf[idx], state.data)
 
 
+def distinct_indices(key: jax.Array, groups: int, k: int, n) -> jax.Array:
+    """[groups, k] indices in [0, n) (``n`` may be traced), each group a uniformly random k-subset
+    drawn without replacement (Floyd's algorithm: for j = n - k, ..., n - 1 take t ~ U{0..j}, or j
+    itself if t is taken already). Costs k small steps, not a permutation of n. If n < k no group
+    can be distinct: then they are drawn with replacement."""
+    n = jnp.maximum(jnp.asarray(n, jnp.int32), 1)
+    k_floyd, k_small = jax.random.split(key)
+    keys = jax.random.split(k_floyd, k)
+
+    def body(i, chosen):  # chosen [groups, k]: the first i columns are filled
+        j = n - k + i
+        t = jax.random.randint(keys[i], (groups,), 0, jnp.maximum(j + 1, 1))
+        taken = jnp.any(chosen == t[:, None], axis=-1)
+        return chosen.at[:, i].set(jnp.where(taken, j, t))
+
+    chosen = jax.lax.fori_loop(0, k, body, jnp.full((groups, k), -1, jnp.int32))
+    return jnp.where(n >= k, chosen, jax.random.randint(k_small, (groups, k), 0, n))
+
+
+def sample_distinct(state: BufferState, key: jax.Array, groups: int, k: int) -> Any:
+    """``groups`` minibatches of ``k`` items, each drawn uniformly without replacement from the
+    filled slots (``distinct_indices``): leaves [groups * k, ...], group by group."""
+    idx = distinct_indices(key, groups, k, state.size).reshape(-1)
+    return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def sample_recent_distinct(state: BufferState, key: jax.Array, groups: int, k: int, window) -> Any:
+    """``sample_distinct`` over the newest ``min(size, window)`` items (``sample_recent``'s pool)."""
+    age = distinct_indices(key, groups, k, recent_size(state, window)).reshape(-1)
+    idx = (state.ptr - 1 - age) % state.capacity
+    return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
 def add_masked(state: BufferState, items: Any, mask: jax.Array) -> BufferState:
     """Append the items whose ``mask`` is true (leaves [n, ...], mask [n]), in order, overwriting the
     oldest. Shapes stay static: the rows that are kept are scattered to consecutive slots, the others

@@ -132,7 +132,9 @@ def sample_pool(real: BufferState, model_buffer: BufferState, window, k_model, k
 
 def input_samplers(config: Config, model, real: BufferState, model_buffer: BufferState, window, batch: int):
     """(sample_real, sample_sim): ``key -> [E, batch, in]`` standardized model inputs per member,
-    from the real buffer and from the model pool (``sample_pool``) respectively."""
+    from the real buffer and from the model pool (the newest ``window`` rollout samples; real data
+    while it is empty, as ``sample_pool``) respectively. Each member's minibatch is drawn without
+    replacement (``buffers.sample_distinct``), as in the reference code."""
     E = config.model.ensemble_size
 
     def inputs(b):
@@ -140,10 +142,14 @@ def input_samplers(config: Config, model, real: BufferState, model_buffer: Buffe
         return x.reshape(E, batch, -1)
 
     def sample_real(k):
-        return inputs(buffers.sample(real, k, E * batch))
+        return inputs(buffers.sample_distinct(real, k, E, batch))
 
     def sample_sim(k):
-        return inputs(sample_pool(real, model_buffer, window, *jax.random.split(k), E * batch))
+        k_model, k_fill = jax.random.split(k)
+        simulated = buffers.sample_recent_distinct(model_buffer, k_model, E, batch, window)
+        fill = buffers.sample_distinct(real, k_fill, E, batch)
+        empty = buffers.recent_size(model_buffer, window) == 0
+        return inputs(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated))
 
     return sample_real, sample_sim
 

@@ -28,13 +28,6 @@ def glorot_uniform(key: jax.Array, shape: tuple) -> jax.Array:
     return jax.random.uniform(key, shape, jnp.float32, -lim, lim)
 
 
-def glorot_uniform_scaled(key: jax.Array, shape: tuple) -> jax.Array:
-    """Glorot-uniform drawn as ``U(-1, 1) * l`` (the adaptation critic's form; the same distribution
-    as ``glorot_uniform``, rounded differently)."""
-    fan_in, fan_out = shape[-2], shape[-1]
-    return jax.random.uniform(key, shape, minval=-1.0, maxval=1.0) * math.sqrt(6.0 / (fan_in + fan_out))
-
-
 def truncated_normal(key: jax.Array, shape: tuple) -> jax.Array:
     """Truncated normal (two standard deviations) with std ``1 / (2 sqrt(fan_in))`` before truncation,
     the reference MBPO/AMPO code's dense initializer."""

@@ -438,14 +438,16 @@ def adapt_critic_apply(critic: list, h):
 
 
 def adapt_critic_loss(critic: list, h_real, h_sim, u, a: dict):
-    """sum_e (gp_weight GP_e - L_WD_e) + L2, with the interpolation weights ``u`` [E, B, 1]
-    (``adaptation.critic_loss`` draws them from its key)."""
+    """mean_e (gp_weight GP_e - L_WD_e) + L2, with the interpolation weights ``u`` [E, B, 1]
+    (``adaptation.critic_loss`` draws them from its key); the gradient's norm over the batch axis
+    (``gp_norm="batch"``) or over the features (``"sample"``)."""
     l_wd = adapt_critic_apply(critic, h_real).mean(-1) - adapt_critic_apply(critic, h_sim).mean(-1)
     h_hat = (h_sim + u * (h_real - h_sim)).requires_grad_(True)
     grads, = torch.autograd.grad(adapt_critic_apply(critic, h_hat).sum(), h_hat, create_graph=True)
-    gp = ((grads.square().sum(-1) + 1e-12).sqrt() - 1.0).square().mean(-1)
+    norm_dim = -1 if a["gp_norm"] == "sample" else -2
+    gp = ((grads.square().sum(norm_dim) + 1e-12).sqrt() - 1.0).square().mean(-1)
     decay = a["critic_weight_decay"] * 0.5 * sum(layer["w"].square().sum() for layer in critic)
-    return (a["gp_weight"] * gp - l_wd).sum() + decay
+    return (a["gp_weight"] * gp - l_wd).mean() + decay
 
 
 def input_sampler(data: dict, norm: tuple, members: int, batch: int) -> Callable:
@@ -462,19 +464,21 @@ def input_sampler(data: dict, norm: tuple, members: int, batch: int) -> Callable
 
 def adapt_iteration(st: dict, a: dict) -> None:
     """``critic_steps`` critic steps on fixed features, then one step of both extractors minimizing
-    sum_e L_WD_e against the critic as it now is."""
+    mean_e L_WD_e against the critic as it now is, on the last critic step's minibatch."""
     n, E, B = a["critic_steps"], st["members"], a["batch_size"]
+    x_r, x_s = st["sample_real"](n), st["sample_sim"](n)
     with torch.no_grad():
-        h_r = features(st["real"], st["sample_real"](n)).view(E, n, B, -1)
-        h_s = features(st["sim"], st["sample_sim"](n)).view(E, n, B, -1)
+        h_r = features(st["real"], x_r).view(E, n, B, -1)
+        h_s = features(st["sim"], x_s).view(E, n, B, -1)
     for i in range(n):
         loss = adapt_critic_loss(st["critic"], h_r[:, i], h_s[:, i], torch.rand(E, B, 1), a)
         st["critic_opt"].zero_grad()
         loss.backward()
         st["critic_opt"].step()
     c = st["critic"]
-    e_loss = (adapt_critic_apply(c, features(st["real"], st["sample_real"](1))).mean(-1)
-              - adapt_critic_apply(c, features(st["sim"], st["sample_sim"](1))).mean(-1)).sum()
+    last_r, last_s = x_r.view(E, n, B, -1)[:, -1], x_s.view(E, n, B, -1)[:, -1]
+    e_loss = (adapt_critic_apply(c, features(st["real"], last_r)).mean(-1)
+              - adapt_critic_apply(c, features(st["sim"], last_s)).mean(-1)).mean()
     real, sim = leaves(st["real"]), leaves(st["sim"])
     grads = torch.autograd.grad(e_loss, real + sim)  # into the extractors only
     step(st["real_opt"], real, grads[:len(real)])
@@ -486,7 +490,8 @@ def time_adapt(sizes: dict, counts: dict) -> dict:
     E = m["ensemble_size"]
     feats = model_init(od + ad, 1 + od, m)["features"]
     real = [{k: v.detach().clone().requires_grad_() for k, v in layer.items()} for layer in feats]
-    critic = mlp_init((m["hidden_sizes"][-1], a["critic_hidden"], 1), glorot_uniform, lead=(E,))
+    init = truncated_normal if a["critic_init"] == "truncated_normal" else glorot_uniform
+    critic = mlp_init((m["hidden_sizes"][-1], a["critic_hidden"], 1), init, lead=(E,))
     norm = (torch.randn(od + ad) * 0.1, torch.rand(od + ad) + 0.5)
     st = dict(members=E, real=real, sim=feats, critic=critic, critic_opt=adam(leaves(critic), a["learning_rate"]),
               real_opt=adam(leaves(real), a["learning_rate"]), sim_opt=adam(leaves(feats), a["learning_rate"]),
