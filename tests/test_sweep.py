@@ -13,7 +13,7 @@ import threading
 import numpy as np
 import pytest
 
-from ampo_jax import cli, run, rundir, sweep
+from ampo_jax import cli, run, rundir, stats, sweep
 from ampo_jax.bench import reference
 
 SWEEP = """
@@ -147,6 +147,13 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
         assert float(r["final_mean"]) == pytest.approx(np.mean(last), abs=0.01)
         assert float(r["final_std"]) == pytest.approx(np.std(last), abs=0.01)
         assert float(r["best_mean"]) == pytest.approx(np.mean(best), abs=0.01)
+        lo, hi = stats.bootstrap_ci(last)
+        assert float(r["final_iqm"]) == pytest.approx(stats.iqm(last), abs=0.01)
+        assert (float(r["final_ci_low"]), float(r["final_ci_high"])) == pytest.approx((lo, hi), abs=0.01)
+        curves = [[float(x["eval_return"]) for x in rows if x["seed"] == s] for s in sorted({x["seed"] for x in rows})]
+        areas = [stats.auc(c, [250 * (e + 1) for e in range(len(c))]) for c in curves]  # smoke: 50-step epochs
+        assert float(r["auc_iqm"]) == pytest.approx(stats.iqm([np.mean(c) for c in curves]), abs=0.01)
+        assert float(r["auc_iqm"]) == pytest.approx(stats.iqm(areas), abs=0.01)  # equal epochs: the mean
         assert r["epochs_done"] == "4" and r["status"] == "done"
     assert "| inverted_pendulum-sac-seeds5-6 | inverted_pendulum | sac | seeds5-6 | 2 | 4/4 |" in open(
         os.path.join(out, "summary.md")).read()
@@ -250,3 +257,25 @@ def test_a_live_lock_skips_the_cell_and_a_stale_one_is_taken_over(tmp_path, caps
     assert rundir.read_summary(os.path.join(out, name))["complete"]
     assert not os.path.exists(sweep.lock_path(out, name))
     assert not os.path.exists(os.path.join(out, "inverted_pendulum-sac-seeds5-6"))  # --cell: that one only
+
+
+def test_summary_gives_each_cell_its_probability_of_improvement_over_mbpo(tmp_path):
+    _, cells = sweep.load(write(tmp_path, """
+description = "x"
+envs = ["inverted_pendulum", "hopper"]
+algos = ["ampo", "mbpo", "sac"]
+seeds = 3
+"""))
+    per_cell = dict(zip([c.name for c in cells], (
+        [1000.0, 900.0, 200.0], [100.0, 900.0, 150.0], [50.0, 60.0, 70.0], [1.0, 2.0, 3.0], None, None)))
+    assert list(per_cell)[3:5] == ["hopper-ampo", "hopper-mbpo"]
+    values = {name: dict(final_values=v) if v is not None else None for name, v in per_cell.items()}
+    lines = sweep.improvement_lines(cells, values)
+    table = [line for line in lines if line.startswith("| inverted_pendulum")]
+    # ampo vs mbpo by hand: of the 9 pairs, 1000 and 900 beat all three but 900 = 900 (a half),
+    # 200 beats 100 and 150: (3 + 2.5 + 2) / 9
+    p, lo, hi = stats.improvement_ci([1000.0, 900.0, 200.0], [100.0, 900.0, 150.0])
+    assert p == pytest.approx(7.5 / 9)
+    assert table[0] == f"| inverted_pendulum | inverted_pendulum-ampo | {p:.2f} [{lo:.2f}, {hi:.2f}] | 3 vs 3 |"
+    assert table[1].startswith("| inverted_pendulum | inverted_pendulum-sac | 0.00 ")
+    assert not any(line.startswith("| hopper") for line in lines)  # hopper's mbpo cell has no data
