@@ -76,6 +76,8 @@ def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
         assert set(rundir.ADAPT_METRICS) <= set(r)
         assert r["wasserstein"] == "" and r["critic_loss"] == ""  # the MMD variant trains no critic
         if r["epoch"] == "0":
-            assert float(r["adapt_steps"]) == 4 and float(r["mmd"]) > -0.01 and float(r["extractor_loss"]) > 0
+            # MMD^2 is the unbiased estimate, which fluctuates around its value, below 0 too: at the
+            # smoke batch of 16 per member (a sum of 8 kernels) by a few hundredths (-0.034 seen)
+            assert float(r["adapt_steps"]) == 4 and float(r["mmd"]) > -0.1 and float(r["extractor_loss"]) > 0
         else:
             assert float(r["adapt_steps"]) == 0 and r["mmd"] == "" and r["extractor_loss"] == ""
