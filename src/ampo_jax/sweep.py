@@ -522,8 +522,7 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
     failed = []
     if workers > 1:
         failed, errors, interrupted = _run_workers(cells, path, out_dir, size, progress, checkpoint_every,
-                                                   workers, log)
-        write_summary(cells, out_dir)
+                                                   workers, log)  # it rewrites the summary after each cell
         if interrupted:
             raise run.Interrupted("SIGINT: the running cells stopped after their epoch, checkpointed")
         if errors:
@@ -532,13 +531,8 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
         for i, c in enumerate(cells):
             if cell is not None and c.name != cell:
                 continue
-            label = f"[{i + 1}/{len(cells)}]"
-            state, _ = status(os.path.join(out_dir, c.name))
-            if state in ("done", "stopped"):
-                log(f"{label} {c.name}: {state}, skipped")
-                continue
-            try:
-                _train_cell(c, path, out_dir, size, progress, checkpoint_every, log, label)
+            try:  # a done or stopped cell is skipped inside, under its lock
+                _train_cell(c, path, out_dir, size, progress, checkpoint_every, log, f"[{i + 1}/{len(cells)}]")
             except run.NonFiniteError as err:
                 failed.append(f"{c.name}: {err}")
             finally:
