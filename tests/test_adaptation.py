@@ -176,7 +176,7 @@ def _adapt_program(loss, extractors):
     variant = algorithms.Variant(loss, extractors)
     sample_real, sample_sim = _samplers(2.0)
     run = jax.jit(lambda state, steps, key: A.adapt(state, model.params, sample_real, sample_sim, steps, key, CFG,
-                                                    variant))
+                                                    variant, DC.weight_decays))
     return model, variant, run
 
 
@@ -223,7 +223,7 @@ def fresh_critic_estimates(real, sim, steps=300):
 def test_wgan_adaptation_lowers_w1_between_shifted_inputs(extractors):
     """Inputs shifted by 2 in every dim: a fresh critic's W1 estimate between the features falls
     from 0.43 to 0.20 (two extractors) or 0.16 (real one frozen) after 300 adaptation iterations."""
-    model, _, (_, (real, sim), m) = _adapted("wgan", extractors, 300)
+    model, _, (_, (real, sim), _, m) = _adapted("wgan", extractors, 300)
     start = model.params.features
     w1_before, _ = fresh_critic_estimates(start, start)
     w1_after, _ = fresh_critic_estimates(real, sim)
@@ -234,7 +234,7 @@ def test_wgan_adaptation_lowers_w1_between_shifted_inputs(extractors):
 
 def test_mmd_adaptation_lowers_mmd():
     """The same shifted inputs: MMD^2 between the features falls from 0.38 to 0.003."""
-    model, _, (_, (real, sim), m) = _adapted("mmd", "two", 300)
+    model, _, (_, (real, sim), _, m) = _adapted("mmd", "two", 300)
     start = model.params.features
     _, mmd_before = fresh_critic_estimates(start, start, steps=1)
     _, mmd_after = fresh_critic_estimates(real, sim, steps=1)
@@ -247,7 +247,7 @@ def test_mmd_adaptation_lowers_mmd():
 @pytest.mark.parametrize("loss,extractors", [("wgan", "two"), ("wgan", "shared"), ("wgan", "frozen_real"),
                                              ("mmd", "two"), ("monitor", "two")])
 def test_variants_move_only_the_extractors_they_own(loss, extractors):
-    model, state, (new_state, (real, sim), m) = _adapted(loss, extractors, 20)
+    model, state, (new_state, (real, sim), decoder, m) = _adapted(loss, extractors, 20)
     start = model.params.features
     if loss == "monitor":
         assert _same(real, start) and _same(sim, start)
@@ -266,7 +266,7 @@ def test_variants_move_only_the_extractors_they_own(loss, extractors):
 
 
 def test_zero_steps_changes_nothing():
-    model, state, (new_state, (real, sim), m) = _adapted("wgan", "two", 0)
+    model, state, (new_state, (real, sim), decoder, m) = _adapted("wgan", "two", 0)
     assert _same(real, model.params.features) and _same(sim, model.params.features)
     assert _same(new_state.critic, state.critic)
     assert float(m["adapt_steps"]) == 0
@@ -300,6 +300,51 @@ def test_the_extractor_step_reuses_the_last_critic_minibatch(loss):
     variant = algorithms.Variant(loss, "two")
     state = A.init(jax.random.PRNGKey(7), model.params, CFG, variant)
     iteration = A.make_iteration(model.params, counted("real", sample_real), counted("sim", sample_sim),
-                                 jax.random.PRNGKey(8), CFG, variant)
+                                 jax.random.PRNGKey(8), CFG, variant, DC.weight_decays)
     jax.eval_shape(lambda c: iteration(0, c), A.iteration_start(state, model.params))
     assert calls == {"real": 1, "sim": 1}
+
+
+DECAYING = D.DynamicsConfig(hidden_sizes=(16, 16), weight_decays=(0.1, 0.2, 0.3), ensemble_size=3, num_elites=2)
+
+
+def test_copy_decay_is_the_models_weight_decay_with_gradient_c_times_w():
+    p = D.init(jax.random.PRNGKey(12), 3, 2, DECAYING).params
+    decays = DECAYING.weight_decays
+    value = A.copy_decay(p.features, p.decoder["w"], decays)
+    ws = [layer["w"] for layer in p.features] + [p.decoder["w"]]
+    brute = sum(c * 0.5 * np.sum(np.asarray(w, np.float64) ** 2) for c, w in zip(decays, ws))
+    np.testing.assert_allclose(float(value), brute, rtol=1e-5)
+    np.testing.assert_allclose(float(value), float(D.weight_decay_loss(p, DECAYING)), rtol=1e-6)
+    g_features, g_decoder = jax.grad(A.copy_decay, argnums=(0, 1))(p.features, p.decoder["w"], decays)
+    for layer, g, c in zip(p.features, g_features, decays):
+        np.testing.assert_allclose(g["w"], c * layer["w"], rtol=1e-6)
+        assert not np.any(g["b"])  # weights only, as the model's own decay
+    np.testing.assert_allclose(g_decoder, decays[-1] * p.decoder["w"], rtol=1e-6)
+    with pytest.raises(ValueError, match="adapt.mmd_decay needs one decay coefficient per model layer"):
+        A.copy_decay(p.features, p.decoder["w"], decays[:1])
+
+
+@pytest.mark.parametrize("mmd_decay", [True, False])
+def test_mmd_decay_moves_the_decoder_weights_by_adam_steps_and_nothing_else(mmd_decay):
+    """With the reference code's decay the decoder's only gradient is c * W, so Adam's first step moves
+    every decoder weight by the learning rate towards 0 (m / sqrt(v) = sign(g)); 300 steps shrink the
+    decoder, and its biases and log-variance bounds never move. Without it the decoder is untouched."""
+    model = D.init(jax.random.PRNGKey(13), 3, 2, DECAYING)
+    cfg, variant = dataclasses.replace(CFG, mmd_decay=mmd_decay), algorithms.Variant("mmd", "two")
+    state = A.init(jax.random.PRNGKey(14), model.params, cfg, variant)
+    assert (state.decoder_opt is not None) == mmd_decay
+    run = jax.jit(lambda state, steps: A.adapt(state, model.params, *_samplers(2.0), steps, jax.random.PRNGKey(15),
+                                               cfg, variant, DECAYING.weight_decays))
+    w = np.asarray(model.params.decoder["w"], np.float64)
+    (_, _, one, _), (_, _, many, _) = run(state, jnp.int32(1)), run(state, jnp.int32(300))
+    for decoder in (one, many):
+        for name in ("b", "max_logvar", "min_logvar"):
+            assert np.array_equal(decoder[name], model.params.decoder[name]), name
+    if mmd_decay:
+        g = DECAYING.weight_decays[-1] * w
+        np.testing.assert_allclose(one["w"], w - cfg.mmd_learning_rate * g / (np.abs(g) + 1e-8), rtol=1e-5, atol=1e-8)
+        ratio = np.linalg.norm(many["w"]) / np.linalg.norm(w)
+        assert ratio < 0.5, ratio  # lr 1e-3 x 300 steps against weights of std ~0.1
+    else:
+        assert np.array_equal(one["w"], w) and np.array_equal(many["w"], w)

@@ -1,7 +1,9 @@
 """AMPO in the compiled epoch: adaptation on/off by the stop epoch in one compiled program, what it
-may change (the features, never the decoder), mbpo's monitoring critic, the CLI end to end."""
+may change (the features; the decoder only under ampo-mmd's weight decay), mbpo's monitoring critic,
+the CLI end to end."""
 
 import csv
+import dataclasses
 import os
 
 import jax
@@ -52,6 +54,28 @@ def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(am
         assert not np.array_equal(old["w"], new["w"])  # every hidden layer moved
     assert _same(adapted.model.normalizer, ts.model.normalizer) and _same(adapted.model.elites, ts.model.elites)
     assert _same(adapted.buffer, ts.buffer) and _same(adapted.agent, ts.agent)
+
+
+def test_ampo_mmd_writes_the_decayed_decoder_back_only_with_mmd_decay():
+    """ampo-mmd's adaptation step: with adapt.mmd_decay (the default) the model's decoder weights are
+    the adapted copy's, shrunk by the decay, and its biases and log-variance bounds stay; without it
+    the decoder is bit-identical."""
+    cfg, _, states, _ = run_epochs("ampo-mmd", 1)
+    assert cfg.adapt.mmd_decay
+    ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])
+    window = algorithms.model_window(cfg, 1)
+    before = ts.model.params.decoder
+    for decay in (True, False):
+        c = dataclasses.replace(cfg, adapt=dataclasses.replace(cfg.adapt, mmd_decay=decay))
+        program = loop.make_train(c, envs.make(c.env))
+        adapted, stats, ok = jax.jit(program.steps.adapt)(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
+        after = adapted.model.params.decoder
+        assert bool(ok) and float(stats["adapt_steps"]) == 5
+        assert all(np.array_equal(after[k], before[k]) for k in ("b", "max_logvar", "min_logvar"))
+        if decay:
+            assert float(jnp.linalg.norm(after["w"])) < float(jnp.linalg.norm(before["w"]))
+        else:
+            assert np.array_equal(after["w"], before["w"])
 
 
 def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training(mbpo_run):

@@ -48,7 +48,9 @@ def test_model_based_presets_follow_the_ampo_and_mbpo_tables():
     assert (hopper.loop.updates_per_step, hopper.mbpo.rollout_schedule, hopper.epochs) == (20, (5, 45, 1, 20), 300)
     own = C.resolve("hopper", "mbpo", "mbpo")
     assert (own.mbpo.rollout_schedule, own.epochs) == ((20, 150, 1, 15), 125)
-    assert C.resolve("inverted_pendulum", "mbpo", "mbpo").loop.updates_per_step == 10
+    own_ip = C.resolve("inverted_pendulum", "mbpo", "mbpo")  # MBPO's inverted_pendulum config
+    assert (own_ip.loop.updates_per_step, own_ip.loop.init_steps, own_ip.mbpo.model_train_freq) == (10, 500, 250)
+    assert (ip.loop.init_steps, own_ip.loop.epoch_length, own_ip.epochs) == (300, 250, 80)
     assert C.resolve("halfcheetah", "mbpo", "paper").mbpo.rollout_schedule == (1, 30, 1, 5)
     assert C.resolve("halfcheetah", "mbpo", "mbpo").mbpo.rollout_schedule == (0, 1, 1, 1)
     assert C.resolve("halfcheetah", "mbpo", "paper").loop.updates_per_step == 40

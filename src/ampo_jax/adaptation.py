@@ -12,12 +12,15 @@ env buffer and of simulated inputs from the model buffer become indistinguishabl
   ``L_WD - gp_weight * GP`` (``gradient_penalty``) for ``critic_steps`` steps, then the extractors
   take one step minimizing ``L_WD``; G2 such iterations per adaptation;
 - ``loss="mmd"``: the extractors minimize ``sqrt(max(sum_members MMD^2, 1e-6))`` with the unbiased
-  MMD^2 of a mixture of RBF kernels (``mmd2_unbiased``), G2 steps;
+  MMD^2 of a mixture of RBF kernels (``mmd2_unbiased``), G2 steps; with ``adapt.mmd_decay`` (the
+  reference code's objective, the default) plus the model's weight decay over the simulated copy's
+  layers, the decoder's included (``copy_decay``), and the copy's decoder is written back;
 - ``loss="monitor"`` (MBPO): the critic trains the same way on the model's own features, but nothing
   is adapted; it exists to log the W1 estimate for algorithms that do not adapt (the paper's Fig. 4a).
 
 Afterwards the ``sim`` extractor's weights become the model's features, so the next model training
-starts from them; the decoder and the log-variance bounds are never touched.
+starts from them. The decoder moves only under ``ampo-mmd``'s weight decay; the log-variance bounds
+never move.
 
 Every ensemble member has its own critic, its own minibatches and its own objective (the critic's
 and the extractors' losses are the mean over members, as in the reference code; each member's
@@ -77,6 +80,10 @@ class AdaptConfig:
     mmd_beta1: float = 0.5
     mmd_sigmas: tuple[float, ...] = MMD_SIGMAS
     mmd_floor: float = 1e-6  # the MMD objective is sqrt(max(sum MMD^2, floor))
+    # ampo-mmd: add the model's weight decay over the simulated copy's layers, decoder included, and
+    # write the copy's decoder back (the reference code's objective; docs/design.md, "The MMD
+    # variant"). false: the MMD term alone, the decoder untouched (the paper's formula).
+    mmd_decay: bool = True
     # mbpo: train a critic alongside (never adapting) to log the W1 estimate. A diagnostic that doubles
     # an MBPO epoch while it runs, so off unless a sweep needs MBPO's W1 (experiments/main.toml).
     monitor: bool = False
@@ -116,6 +123,7 @@ class AdaptState(struct.PyTreeNode):
     critic_opt: Any
     real_opt: Any
     sim_opt: Any
+    decoder_opt: Any = None  # Adam state of the decoder's weights (ampo-mmd with adapt.mmd_decay only)
 
 
 def _critic_optimizer(config: AdaptConfig):
@@ -136,12 +144,19 @@ def critic_init(key: jax.Array, num_members: int, feature_dim: int, hidden: int,
     return nets.mlp_init(key, (feature_dim, hidden, 1), draw, lead=(num_members,))
 
 
+def decays_decoder(config: AdaptConfig, variant: Variant) -> bool:
+    """The extractor objective carries the reference code's weight decay, which moves the decoder."""
+    return variant.loss == "mmd" and config.mmd_decay
+
+
 def init(key: jax.Array, model_params: dynamics.ModelParams, config: AdaptConfig, variant: Variant) -> AdaptState:
     num_members, feature_dim = model_params.features[-1]["w"].shape[0], model_params.features[-1]["w"].shape[-1]
     critic = critic_init(key, num_members, feature_dim, config.critic_hidden, config.critic_init)
     ext = _extractor_optimizer(config, variant)
+    decoder_opt = ext.init(model_params.decoder["w"]) if decays_decoder(config, variant) else None
     return AdaptState(critic=critic, critic_opt=_critic_optimizer(config).init(critic),
-                      real_opt=ext.init(model_params.features), sim_opt=ext.init(model_params.features))
+                      real_opt=ext.init(model_params.features), sim_opt=ext.init(model_params.features),
+                      decoder_opt=decoder_opt)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -226,8 +241,18 @@ def mmd_members(h_real: jax.Array, h_sim: jax.Array, sigmas) -> jax.Array:
 
 
 def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> jax.Array:
-    """What the MMD variant's extractors minimize: sqrt(max(sum_e MMD^2_e, floor))."""
+    """The MMD variant's distance term: sqrt(max(sum_e MMD^2_e, floor))."""
     return jnp.sqrt(jnp.maximum(jnp.sum(mmd_members(h_real, h_sim, config.mmd_sigmas)), config.mmd_floor))
+
+
+def copy_decay(features: tuple, decoder_w: jax.Array, decays: tuple[float, ...]) -> jax.Array:
+    """The reference code's decay term of the MMD objective: the model's L2 weight decay
+    ``sum_l c_l sum(W_l^2) / 2`` over the copied layers, decoder included, summed over members
+    (``dynamics.weight_decay_loss`` on the copy)."""
+    ws = [layer["w"] for layer in features] + [decoder_w]
+    if len(decays) != len(ws):
+        raise ValueError(f"adapt.mmd_decay needs one decay coefficient per model layer ({len(ws)}), got {len(decays)}")
+    return sum(c * 0.5 * jnp.sum(jnp.square(w)) for c, w in zip(decays, ws))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -236,23 +261,27 @@ def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> j
 
 class IterationCarry(NamedTuple):
     """What one adaptation iteration hands the next: the critic and optimizer states, the two
-    extractors (``real`` maps real inputs, ``sim`` simulated ones; feature-layer tuples) and the last
-    critic loss, extractor loss and W1 estimate (means over members; NaN before the first)."""
+    extractors (``real`` maps real inputs, ``sim`` simulated ones; feature-layer tuples), the
+    simulated copy's decoder weights, and the last critic loss, extractor loss and W1 estimate (means
+    over members; NaN before the first)."""
 
     state: AdaptState
     real: tuple
     sim: tuple
+    decoder_w: jax.Array
     critic_loss: jax.Array
     extractor_loss: jax.Array
     w1: jax.Array
 
 
 def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
-                   key: jax.Array, config: AdaptConfig, variant: Variant) -> Callable:
+                   key: jax.Array, config: AdaptConfig, variant: Variant, decays: tuple[float, ...] = ()) -> Callable:
     """One adaptation iteration as ``iteration(i, carry) -> carry`` (``adapt``'s loop body, also timed
     alone by ``ampo bench``): ``critic_steps`` critic updates (WGAN variants), then one extractor step.
-    The carry is an ``IterationCarry``; iteration i draws from ``fold_in(key, i)``."""
+    The carry is an ``IterationCarry``; iteration i draws from ``fold_in(key, i)``. ``decays``: the
+    model's per-layer weight decays (``DynamicsConfig.weight_decays``), for ``copy_decay``."""
     wgan = variant.loss in ("wgan", "monitor")
+    decay = decays_decoder(config, variant)
     ext_opt = _extractor_optimizer(config, variant)
     feats = dynamics.features
     sg = jax.lax.stop_gradient
@@ -282,18 +311,18 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
         return state, losses[-1], w1[-1], (x_r, x_s)
 
     def extractor_loss(params, critic, x_r, x_s):
-        real, sim = params
+        real, sim, decoder_w = params
         if variant.extractors == "shared":
             real = sim
         elif variant.extractors == "frozen_real":
             real = sg(real)
         h_r, h_s = feats(real, x_r), feats(sim, x_s)
         if variant.loss == "mmd":
-            return mmd_objective(h_r, h_s, config)
+            return mmd_objective(h_r, h_s, config) + (copy_decay(sim, decoder_w, decays) if decay else 0.0)
         return jnp.mean(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
 
     def iteration(i, c: IterationCarry) -> IterationCarry:
-        state, real, sim = c.state, c.real, c.sim
+        state, real, sim, decoder_w = c.state, c.real, c.sim, c.decoder_w
         k_critic, k_r, k_s = jax.random.split(jax.random.fold_in(key, i), 3)
         c_loss = w1 = jnp.full((), jnp.nan)
         if wgan:
@@ -301,8 +330,12 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
         else:
             x_r, x_s = sample_real(k_r), sample_sim(k_s)
         if variant.loss == "monitor":
-            return IterationCarry(state, real, sim, c_loss, jnp.full((), jnp.nan), w1)
-        e_loss, (g_real, g_sim) = jax.value_and_grad(extractor_loss)((real, sim), sg(state.critic), x_r, x_s)
+            return IterationCarry(state, real, sim, decoder_w, c_loss, jnp.full((), jnp.nan), w1)
+        e_loss, (g_real, g_sim, g_dec) = jax.value_and_grad(extractor_loss)(
+            (real, sim, decoder_w), sg(state.critic), x_r, x_s)
+        if decay:  # one Adam over every copied layer, as the reference code's optimizer
+            decoder_w, decoder_opt = nets.apply_gradients(ext_opt, g_dec, state.decoder_opt, decoder_w)
+            state = state.replace(decoder_opt=decoder_opt)
         sim, sim_opt = nets.apply_gradients(ext_opt, g_sim, state.sim_opt, sim)
         if variant.extractors == "two":
             real, real_opt = nets.apply_gradients(ext_opt, g_real, state.real_opt, real)
@@ -310,19 +343,21 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
         elif variant.extractors == "shared":
             real = sim
         state = state.replace(sim_opt=sim_opt)
-        return IterationCarry(state, real, sim, c_loss, e_loss, w1)
+        return IterationCarry(state, real, sim, decoder_w, c_loss, e_loss, w1)
 
     return iteration
 
 
 def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Callable, sample_sim: Callable,
-          steps, key: jax.Array, config: AdaptConfig, variant: Variant):
-    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, (real, sim), metrics).
+          steps, key: jax.Array, config: AdaptConfig, variant: Variant, decays: tuple[float, ...] = ()):
+    """G2 = ``steps`` (may be traced) adaptation iterations; returns (state, (real, sim), decoder, metrics).
 
     sample_real / sample_sim: ``key -> x [E, B, in]``, standardized model inputs, a fresh minibatch
     per member per call. ``real`` and ``sim`` are the two extractors after adaptation (both start as
-    ``model_params.features``); ``sim`` becomes the model's new features. ``frozen_real`` leaves
-    ``real`` as it started, ``shared`` returns the one extractor twice, ``monitor`` changes neither.
+    ``model_params.features``); ``sim`` becomes the model's new features, ``decoder`` its new decoder
+    (``model_params.decoder`` with the copy's weights: they move only where ``decays_decoder``, which
+    needs the model's per-layer weight decays ``decays``). ``frozen_real`` leaves ``real`` as it
+    started, ``shared`` returns the one extractor twice, ``monitor`` changes neither.
     metrics (``rundir.ADAPT_METRICS``), means over members, NaN where the variant has none:
     ``wasserstein``, the critic's W1 estimate L_WD at its last step (on that step's minibatch, with
     the critic just trained: WGAN-GP's usual estimate; evaluated after the extractor's last step
@@ -331,19 +366,22 @@ def adapt(state: AdaptState, model_params: dynamics.ModelParams, sample_real: Ca
     ``adapt_steps``, the extractor steps taken; the last critic loss and extractor loss.
     """
     key, k_eval = jax.random.split(key)
-    iteration = make_iteration(model_params, sample_real, sample_sim, key, config, variant)
+    iteration = make_iteration(model_params, sample_real, sample_sim, key, config, variant, decays)
     c = jax.lax.fori_loop(0, steps, iteration, iteration_start(state, model_params))
     state, real, sim = c.state, c.real, c.sim
+    decoder = dict(model_params.decoder, w=c.decoder_w)
     metrics = dict(wasserstein=c.w1, mmd=feature_mmd(real, sim, sample_real, sample_sim, k_eval, config),
                    adapt_steps=jnp.asarray(0 if variant.loss == "monitor" else steps, jnp.float32),
                    critic_loss=c.critic_loss, extractor_loss=c.extractor_loss)
-    return state, (real, sim), metrics
+    return state, (real, sim), decoder, metrics
 
 
 def iteration_start(state: AdaptState, model_params: dynamics.ModelParams) -> IterationCarry:
-    """The carry ``adapt``'s loop starts from: both extractors at the model's features, no losses yet."""
+    """The carry ``adapt``'s loop starts from: both extractors at the model's features, the copy's
+    decoder at the model's, no losses yet."""
     nan = jnp.full((), jnp.nan)
-    return IterationCarry(state, model_params.features, model_params.features, nan, nan, nan)
+    return IterationCarry(state, model_params.features, model_params.features, model_params.decoder["w"],
+                          nan, nan, nan)
 
 
 def feature_mmd(real: tuple, sim: tuple, sample_real: Callable, sample_sim: Callable, key: jax.Array,
@@ -359,7 +397,7 @@ class Adaptation(NamedTuple):
     """One variant's adaptation phase with its config bound (``make_adaptation``).
 
     init(key, model_params) -> AdaptState;
-    adapt(state, model_params, sample_real, sample_sim, steps, key) -> (state, (real, sim), metrics);
+    adapt(state, model_params, sample_real, sample_sim, steps, key) -> (state, (real, sim), decoder, metrics);
     iteration(model_params, sample_real, sample_sim, key) -> ``iteration(i, IterationCarry)``, the loop
     body (``make_iteration``)."""
 
@@ -369,12 +407,13 @@ class Adaptation(NamedTuple):
     iteration: Callable
 
 
-def make_adaptation(config: AdaptConfig, variant: Variant) -> Adaptation:
+def make_adaptation(config: AdaptConfig, variant: Variant, decays: tuple[float, ...] = ()) -> Adaptation:
+    """``decays``: the model's per-layer weight decays (``DynamicsConfig.weight_decays``)."""
     return Adaptation(
         variant=variant,
         init=lambda key, model_params: init(key, model_params, config, variant),
         adapt=lambda state, model_params, sample_real, sample_sim, steps, key: adapt(
-            state, model_params, sample_real, sample_sim, steps, key, config, variant),
+            state, model_params, sample_real, sample_sim, steps, key, config, variant, decays),
         iteration=lambda model_params, sample_real, sample_sim, key: make_iteration(
-            model_params, sample_real, sample_sim, key, config, variant),
+            model_params, sample_real, sample_sim, key, config, variant, decays),
     )

@@ -126,10 +126,10 @@ PAPER_MMD = {
     "ant": dict(mbpo=dict(model_train_freq=200, real_ratio=0.1, rollout_schedule=(10, 60, 1, 20)),
                 adapt=dict(steps=(2000,), stop_epoch=60)),
 }
-# The MBPO paper's own settings where they differ from the AMPO table (the `mbpo` preset); the
-# swimmer, which MBPO does not run, keeps the AMPO settings.
+# The MBPO paper's own settings where they differ from the AMPO table (the `mbpo` preset, from MBPO's
+# reference configs); the swimmer, which MBPO does not run, keeps the AMPO settings.
 MBPO_OWN = {
-    "inverted_pendulum": dict(loop=dict(updates_per_step=10)),
+    "inverted_pendulum": dict(loop=dict(updates_per_step=10, init_steps=500), mbpo=dict(model_train_freq=250)),
     "hopper": dict(epochs=125, mbpo=dict(rollout_schedule=(20, 150, 1, 15))),
     "halfcheetah": dict(epochs=400, mbpo=dict(rollout_schedule=(0, 1, 1, 1))),
     "ant": dict(mbpo=dict(rollout_schedule=(20, 100, 1, 25))),

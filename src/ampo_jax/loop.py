@@ -119,7 +119,8 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
     agent = sac.make_agent(config.sac, obs_dim, act_dim)
     model = model_phase.make_model_phase(config, env, agent) if algorithms.get(config.algo).model_based else None
     variant = algorithms.adaptation_variant(config)
-    adapter = adaptation.make_adaptation(config.adapt, variant) if variant is not None else None
+    adapter = (adaptation.make_adaptation(config.adapt, variant, config.model.weight_decays)
+               if variant is not None else None)
     evaluate = evaluation.make_evaluate(env, agent.act_deterministic, lc.eval_episodes, lc.eval_max_steps)
 
     def init(key: jax.Array) -> TrainState:
@@ -219,11 +220,11 @@ def _make_adapt_step(config: Config, model: model_phase.ModelPhase, adapter: ada
     def adapt(ts: TrainState, steps, window, key):
         """G2 = ``steps`` adaptation iterations on per-member minibatches of real inputs and of the
         model pool's inputs (``ModelPhase.input_samplers``); the adapted extractor becomes the model's
-        features."""
+        features (and, for ampo-mmd's weight decay, the adapted copy's decoder its decoder)."""
         samplers = model.input_samplers(ts.model, ts.buffer, ts.model_buffer, window, config.adapt.batch_size)
-        state, (_, features), stats = adapter.adapt(ts.adapt, ts.model.params, *samplers, steps, key)
-        new_model = ts.model.replace(params=ts.model.params.replace(features=features))
-        return ts.replace(model=new_model, adapt=state), stats, finite((features, state.critic))
+        state, (_, features), decoder, stats = adapter.adapt(ts.adapt, ts.model.params, *samplers, steps, key)
+        new_model = ts.model.replace(params=ts.model.params.replace(features=features, decoder=decoder))
+        return ts.replace(model=new_model, adapt=state), stats, finite((features, decoder, state.critic))
 
     return adapt
 
@@ -269,7 +270,7 @@ def _make_epoch(config: Config, model, adapt, real_step, progress):
                 stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
                 sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
             if adapt is not None:
-                trained = ts.model.params.features  # the model the rollouts used
+                trained = ts.model.params  # the model the rollouts used
                 # its own key stream: mbpo's monitoring critic leaves the training trajectory unchanged
                 ts, adapt_stats, adapt_ok = _adaptation_switch(adapt, ts, active, g2, window,
                                                                jax.random.fold_in(k_roll, 1))
@@ -282,15 +283,14 @@ def _make_epoch(config: Config, model, adapt, real_step, progress):
         zero, yes = jnp.zeros(()), jnp.asarray(True)
         sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
                     sac_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
-        trained = ts.model.params.features if adapt is not None else None
+        trained = ts.model.params if adapt is not None else None
         (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), jnp.arange(n_chunks))
         key, eval_key = jax.random.split(ts.key)
         metrics = _epoch_metrics(config, ts, sums)
         if model is not None:
             # the compounding error of the model as the epoch's last training left it, before any
             # adaptation: the one whose rollouts SAC learned from, comparable with MBPO's
-            trained_model = ts.model if adapt is None else ts.model.replace(
-                params=ts.model.params.replace(features=trained))
+            trained_model = ts.model if adapt is None else ts.model.replace(params=trained)
             metrics.update(_model_metrics(chunk_stats, k, ts.model_buffer, window),
                            compounding_error=model.compounding_error(trained_model, ts.buffer))
         if adapt is not None:

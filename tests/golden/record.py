@@ -36,11 +36,16 @@ def train_case(env: str, algo: str, out: str) -> bytes:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="compare with the recorded files instead")
+    names = [case_name(env, algo) for env, algo in CASES]
+    parser.add_argument("--case", action="append", choices=names, metavar="NAME",
+                        help=f"only this case (repeatable; default: all): {', '.join(names)}")
     args = parser.parse_args()
     differ = []
     with tempfile.TemporaryDirectory() as tmp:
         for env, algo in CASES:
             name = case_name(env, algo)
+            if args.case and name not in args.case:
+                continue
             got = train_case(env, algo, os.path.join(tmp, name))
             path = os.path.join(HERE, name + ".csv")
             if args.check:
