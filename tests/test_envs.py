@@ -327,3 +327,35 @@ def test_action_is_scaled_onto_the_ctrlrange():
     np.testing.assert_allclose(env.action_to_ctrl(jnp.array([1.0])), [3.0])
     np.testing.assert_allclose(env.action_to_ctrl(jnp.array([-0.5])), [-1.5])
     np.testing.assert_allclose(env.action_to_ctrl(jnp.array([7.0])), [3.0])  # clipped to [-1, 1]
+
+
+@pytest.mark.parametrize("name", ["ant", "humanoid"])
+def test_contact_cost_is_mujocos_from_cfrc_ext_and_the_reward_subtracts_it(name):
+    """Ant's contact cost 0.5e-3 |clip(cfrc_ext, -1, 1)|^2 and humanoid's impact cost
+    min(0.5e-6 |cfrc_ext|^2, 10), from MJX's rne_postconstraint, equal the same formulas on MuJoCo C's
+    mj_rnePostConstraint of the same physics state; they are positive once a foot touches the floor,
+    and ant's reward is its forward velocity + 1 - 0.5 |a|^2 minus the cost."""
+    from mujoco import mjx
+
+    env = make(name)
+    m = env.mj_model
+    cost = jax.jit(env.contact_cost if name == "ant" else env.impact_cost)
+    state = env.reset(jax.random.key(6))
+    actions = np.asarray(jax.random.uniform(jax.random.key(7), (15, env.spec.act_dim), minval=-1, maxval=1))
+    costs = []
+    for a in actions:
+        before = np.asarray(state.data.qpos, np.float64)
+        state = env.step(state, jnp.asarray(a))
+        assert not bool(state.terminated | state.truncated)  # the physics state is the step's own, not a reset one
+        d = mjx.get_data(m, state.data)
+        mujoco.mj_rnePostConstraint(m, d)
+        f = np.asarray(d.cfrc_ext, np.float64)
+        expected = (0.5e-3 * np.sum(np.clip(f, -1, 1) ** 2) if name == "ant"
+                    else min(0.5e-6 * np.sum(f ** 2), 10.0))
+        got = float(cost(state.data))
+        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-7)
+        costs.append(got)
+        if name == "ant":
+            forward = (float(state.data.qpos[0]) - before[0]) / env.dt
+            np.testing.assert_allclose(float(state.reward), forward + 1 - 0.5 * np.sum(a ** 2) - got, rtol=1e-4, atol=1e-4)
+    assert max(costs) > 0

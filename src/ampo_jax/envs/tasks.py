@@ -10,8 +10,10 @@ two agree on real transitions.
 Deviations from Gym, all deliberate:
 - heights (``obs[0]`` of hopper and walker2d) are the torso's world z, as in Gym; Brax's XMLs drop
   the joint ``ref`` that made ``qpos[1]`` the height, so we add the torso's rest height back;
-- ant and humanoid have no contact cost: in the mujoco-py 2.x that MBPO and AMPO ran on, ``cfrc_ext``
-  was always zero, so their contact cost was zero too;
+- ant's contact cost and humanoid's impact cost read ``cfrc_ext`` from MJX's ``rne_postconstraint``
+  on the step's final physics state, as MuJoCo 1.50 (mujoco-py 1.50, which MBPO and AMPO pin)
+  computed it in every forward pass; the contact forces are those of Brax's model files, in which
+  only the feet collide with the floor;
 - humanoid's forward reward uses the centre of mass after the step (Gym reads it one physics
   sub-step stale).
 """
@@ -34,6 +36,13 @@ def _brax_asset(filename: str) -> str:
     import brax.envs
 
     return os.path.join(os.path.dirname(brax.envs.__file__), "assets", filename)
+
+
+def _cfrc_ext(sys, data) -> jax.Array:
+    """The external (contact) force on every body, [nbody, 6], of the forward pass behind ``data``
+    (``mjx.step`` leaves its kinematics and constraint forces in the data it returns), as MuJoCo's
+    ``mj_rnePostConstraint`` computes it."""
+    return mjx.rne_postconstraint(sys, data).cfrc_ext
 
 
 def _our_asset(filename: str) -> str:
@@ -185,8 +194,8 @@ class HalfCheetah(_Task):
 
 class Ant(_Task):
     """Ant with MBPO's truncated 27-d obs = [qpos[2:], qvel] (no contact forces), 8-d action.
-    reward = forward velocity + 1 - 0.5 |ctrl|^2. Gym's rule: healthy iff the state is finite and
-    0.2 <= torso z <= 1.0 (``qpos[2]``, also ``obs[0]``)."""
+    reward = forward velocity + 1 - 0.5 |ctrl|^2 - 0.5e-3 |clip(cfrc_ext, -1, 1)|^2 (``contact_cost``).
+    Gym's rule: healthy iff the state is finite and 0.2 <= torso z <= 1.0 (``qpos[2]``, also ``obs[0]``)."""
 
     name = "ant"
 
@@ -199,9 +208,12 @@ class Ant(_Task):
     def _obs(self, data):
         return jnp.concatenate([data.qpos[2:], data.qvel])
 
+    def contact_cost(self, data):
+        return 0.5e-3 * jnp.sum(jnp.square(jnp.clip(_cfrc_ext(self.sys, data), -1.0, 1.0)))
+
     def _reward(self, data0, data1, ctrl):
         forward = (data1.qpos[0] - data0.qpos[0]) / self.dt
-        return forward + 1.0 - 0.5 * jnp.sum(jnp.square(ctrl))
+        return forward + 1.0 - 0.5 * jnp.sum(jnp.square(ctrl)) - self.contact_cost(data1)
 
     def _terminated(self, data):
         z = data.qpos[2]
@@ -215,8 +227,8 @@ class Ant(_Task):
 
 class Humanoid(_Task):
     """Humanoid with MBPO's truncated 45-d obs = [qpos[2:], qvel], 17-d action.
-    reward = 1.25 * centre-of-mass x velocity + 5 - 0.1 |ctrl|^2. Gym's rule: terminated iff
-    torso z (``qpos[2]`` = ``obs[0]``) < 1 or > 2."""
+    reward = 1.25 * centre-of-mass x velocity + 5 - 0.1 |ctrl|^2 - min(0.5e-6 |cfrc_ext|^2, 10)
+    (``impact_cost``). Gym's rule: terminated iff torso z (``qpos[2]`` = ``obs[0]``) < 1 or > 2."""
 
     name = "humanoid"
 
@@ -233,9 +245,12 @@ class Humanoid(_Task):
         data = mjx.com_pos(self.sys, mjx.kinematics(self.sys, data))
         return data.subtree_com[1, 0]  # body 1 is the root: its subtree is the whole robot
 
+    def impact_cost(self, data):
+        return jnp.minimum(0.5e-6 * jnp.sum(jnp.square(_cfrc_ext(self.sys, data))), 10.0)
+
     def _reward(self, data0, data1, ctrl):
         forward = (self._com_x(data1) - self._com_x(data0)) / self.dt
-        return 1.25 * forward + 5.0 - 0.1 * jnp.sum(jnp.square(ctrl))
+        return 1.25 * forward + 5.0 - 0.1 * jnp.sum(jnp.square(ctrl)) - self.impact_cost(data1)
 
     def _terminated(self, data):
         z = data.qpos[2]
