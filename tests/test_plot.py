@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from ampo_jax import plot, rundir
+from ampo_jax import cli, plot, rundir
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 BASE_COLUMNS = ["seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std",
@@ -208,3 +208,35 @@ def test_empty_sweep_folder_raises_plot_error(tmp_path):
     (sweep / "cell" / "config.json").write_text(json.dumps({"config": {"env": "hopper", "algo": "sac"}}))
     with pytest.raises(plot.PlotError, match="nothing to plot"):
         plot.plot([str(sweep)], str(tmp_path / "figs"), log=lambda _: None)
+
+
+def test_bootstrap_band_is_the_iqm_and_its_percentile_interval_by_brute_force(tmp_path):
+    """--ci bootstrap: at each step the line is the IQM over the pooled seeds (5 seeds: the mean of
+    the middle 3) and the band the 2.5-97.5% percentiles of the IQM over resampled seeds, here against
+    200,000 explicit NumPy resamples (the IQM of 5 values 7 apart takes values 7/3 apart, so the
+    two percentile estimates may land on neighbouring values)."""
+    run = plot.load_run(write_run(tmp_path / "a", "hopper", "ampo", seeds=(0, 1, 2, 3, 4), epochs=3))
+    x, centre, low, high = plot.band([run], "eval_return", "bootstrap")
+    rng = np.random.default_rng(1)
+    for e in range(3):
+        v = np.array([value("ampo", "eval_return", s, e) for s in range(5)])
+        assert centre[e] == pytest.approx(np.mean(np.sort(v)[1:4]))
+        resampled = np.sort(v[rng.integers(0, 5, size=(200_000, 5))], axis=1)[:, 1:4].mean(axis=1)
+        lo, hi = np.quantile(resampled, [0.025, 0.975])
+        assert abs(low[e] - lo) <= 7 / 3 + 1e-9 and abs(high[e] - hi) <= 7 / 3 + 1e-9, (e, low[e], lo, high[e], hi)
+        assert low[e] < centre[e] < high[e]
+    x_std, mean, lo_std, hi_std = plot.band([run], "eval_return", "std")
+    np.testing.assert_allclose(hi_std - mean, mean - lo_std)  # the default: mean +- std
+
+
+def test_plot_cli_ci_bootstrap_writes_the_figures_and_a_bad_band_is_refused(tmp_path, capsys):
+    run_dir = write_run(tmp_path / "mbpo", "hopper", "mbpo")
+    assert cli.main(["plot", run_dir, "--out", str(tmp_path / "figs"), "--ci", "bootstrap"]) == 0
+    assert sorted(os.listdir(tmp_path / "figs")) == ["compounding_error.png", "learning_curves.png",
+                                                     "model_losses.png"]
+    with pytest.raises(SystemExit) as err:
+        cli.main(["plot", run_dir, "--out", str(tmp_path / "other"), "--ci", "sem"])
+    assert err.value.code == 2 and "invalid choice: 'sem'" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "other")
+    with pytest.raises(plot.PlotError, match="--ci sem: not a band; valid: std, bootstrap"):
+        plot.plot([run_dir], str(tmp_path / "other"), ci="sem")

@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("paths", nargs="+", metavar="DIR", help="run folders and sweep folders")
     plot.add_argument("--out", default=None, metavar="DIR",
                       help="where the PNGs go (default: DIR/figures of the first DIR)")
+    plot.add_argument("--ci", default="std", choices=("std", "bootstrap"),
+                      help="each line's band: std, the mean +- one std over seeds; bootstrap, the "
+                      "interquartile mean with its 95%% bootstrap confidence interval (default: std)")
     bench = sub.add_parser("bench", help="throughput per phase (eager, per-step jit, compiled), seeds scaling, "
                            "FLOPs against the matmul limit, compile times; writes bench.json and bench.md")
     bench.add_argument("--out", required=True, metavar="DIR", help="folder for bench.json and bench.md")
@@ -188,7 +191,7 @@ def _plot(parser, args, argv) -> int:
 
     out = args.out or os.path.join(args.paths[0], "figures")
     try:
-        written = plot.plot(args.paths, out)
+        written = plot.plot(args.paths, out, ci=args.ci)
     except plot.PlotError as err:
         parser.error(str(err))
     return 0 if written else 1

@@ -10,6 +10,11 @@ the seeds of all runs sharing env and label pooled. The figures, each written on
   compounding_error.png  h-step compounding error of the model vs env steps
   wasserstein.png        W1 estimate between real and simulated features vs env steps
   time_ratio.png         mean epoch time of each label over MBPO's, per env
+
+Each line is the mean over the pooled seeds with a band of +- one std (``ci="std"``, the default), or,
+with ``ci="bootstrap"`` (``ampo plot --ci bootstrap``), the interquartile mean with its 95% percentile
+bootstrap interval over the seeds at each step (``stats.bootstrap_ci``: seeded, so a figure is
+reproducible), the interval estimate that few seeds call for (Agarwal et al. 2021).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
 
-from ampo_jax import algorithms, rundir  # noqa: E402
+from ampo_jax import algorithms, rundir, stats  # noqa: E402
 
 ENV_ORDER = ("inverted_pendulum", "swimmer", "hopper", "walker2d", "ant", "halfcheetah", "humanoid")
 MAIN_COLORS = {"ampo": "tab:red", "mbpo": "tab:blue", "sac": "tab:green"}
@@ -35,6 +40,7 @@ MAX_COLUMNS = 3
 PANEL_SIZE = (4.2, 3.2)  # inches per panel
 DPI = 120
 STEPS_LABEL = "real environment steps"
+BANDS = ("std", "bootstrap")  # ampo plot --ci: mean +- std, or IQM with its 95% bootstrap interval
 
 
 class PlotError(ValueError):
@@ -139,20 +145,37 @@ def group_runs(runs: Iterable[Run]) -> dict[str, dict[str, list[Run]]]:
             for env in sorted(groups, key=env_key)}
 
 
-def curve(runs: Iterable[Run], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(x, mean, std) of a metric over the pooled seeds of runs: at each env_steps value, the mean and
-    the population std (ddof=0) over every seed of every run that has a finite value there. Seeds
-    missing at a step (a run still in progress, an empty cell) are left out, never counted as zero, so
-    late steps of a pooled curve may rest on fewer seeds; steps with no finite value are dropped."""
+def pooled(runs: Iterable[Run], column: str) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(x, values at each x) of a metric over the pooled seeds of runs: the env_steps values, and at
+    each the finite values of every seed of every run there. Seeds missing at a step (a run still in
+    progress, an empty cell) are left out, never counted as zero, so late steps of a pooled curve may
+    rest on fewer seeds; steps with no finite value are dropped."""
     pairs = [(r.metrics["env_steps"], r.metrics[column]) for r in runs if column in r.metrics]
     if not pairs:
-        return np.empty(0), np.empty(0), np.empty(0)
+        return np.empty(0), []
     steps, values = (np.concatenate(a) for a in zip(*pairs))
     ok = np.isfinite(steps) & np.isfinite(values)
     steps, values = steps[ok], values[ok]
     x = np.unique(steps)
-    at = [values[steps == s] for s in x]
+    return x, [values[steps == s] for s in x]
+
+
+def curve(runs: Iterable[Run], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, mean, std) of a metric over the pooled seeds of runs (``pooled``), the std the population
+    one (ddof=0)."""
+    x, at = pooled(runs, column)
     return x, np.array([v.mean() for v in at]), np.array([v.std() for v in at])
+
+
+def band(runs: Iterable[Run], column: str, ci: str = "std") -> tuple[np.ndarray, ...]:
+    """(x, centre, low, high) of a metric's line and shaded band: mean +- std (``ci="std"``), or the
+    IQM and its 95% bootstrap interval over the pooled seeds at each step (``"bootstrap"``)."""
+    if ci == "std":
+        x, mean, std = curve(runs, column)
+        return x, mean, mean - std, mean + std
+    x, at = pooled(runs, column)
+    intervals = np.array([stats.bootstrap_ci(v) for v in at]).reshape(-1, 2)
+    return x, np.array([float(stats.iqm(v)) for v in at]), intervals[:, 0], intervals[:, 1]
 
 
 def final_value(runs: Iterable[Run], column: str = "eval_return") -> float:
@@ -213,10 +236,10 @@ def thousands(x: float, _pos=None) -> str:
     return f"{x / 1000:g}k" if x else "0"
 
 
-def draw_curve(ax, x, mean, std, color: str, label: str) -> None:
-    """A mean line with a shaded band of +- std."""
-    ax.plot(x, mean, color=color, label=label, lw=1.6)
-    ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+def draw_curve(ax, x, centre, low, high, color: str, label: str) -> None:
+    """A line with a shaded band from ``low`` to ``high``."""
+    ax.plot(x, centre, color=color, label=label, lw=1.6)
+    ax.fill_between(x, low, high, color=color, alpha=0.2, lw=0)
 
 
 def final_name(label: str) -> str:
@@ -236,12 +259,13 @@ def shared_legend(fig, axes, colors) -> None:
                frameon=False)
 
 
-def line_figure(groups, colors, rows: list[tuple[str, str]], sac_final: bool = False):
+def line_figure(groups, colors, rows: list[tuple[str, str]], sac_final: bool = False, ci: str = "std"):
     """A figure of one block of env panels per (column, y label) of ``rows``, each label's curve of
-    that column vs env steps; envs with no finite value in any of the columns get no panel. Log y in
-    a panel whose plotted means are all positive, except ``eval_return``. ``sac_final``: each label
-    of SAC runs also gets a dashed line at its final value. None where nothing has data."""
-    curves = {env: {col: {l: curve(rs, col) for l, rs in labels.items()} for col, _ in rows}
+    that column vs env steps with its ``band``; envs with no finite value in any of the columns get
+    no panel. Log y in a panel whose plotted lines are all positive, except ``eval_return``.
+    ``sac_final``: each label of SAC runs also gets a dashed line at its final value. None where
+    nothing has data."""
+    curves = {env: {col: {l: band(rs, col, ci) for l, rs in labels.items()} for col, _ in rows}
               for env, labels in groups.items()}
     envs = [e for e in curves if any(c[0].size for cs in curves[e].values() for c in cs.values())]
     if not envs:
@@ -250,12 +274,12 @@ def line_figure(groups, colors, rows: list[tuple[str, str]], sac_final: bool = F
     for (col, ylabel), axes in zip(rows, blocks):
         for i, (env, ax) in enumerate(zip(envs, axes)):
             drawn = {l: c for l, c in curves[env][col].items() if c[0].size}
-            for label, (x, mean, std) in drawn.items():
-                draw_curve(ax, x, mean, std, colors[label], label)
+            for label, (x, centre, low, high) in drawn.items():
+                draw_curve(ax, x, centre, low, high, colors[label], label)
                 if sac_final and all(r.algo == "sac" for r in groups[env][label]):
                     ax.axhline(final_value(groups[env][label], col), color=colors[label], ls="--", lw=1.2,
                                label=final_name(label))
-            means = np.concatenate([m for _, m, _ in drawn.values()]) if drawn else np.empty(0)
+            means = np.concatenate([c[1] for c in drawn.values()]) if drawn else np.empty(0)
             if col != "eval_return" and means.size and (means > 0).all():
                 ax.set_yscale("log")
             ax.set_title(env)
@@ -269,31 +293,32 @@ def line_figure(groups, colors, rows: list[tuple[str, str]], sac_final: bool = F
     return fig
 
 
-def learning_curves_figure(groups, colors):
+def learning_curves_figure(groups, colors, ci: str = "std"):
     """The paper's learning curves: eval return vs real env steps, SAC's final value dashed."""
-    return line_figure(groups, colors, [("eval_return", "average return")], sac_final=True)
+    return line_figure(groups, colors, [("eval_return", "average return")], sac_final=True, ci=ci)
 
 
-def model_losses_figure(groups, colors):
+def model_losses_figure(groups, colors, ci: str = "std"):
     """Model train loss (Gaussian NLL of the elites) and holdout MSE vs env steps, one block each
     (different quantities: the NLL can be negative)."""
     return line_figure(groups, colors, [("model_train_loss", "model train loss (NLL)"),
-                                        ("model_val_loss", "model holdout MSE")])
+                                        ("model_val_loss", "model holdout MSE")], ci=ci)
 
 
-def compounding_error_figure(groups, colors):
+def compounding_error_figure(groups, colors, ci: str = "std"):
     """The model's h-step compounding error on recent real trajectories vs env steps."""
-    return line_figure(groups, colors, [("compounding_error", "compounding error")])
+    return line_figure(groups, colors, [("compounding_error", "compounding error")], ci=ci)
 
 
-def wasserstein_figure(groups, colors):
+def wasserstein_figure(groups, colors, ci: str = "std"):
     """The paper's W1 figure: the critic's W1 estimate between real and simulated features vs env
     steps (AMPO's falls while it adapts; MBPO's comes from a monitoring critic)."""
-    return line_figure(groups, colors, [("wasserstein", "W1 estimate (real vs simulated)")])
+    return line_figure(groups, colors, [("wasserstein", "W1 estimate (real vs simulated)")], ci=ci)
 
 
-def time_ratio_figure(groups, colors):
-    """Bars per env of each label's mean epoch time over MBPO's, the ratio written on each bar."""
+def time_ratio_figure(groups, colors, ci: str = "std"):
+    """Bars per env of each label's mean epoch time over MBPO's, the ratio written on each bar (no
+    band: ``ci`` is unused)."""
     ratios = time_ratios(r for labels in groups.values() for rs in labels.values() for r in rs)
     if not ratios:
         return None
@@ -332,15 +357,18 @@ def save(fig, path: str) -> str:
     return path
 
 
-def plot(paths: list[str], out_dir: str, log: Callable[[str], None] = print) -> list[str]:
+def plot(paths: list[str], out_dir: str, log: Callable[[str], None] = print, ci: str = "std") -> list[str]:
     """Write the figures of the runs under ``paths`` (run folders and sweep folders) into ``out_dir``
-    (created if missing); returns the PNG paths written, one log line each."""
+    (created if missing), the lines' bands by ``ci`` (``BANDS``); returns the PNG paths written, one
+    log line each."""
+    if ci not in BANDS:
+        raise PlotError(f"--ci {ci}: not a band; valid: {', '.join(BANDS)}")
     runs = load_runs(paths, log)
     if not runs:
         raise PlotError(f"{', '.join(paths)}: no run with any epoch in metrics.csv; nothing to plot")
     groups = group_runs(runs)
     colors = label_colors(r.label for r in runs)
-    figures = [(name, fig) for name, make in FIGURES if (fig := make(groups, colors)) is not None]
+    figures = [(name, fig) for name, make in FIGURES if (fig := make(groups, colors, ci)) is not None]
     if not figures:
         raise PlotError(f"{', '.join(paths)}: no finite eval_return in any run; nothing to plot")
     os.makedirs(out_dir, exist_ok=True)
