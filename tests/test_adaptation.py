@@ -152,11 +152,14 @@ def test_critic_estimates_w1_between_shifted_gaussians_within_10_percent(norm):
 # ----------------------------------------------------------------------------------------------
 
 DC = D.DynamicsConfig(hidden_sizes=(16, 16), weight_decays=(0.0, 0.0, 0.0), ensemble_size=3, num_elites=2)
-CFG = A.AdaptConfig(batch_size=64, critic_hidden=32, learning_rate=1e-3, mmd_learning_rate=1e-3)
+# the paper's per-sample norm and Glorot weights, not the defaults (the reference code's): in this
+# synthetic setting the reference choices make the extractors raise W1 (docs/design.md, "The
+# gradient penalty's norm"), so the mechanism tests below pin the choices under which it works here
+CFG = A.AdaptConfig(batch_size=64, critic_hidden=32, learning_rate=1e-3, mmd_learning_rate=1e-3,
+                    gp_norm="sample", critic_init="glorot")
 # the instrument that measures W1 before and after an adaptation: a fresh critic with the paper's
-# per-sample norm, whose estimate is W1 itself (the batch-axis norm's is W1 / sqrt(B)), set here
-# whatever the defaults are
-MEASURE = dataclasses.replace(CFG, gp_norm="sample", critic_init="glorot")
+# per-sample norm, whose estimate is W1 itself (the batch-axis norm's is W1 / sqrt(B))
+MEASURE = CFG
 
 
 def _samplers(shift):

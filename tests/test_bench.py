@@ -379,7 +379,7 @@ def test_peer_sac_and_adaptation_losses_are_ours(torch_1):
     from ampo_jax.bench import peer
 
     sc = sac.SACConfig(hidden_sizes=(16, 16), log_std_min=-1.0, log_std_max=0.5)
-    ac = adaptation.AdaptConfig(critic_hidden=6, critic_weight_decay=0.01)
+    ac = adaptation.AdaptConfig(critic_hidden=6, critic_weight_decay=0.01, gp_norm="sample")
     rng = np.random.default_rng(0)
     obs, act, target = (rng.normal(size=shape).astype(np.float32) for shape in ((9, 5), (9, 2), (9,)))
     h_real, h_sim = (rng.normal(size=(3, 10, 8)).astype(np.float32) for _ in range(2))

@@ -66,13 +66,13 @@ class AdaptConfig:
     batch_size: int = 256  # per member, real and simulated each
     critic_steps: int = 5  # WGAN-GP critic steps per extractor step
     gp_weight: float = 10.0
-    # the gradient penalty's norm: "sample", the paper's formula (over the features, per interpolate),
-    # or "batch", the reference code's (over the minibatch axis, per feature and member); and the
-    # critic's initial weights: "glorot" (uniform) or "truncated_normal", the reference code's. The
-    # defaults are not the reference's: in the synthetic test of docs/design.md ("The gradient
-    # penalty's norm") either reference choice made the adaptation raise W1 instead of lowering it.
-    gp_norm: str = "sample"
-    critic_init: str = "glorot"
+    # the gradient penalty's norm: "batch", the reference code's (over the minibatch axis, per
+    # feature and member), or "sample", the paper's formula (over the features, per interpolate); and
+    # the critic's initial weights: "truncated_normal", the reference code's, or "glorot" (uniform).
+    # The defaults are the reference code's, whose runs gave the paper's numbers (docs/design.md,
+    # "The gradient penalty's norm", has the hopper comparison of both).
+    gp_norm: str = "batch"
+    critic_init: str = "truncated_normal"
     critic_hidden: int = 100
     critic_weight_decay: float = 1e-5  # L2 c * sum(W^2) / 2 on the critic's weights
     learning_rate: float = 1e-4  # Adam, critic and extractors (WGAN-GP)
