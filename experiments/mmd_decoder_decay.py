@@ -62,15 +62,15 @@ def main():
     d = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[rows]), ts.buffer.data)
     target = dynamics.model_targets(d.obs, d.reward, d.next_obs)
     after = params.replace(decoder=dict(params.decoder, w=w1))
-    print(f"{args.run}: {cfg.algo} on {cfg.env}, seed {args.seed}, after epoch {epochs - 1}; "
-          f"{args.steps} Adam steps (lr {mmd.mmd_learning_rate}, beta1 {mmd.mmd_beta1}) on the decoder's decay gradient")
-    print(f"decoder weight norm: {float(jnp.linalg.norm(w0)):.4f} -> {float(jnp.linalg.norm(w1)):.4f} "
-          f"({float(jnp.linalg.norm(w1) / jnp.linalg.norm(w0)):.3f}x); mean |w| {float(jnp.mean(jnp.abs(w0))):.4f} -> "
-          f"{float(jnp.mean(jnp.abs(w1))):.4f}; weights below 1e-3: {float(jnp.mean(jnp.abs(w0) < 1e-3)):.1%} -> "
-          f"{float(jnp.mean(jnp.abs(w1) < 1e-3)):.1%}")
+    norm0, norm1 = float(jnp.linalg.norm(w0)), float(jnp.linalg.norm(w1))
+    mse0, mse1 = (one_step_mse(model, p, d.obs, d.act, target) for p in (params, after))
+    print(f"{args.run}: {cfg.algo} on {cfg.env}, seed {args.seed}, after epoch {epochs - 1}; {args.steps} "
+          f"Adam steps (lr {mmd.mmd_learning_rate}, beta1 {mmd.mmd_beta1}) on the decoder's decay gradient")
+    print(f"decoder weight norm: {norm0:.4f} -> {norm1:.4f} ({norm1 / norm0:.3f}x); "
+          f"mean |w| {float(jnp.mean(jnp.abs(w0))):.4f} -> {float(jnp.mean(jnp.abs(w1))):.4f}; "
+          f"weights below 1e-3: {float(jnp.mean(jnp.abs(w0) < 1e-3)):.1%} -> {float(jnp.mean(jnp.abs(w1) < 1e-3)):.1%}")
     print(f"one-step MSE of the elites' mean prediction on the last {len(rows)} real transitions: "
-          f"{one_step_mse(model, params, d.obs, d.act, target):.4g} -> {one_step_mse(model, after, d.obs, d.act, target):.4g}")
-
+          f"{mse0:.4g} -> {mse1:.4g}")
 
 if __name__ == "__main__":
     main()

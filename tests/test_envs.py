@@ -357,5 +357,6 @@ def test_contact_cost_is_mujocos_from_cfrc_ext_and_the_reward_subtracts_it(name)
         costs.append(got)
         if name == "ant":
             forward = (float(state.data.qpos[0]) - before[0]) / env.dt
-            np.testing.assert_allclose(float(state.reward), forward + 1 - 0.5 * np.sum(a ** 2) - got, rtol=1e-4, atol=1e-4)
+            expected_reward = forward + 1 - 0.5 * np.sum(a ** 2) - got
+            np.testing.assert_allclose(float(state.reward), expected_reward, rtol=1e-4, atol=1e-4)
     assert max(costs) > 0

@@ -82,7 +82,7 @@ class AdaptConfig:
     mmd_floor: float = 1e-6  # the MMD objective is sqrt(max(sum MMD^2, floor))
     # ampo-mmd: add the model's weight decay over the simulated copy's layers, decoder included, and
     # write the copy's decoder back (the reference code's objective; docs/design.md, "The MMD
-    # variant"). false: the MMD term alone, the decoder untouched (the paper's formula).
+    # variant's weight decay"). false: the MMD term alone, the decoder untouched (the paper's formula).
     mmd_decay: bool = True
     # mbpo: train a critic alongside (never adapting) to log the W1 estimate. A diagnostic that doubles
     # an MBPO epoch while it runs, so off unless a sweep needs MBPO's W1 (experiments/main.toml).
