@@ -248,11 +248,11 @@ def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> j
 def copy_decay(features: tuple, decoder_w: jax.Array, decays: tuple[float, ...]) -> jax.Array:
     """The reference code's decay term of the MMD objective: the model's L2 weight decay
     ``sum_l c_l sum(W_l^2) / 2`` over the copied layers, decoder included, summed over members
-    (``dynamics.weight_decay_loss`` on the copy)."""
-    ws = [layer["w"] for layer in features] + [decoder_w]
-    if len(decays) != len(ws):
-        raise ValueError(f"adapt.mmd_decay needs one decay coefficient per model layer ({len(ws)}), got {len(decays)}")
-    return sum(c * 0.5 * jnp.sum(jnp.square(w)) for c, w in zip(decays, ws))
+    (``dynamics.layer_decay``, the model's ``weight_decay_loss``, on the copy)."""
+    if len(decays) != len(features) + 1:
+        raise ValueError(f"adapt.mmd_decay needs one decay coefficient per model layer ({len(features) + 1}), "
+                         f"got {len(decays)}")
+    return dynamics.layer_decay(features, decoder_w, decays)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -162,10 +162,16 @@ def gaussian_nll(mean: jax.Array, logvar: jax.Array, target: jax.Array) -> jax.A
     return jnp.square(mean - target) * jnp.exp(-logvar) + logvar
 
 
+def layer_decay(features: tuple, decoder_w: jax.Array, decays: tuple[float, ...]) -> jax.Array:
+    """sum_l c_l * sum(W_l^2) / 2 over the hidden layers' and the decoder's weights, summed over
+    members; one coefficient per layer (``DynamicsConfig`` checks the count)."""
+    ws = [layer["w"] for layer in features] + [decoder_w]
+    return sum(c * 0.5 * jnp.sum(jnp.square(w)) for c, w in zip(decays, ws))
+
+
 def weight_decay_loss(params: ModelParams, config: DynamicsConfig) -> jax.Array:
     """L2 decay summed over members: sum_l c_l * sum(W_l^2) / 2 (weights only, as the reference code)."""
-    ws = [layer["w"] for layer in params.features] + [params.decoder["w"]]
-    return sum(c * 0.5 * jnp.sum(jnp.square(w)) for c, w in zip(config.weight_decays, ws))
+    return layer_decay(params.features, params.decoder["w"], config.weight_decays)
 
 
 def logvar_bound_penalty(params: ModelParams, config: DynamicsConfig) -> jax.Array:

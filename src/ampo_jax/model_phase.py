@@ -124,8 +124,12 @@ def rollout(config: Config, env: MjxEnv, agent: Agent, model, agent_state, real:
 def sample_pool(real: BufferState, model_buffer: BufferState, window, k_model, k_fill, n: int):
     """n transitions from the model pool (the newest ``window`` rollout samples); an empty pool
     (every rollout ended at once) is replaced by real data rather than sampled as zeros."""
-    simulated = buffers.sample_recent(model_buffer, k_model, n, window)
-    fill = buffers.sample(real, k_fill, n)
+    return _real_if_empty(model_buffer, window, buffers.sample_recent(model_buffer, k_model, n, window),
+                          buffers.sample(real, k_fill, n))
+
+
+def _real_if_empty(model_buffer: BufferState, window, simulated, fill):
+    """``simulated`` (drawn from the model pool), or ``fill`` (real data) where the pool is empty."""
     empty = buffers.recent_size(model_buffer, window) == 0
     return jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated)
 
@@ -146,10 +150,9 @@ def input_samplers(config: Config, model, real: BufferState, model_buffer: Buffe
 
     def sample_sim(k):
         k_model, k_fill = jax.random.split(k)
-        simulated = buffers.sample_recent_distinct(model_buffer, k_model, E, batch, window)
-        fill = buffers.sample_distinct(real, k_fill, E, batch)
-        empty = buffers.recent_size(model_buffer, window) == 0
-        return inputs(jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated))
+        return inputs(_real_if_empty(model_buffer, window,
+                                     buffers.sample_recent_distinct(model_buffer, k_model, E, batch, window),
+                                     buffers.sample_distinct(real, k_fill, E, batch)))
 
     return sample_real, sample_sim
 
