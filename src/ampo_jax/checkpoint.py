@@ -113,15 +113,19 @@ class Checkpointer:
         return self.manager.restore(epochs_done, args=args.Composite(meta=args.JsonRestore()))["meta"]
 
     def restore(self, epochs_done: int, like: Any) -> Any:
-        """The state saved at ``epochs_done``, restored into the shapes, dtypes and device of ``like``
-        (a pytree of arrays or ``jax.ShapeDtypeStruct``)."""
+        """The state saved at ``epochs_done``, restored into the shapes, dtypes and shardings of
+        ``like`` (a pytree of arrays or ``jax.ShapeDtypeStruct``; without a sharding: the first
+        device). A state saved sharded over N devices restores onto any other sharding, 1 device
+        included: orbax stores each array whole."""
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), like)
+        target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+            x.shape, x.dtype, sharding=getattr(x, "sharding", None) or device), like)
         args = self._ocp.args
         stored = self.manager.restore(
             epochs_done, args=args.Composite(state=args.StandardRestore(_stored_leaves(target))))["state"]
         leaves, treedef = jax.tree.flatten(target)
-        return treedef.unflatten([stored[_leaf_name(i)] if x.size else jnp.zeros(x.shape, x.dtype)
+        return treedef.unflatten([stored[_leaf_name(i)] if x.size else
+                                  jax.device_put(jnp.zeros(x.shape, x.dtype), x.sharding)
                                   for i, x in enumerate(leaves)])
 
     def close(self) -> None:

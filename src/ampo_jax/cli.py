@@ -43,6 +43,18 @@ def _non_negative(text: str) -> int:
     return value
 
 
+def _devices(text: str):
+    if text == "all":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ampo", description="AMPO, MBPO and SAC in JAX with MJX environments.",
                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -77,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="live progress lines inside long epochs (phase, env steps, ETA); a program "
                        "with them is not kept in JAX's compilation cache. auto: on unless --preset smoke "
                        "(default: auto)")
+    train.add_argument("--devices", type=_devices, default="all", metavar="N|all",
+                       help="shard the seeds over N local devices of the default backend (the seeds must "
+                       "split evenly); a run may resume on another N (default: all)")
 
     sweep = sub.add_parser("sweep", help="train every cell (env x algo x variant) of a sweep file; "
                            "finished cells are skipped, started ones resume")
@@ -162,7 +177,7 @@ def _train(parser, args, argv) -> int:
                                      seeds=args.seeds, seed=args.seed, epochs=args.epochs)
         run.train(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
                   checkpoint_every=args.checkpoint_every, progress=run.wants_progress(args.progress, cfg),
-                  command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
+                  devices=args.devices, command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
 
     # train raises these before it writes anything: a folder it may not use, a resume it refuses, a
     # run that cannot fit in memory

@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -109,11 +109,13 @@ class Program(NamedTuple):
 PHASE_MODEL, PHASE_SAC = 0, 1
 
 
-def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None) -> Program:
+def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
+               seed_axis: Optional[str] = None) -> Program:
     """``progress``, if given, is called on the host at the epoch's progress points with
     (epoch index, real steps done in the epoch, PHASE_MODEL or PHASE_SAC); a model-free epoch (one
     chunk, no model phase) has none. It reads no training state, but its presence can change how XLA
-    fuses the epoch and so the float rounding (``run.train``)."""
+    fuses the epoch and so the float rounding (``run.train``). ``seed_axis``: the mesh axis the
+    program runs sharded over (``Trainer``), so that only its first shard reports progress."""
     lc = config.loop
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
     agent = sac.make_agent(config.sac, obs_dim, act_dim)
@@ -153,7 +155,7 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None)
         return (ts.replace(agent=agent_state), sums), None
 
     steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt)
-    epoch = _make_epoch(config, model, adapt, real_step, progress)
+    epoch = _make_epoch(config, model, adapt, real_step, progress, seed_axis)
     return Program(init=init, explore=explore, epoch=epoch,
                    evaluate_metrics=lambda agent_state, key: eval_metrics(evaluate(agent_state, key)),
                    steps=steps, agent=agent, model=model, adaptation=adapter, evaluate=evaluate)
@@ -240,16 +242,24 @@ def _adaptation_switch(adapt: Callable, ts: TrainState, active, steps, window, k
     return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
 
 
-def _make_epoch(config: Config, model, adapt, real_step, progress):
+def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
     """The epoch program: chunks of (model phase, adaptation phase, E real steps); it returns the key
     of the evaluation that follows (``evaluate_metrics``)."""
     n_chunks = algorithms.chunks_per_epoch(config)
     chunk_len = config.loop.epoch_length // n_chunks
 
+    def first_shard(shard, *args):
+        if shard == 0:
+            progress(*args)
+
     def report(epoch_index, steps_done, phase):
-        """Live progress (unbatched arguments: once for all seeds)."""
-        if model is not None and progress is not None:
+        """Live progress (unbatched arguments: once for all seeds; sharded, by the first shard only)."""
+        if model is None or progress is None:
+            return
+        if seed_axis is None:
             jax.debug.callback(progress, epoch_index, steps_done, phase)
+        else:
+            jax.debug.callback(first_shard, jax.lax.axis_index(seed_axis), epoch_index, steps_done, phase)
 
     def epoch(ts: TrainState, epoch_index: jax.Array):
         k = algorithms.rollout_length(config, epoch_index)
@@ -370,16 +380,44 @@ class CompiledEpoch(NamedTuple):
         return ts, {**metrics, **self.evaluate(ts.agent, eval_keys)}
 
 
-class Trainer:
-    """The host side: the vmapped-over-seeds, jitted-once functions of one run."""
+SEED_AXIS = "seed"  # the mesh axis a run's seeds are sharded over
 
-    def __init__(self, config: Config, env: MjxEnv, progress: Optional[Callable] = None):
+
+class Trainer:
+    """The host side: the vmapped-over-seeds, jitted-once functions of one run.
+
+    ``devices`` (default: the first local device): with more than one, the seed axis of every state
+    leaf is split into equal blocks over a 1-D mesh of them (``NamedSharding(mesh, P("seed"))``), and
+    each program is the same vmapped function inside ``jax.shard_map``: a device runs its block of
+    seeds on its own, with no communication (seeds never interact)."""
+
+    def __init__(self, config: Config, env: MjxEnv, progress: Optional[Callable] = None,
+                 devices: Optional[Sequence] = None):
         self.config = config
-        program = make_train(config, env, progress)
-        self.init = jax.jit(jax.vmap(program.init))
-        self.explore = jax.jit(jax.vmap(program.explore), donate_argnums=0)  # on explored_part(ts)
-        self.epoch = jax.jit(jax.vmap(program.epoch, in_axes=(0, None)), donate_argnums=0)
-        self.evaluate = jax.jit(jax.vmap(program.evaluate_metrics))
+        self.devices = list(devices) if devices else jax.local_devices()[:1]
+        if config.seeds % len(self.devices):
+            raise ValueError(f"{config.seeds} seeds do not split evenly over {len(self.devices)} devices")
+        sharded = len(self.devices) > 1
+        if sharded:
+            self.mesh = jax.make_mesh((len(self.devices),), (SEED_AXIS,), devices=self.devices)
+            self.sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(SEED_AXIS))
+        else:
+            self.mesh, self.sharding = None, jax.sharding.SingleDeviceSharding(self.devices[0])
+        program = make_train(config, env, progress, SEED_AXIS if sharded else None)
+        self.init = self._over_seeds(program.init, (0,))
+        self.explore = self._over_seeds(program.explore, (0,), donate=True)  # on explored_part(ts)
+        self.epoch = self._over_seeds(program.epoch, (0, None), donate=True)
+        self.evaluate = self._over_seeds(program.evaluate_metrics, (0, 0))
+
+    def _over_seeds(self, fn: Callable, in_axes: tuple, donate: bool = False):
+        """``fn`` of one seed, vmapped over the seed axis (``in_axes``, one per argument: 0, or None
+        for an unbatched one), shard_mapped over the mesh if there is one, and jitted."""
+        batched = jax.vmap(fn, in_axes=in_axes)
+        if self.mesh is not None:
+            spec = jax.sharding.PartitionSpec
+            batched = jax.shard_map(batched, mesh=self.mesh, out_specs=spec(SEED_AXIS), check_vma=False,
+                                    in_specs=tuple(spec() if a is None else spec(SEED_AXIS) for a in in_axes))
+        return jax.jit(batched, donate_argnums=0 if donate else ())
 
     def compile(self, ts) -> CompiledEpoch:
         """The epoch and evaluation programs for states shaped like ``ts``, compiled and timed."""
@@ -392,13 +430,15 @@ class Trainer:
         return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch)
 
     def start(self) -> Any:
-        ts = self.init(seed_keys(self.config.seed, self.config.seeds))
+        keys = jax.device_put(seed_keys(self.config.seed, self.config.seeds), self.sharding)
+        ts = self.init(keys)
         explored = self.explore(explored_part(ts))
         return ts.replace(**{name: getattr(explored, name) for name in EXPLORED})
 
     def state_shapes(self) -> Any:
-        """The shapes and dtypes of ``start()``'s state, computed without running it."""
-        return jax.eval_shape(self.start)
+        """The shapes, dtypes and shardings of ``start()``'s state, computed without running it."""
+        shapes = jax.eval_shape(self.start)
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes)
 
     def run_epoch(self, ts, epoch_index: int):
         """One epoch and its evaluation -> (ts, metrics)."""

@@ -49,23 +49,46 @@ class NonFiniteError(RuntimeError):
     """A seed's loss, parameters or observations went non-finite; one line for the user."""
 
 
-def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print) -> dict:
+def select_devices(choice, seeds: int) -> list:
+    """The local devices (of the default backend) a run's seeds are sharded over: ``choice`` is
+    ``"all"`` or a count; the seeds must split evenly over them."""
+    local = jax.local_devices()
+    try:
+        n = len(local) if choice == "all" else int(choice)
+    except (TypeError, ValueError):
+        n = 0
+    if not 1 <= n <= len(local):
+        raise config_lib.ConfigError(f"--devices {choice}: this machine has {len(local)} local "
+                                     f"{local[0].platform} device(s); valid: 1 to {len(local)}, or all")
+    if seeds % n:
+        valid = ", ".join(str(d) for d in range(1, len(local) + 1) if seeds % d == 0)
+        raise config_lib.ConfigError(f"--devices {choice}: {seeds} seed(s) do not split evenly over {n} "
+                                     f"devices; valid --devices for {seeds} seed(s): {valid}")
+    return local[:n]
+
+
+def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print, devices: int = 1) -> dict:
     """Print what the buffers and state take per seed and for all seeds; refuse a run that cannot fit
-    (over 90% of the device's memory, or of the host's available memory on CPU)."""
+    (over 90% of a device's memory, with the seeds split over ``devices`` of them, or of the host's
+    available memory on CPU, where all devices share it)."""
     est = memory.estimate(cfg, env)
     total = est["total"] * cfg.seeds
     limit, what = memory.available()
+    per_device = jax.devices()[0].platform != "cpu"
+    seeds_here = cfg.seeds // devices if per_device else cfg.seeds
+    need = est["total"] * seeds_here
     mib = rundir.format_bytes
     model = f", model buffer {mib(est['model_buffer'])}" if cfg.model_based else ""
+    where = f" over {devices} devices: {mib(need)} per device" if devices > 1 else f": {mib(total)}"
     log(f"memory per seed: real buffer {mib(est['real_buffer'])}{model}, all state {mib(est['state'])} + "
-        f"working {mib(est['working'])}; {cfg.seeds} seed(s): {mib(total)} of {mib(limit)} {what}")
-    if total > 0.9 * limit:
+        f"working {mib(est['working'])}; {cfg.seeds} seed(s){where} of {mib(limit)} {what}")
+    if need > 0.9 * limit:
         per_seed = est["total"]
-        fits = max(0, int(0.9 * limit // per_seed))
+        fits = max(0, int(0.9 * limit // per_seed)) * (devices if per_device else 1)
         raise MemoryLimitError(
-            f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {mib(total)} ({mib(per_seed)} per seed) "
-            f"but only {mib(limit)} of {what} is there; at most {fits} seed(s) fit (smaller buffers: "
-            f"--set mbpo.rollout_batch_size=..., loop.replay_capacity=...)")
+            f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {mib(need)}{' per device' if per_device else ''} "
+            f"({mib(per_seed)} per seed) but only {mib(limit)} of {what} is there; at most {fits} seed(s) fit "
+            f"(smaller buffers: --set mbpo.rollout_batch_size=..., loop.replay_capacity=...)")
     return dict(est, seeds_total=total, limit=limit)
 
 
@@ -95,10 +118,11 @@ def versions() -> dict:
     }
 
 
-def device_info() -> dict:
+def device_info(seed_devices: int = 1) -> dict:
+    """The default backend's first device, how many there are, and how many the seeds are sharded over."""
     d = jax.devices()[0]
     return {"platform": d.platform, "device_kind": d.device_kind, "count": jax.device_count(),
-            "host": platform.node(), "cpu_count": os.cpu_count()}
+            "seed_devices": seed_devices, "host": platform.node(), "cpu_count": os.cpu_count()}
 
 
 class Interrupted(RuntimeError):
@@ -194,7 +218,7 @@ def check_resumable(cfg: config_lib.Config, out_dir: str) -> None:
 
 def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resume: bool = False,
           checkpoint_every: int = 1, command: Optional[list] = None, sweep: Optional[dict] = None,
-          progress: bool = False, progress_every_s: float = 10.0,
+          progress: bool = False, progress_every_s: float = 10.0, devices="all",
           log: Callable[[str], None] = print) -> list[dict]:
     """Train ``cfg.seeds`` seeds side by side, writing the run directory; returns the metric rows.
 
@@ -204,9 +228,15 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     ``progress`` prints live progress lines from inside long epochs (``_Progress``); JAX does not
     store a program with host callbacks in its persistent compilation cache, so it costs a compile.
     The callbacks may change how XLA fuses the epoch, hence float rounding, so a resumed run keeps
-    the setting it was started with (in config.json) and its metrics.csv stays exact."""
+    the setting it was started with (in config.json) and its metrics.csv stays exact.
+
+    ``devices`` (``"all"`` or a count of the local devices) splits the seeds evenly over that many
+    devices (``loop.Trainer``); a run may resume on another count than it started on. Its metrics
+    then agree with an uninterrupted run's to float rounding only: a device's block of seeds is
+    compiled as a program of its own, and XLA fuses it differently."""
     if checkpoint_every < 0:
         raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {checkpoint_every}")
+    seed_devices = select_devices(devices, cfg.seeds)
     if resume:
         check_resumable(cfg, out_dir)
         progress = bool(rundir.read_config(out_dir).get("progress", progress))
@@ -217,10 +247,10 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     else:
         rundir.check_out_dir(out_dir, overwrite)
     env = envs.make(cfg.env)
-    mem = check_memory(cfg, env, log)
+    mem = check_memory(cfg, env, log, len(seed_devices))
     if not resume:
-        _start_run_dir(cfg, out_dir, overwrite, command, sweep, progress)
-    session = _Session(cfg, env, out_dir, _Progress(cfg, log, progress_every_s), progress, log)
+        _start_run_dir(cfg, out_dir, overwrite, command, sweep, progress, len(seed_devices))
+    session = _Session(cfg, env, out_dir, _Progress(cfg, log, progress_every_s), progress, seed_devices, log)
     session.begin(resume)
     if not session.restored and checkpoint_every:
         session.save(0)
@@ -230,12 +260,12 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
 
 
 def _start_run_dir(cfg: config_lib.Config, out_dir: str, overwrite: bool, command: Optional[list],
-                   sweep: Optional[dict], progress: bool) -> None:
+                   sweep: Optional[dict], progress: bool, seed_devices: int) -> None:
     """A fresh run folder (the old one removed with ``overwrite``) holding its config.json."""
     if os.path.isdir(out_dir) and overwrite:
         shutil.rmtree(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    meta = {"config": config_lib.to_dict(cfg), "versions": versions(), "device": device_info(),
+    meta = {"config": config_lib.to_dict(cfg), "versions": versions(), "device": device_info(seed_devices),
             "command": command or sys.argv, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
             "progress": progress}
     rundir.write_json(os.path.join(out_dir, rundir.CONFIG), dict(meta, sweep=sweep) if sweep else meta)
@@ -247,9 +277,9 @@ class _Session:
     the sessions before it (in the checkpoint)."""
 
     def __init__(self, cfg: config_lib.Config, env, out_dir: str, live: _Progress, progress: bool,
-                 log: Callable[[str], None]):
+                 devices: list, log: Callable[[str], None]):
         self.cfg, self.out_dir, self.live, self.log = cfg, out_dir, live, log
-        self.trainer = Trainer(cfg, env, live if progress else None)
+        self.trainer = Trainer(cfg, env, live if progress else None, devices)
         self.ckpt = checkpoint.Checkpointer(out_dir)
         self.ident = checkpoint.identity(config_lib.to_dict(cfg))
         self.t_start = time.perf_counter()
@@ -259,7 +289,9 @@ class _Session:
         """The state from the newest checkpoint (``resume``) or the initial exploration, then the
         epoch program compiled for it."""
         cfg, lc = self.cfg, self.cfg.loop
-        self.log(f"{cfg.algo} on {cfg.env}: {cfg.seeds} seed(s) from seed {cfg.seed}, {cfg.epochs} epochs x "
+        n = len(self.trainer.devices)
+        where = f", sharded over {n} {self.trainer.devices[0].platform} devices" if n > 1 else ""
+        self.log(f"{cfg.algo} on {cfg.env}: {cfg.seeds} seed(s) from seed {cfg.seed}{where}, {cfg.epochs} epochs x "
                  f"{lc.epoch_length} steps after {lc.init_steps} exploration steps ({cfg.preset} preset)")
         latest = self.ckpt.latest() if resume else None
         if latest is not None:
@@ -405,6 +437,7 @@ def _finish(s: _Session, mem: dict, stopped: Optional[str]) -> list[dict]:
     run_epochs = [t["epoch_time_s"] for t in s.times]
     rundir.write_json(os.path.join(s.out_dir, rundir.SUMMARY), {
         "complete": complete, "epochs_done": done, "sessions": s.sessions,
+        "seed_devices": len(s.trainer.devices),  # this session's
         "epoch_compile_s": round(s.compile_s, 2), "exploration_s": round(s.exploration_s, 2),
         "wall_time_s": round(s.wall_time(), 2),
         "mean_epoch_s_after_first": round(float(np.mean(run_epochs[1:])), 3) if len(run_epochs) > 1 else None,
