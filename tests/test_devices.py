@@ -117,3 +117,22 @@ def test_seeds_that_do_not_split_evenly_are_refused_naming_the_valid_counts(monk
         run.select_devices(4, 6)
     assert str(err.value) == "--devices 4: 6 seed(s) do not split evenly over 4 devices; valid --devices for 6 seed(s): 1, 2, 3"
     assert len(run.select_devices("all", 8)) == 4 and len(run.select_devices(2, 6)) == 2
+
+
+def test_the_memory_check_is_per_device_on_an_accelerator_and_for_all_seeds_on_a_cpu(monkeypatch):
+    from ampo_jax import envs, memory
+
+    cfg = smoke_runs.smoke_config("mbpo", seeds=4)
+    env = envs.make(cfg.env)
+    per_seed = memory.estimate(cfg, env)["total"]
+    monkeypatch.setattr(run.memory, "available", lambda: (int(3 * per_seed / 0.9), "test memory"))
+    with pytest.raises(run.MemoryLimitError, match="at most 3 seed"):
+        run.check_memory(cfg, env, log=lambda line: None, devices=2)  # a CPU's devices share its memory
+    monkeypatch.setattr(run.jax, "devices", lambda: [_Dev()])
+    lines = []
+    got = run.check_memory(cfg, env, log=lines.append, devices=2)  # 2 seeds on each device: they fit
+    assert got["seeds_total"] == 4 * per_seed and "over 2 devices" in lines[0] and "per device" in lines[0]
+    with pytest.raises(run.MemoryLimitError, match="at most 3 seed"):
+        run.check_memory(cfg, env, log=lambda line: None, devices=1)
+    with pytest.raises(run.MemoryLimitError, match="at most 6 seed"):
+        run.check_memory(smoke_runs.smoke_config("mbpo", seeds=8), env, log=lambda line: None, devices=2)
