@@ -4,15 +4,16 @@
 import os
 import sys
 
-import jax
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "golden"))
 import record  # noqa: E402
 
-# Recorded with jax 0.10.2 on an x86_64 CPU: other XLA versions may round differently.
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(jax.__version__ != "0.10.2" or jax.default_backend() != "cpu",
-                                                   reason="golden files recorded with jax 0.10.2 on CPU")]
+# Recorded with the versions in tests/golden/versions.json (jax/jaxlib 0.10.2, mujoco 3.17.0, x86_64
+# CPU): other XLA or MuJoCo versions may round differently, so the comparison runs only on those.
+_HAVE, _RECORDED = record.installed_versions(), record.recorded_versions()
+_DIFF = ", ".join(f"{k} {_HAVE.get(k)} (recorded {v})" for k, v in _RECORDED.items() if _HAVE.get(k) != v)
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(_DIFF), reason=f"golden files are exact for other versions: {_DIFF}")]
 
 
 @pytest.mark.parametrize("env,algo", record.CASES, ids=[record.case_name(*c) for c in record.CASES])

@@ -3,14 +3,18 @@
 Each case is a 2-seed, 2-epoch smoke run of one algorithm on one env, trained by the ``ampo`` CLI
 exactly as a user would. ``python tests/golden/record.py`` writes ``tests/golden/<case>.csv``;
 ``python tests/golden/record.py --check`` trains the same cases and compares byte for byte (the slow
-test ``tests/test_golden.py`` does this). The files were recorded with jax/jaxlib 0.10.2 on an x86_64
-CPU; float rounding can differ on other CPUs or XLA versions, so compare on such a machine only.
+test ``tests/test_golden.py`` does this). Recording also writes ``tests/golden/versions.json``: the
+jax, jaxlib, mujoco and mujoco-mjx versions, backend and CPU architecture the files were made with
+(jax/jaxlib 0.10.2, mujoco 3.17.0, an x86_64 CPU). Float rounding can differ on other CPUs or XLA
+versions, so the test compares only where ``installed_versions()`` equals that record.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -18,6 +22,24 @@ import tempfile
 HERE = os.path.dirname(os.path.abspath(__file__))
 CASES = [("inverted_pendulum", algo) for algo in
          ("sac", "mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")] + [("hopper", "mbpo")]
+
+
+VERSIONS = os.path.join(HERE, "versions.json")
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx")
+
+
+def installed_versions() -> dict[str, str]:
+    """What decides the goldens' rounding here: the packages' versions, jax's backend, the CPU."""
+    from importlib.metadata import version
+
+    import jax
+
+    return {**{p: version(p) for p in PACKAGES}, "backend": jax.default_backend(), "machine": platform.machine()}
+
+
+def recorded_versions() -> dict[str, str]:
+    with open(VERSIONS) as f:
+        return json.load(f)
 
 
 def case_name(env: str, algo: str) -> str:
@@ -41,6 +63,8 @@ def main() -> int:
                         help=f"only this case (repeatable; default: all): {', '.join(names)}")
     args = parser.parse_args()
     differ = []
+    if args.check and installed_versions() != recorded_versions():
+        print(f"note: recorded with {recorded_versions()}, running {installed_versions()}: may differ")
     with tempfile.TemporaryDirectory() as tmp:
         for env, algo in CASES:
             name = case_name(env, algo)
@@ -57,6 +81,10 @@ def main() -> int:
                 with open(path, "wb") as f:
                     f.write(got)
                 print(f"{name}: recorded {path}")
+    if not args.check:
+        with open(VERSIONS, "w") as f:
+            json.dump(installed_versions(), f, indent=1)
+            f.write("\n")
     return 1 if differ else 0
 
 
