@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 # installs the newest releases within the ranges instead (README, "Install").
 CONSTRAINTS ?= constraints/py311.txt
 
-.PHONY: install test test-slow run bench env-speed clean
+.PHONY: install test test-slow run bench env-speed gpu-wheels clean
 
 install: $(STAMP)
 
@@ -38,6 +38,10 @@ bench: $(STAMP)
 # Every env built, stepped with random actions and timed at batch 1 and 128 (the env table of docs/environments.md).
 env-speed: $(STAMP)
 	$(BIN)/python experiments/env_speed.py --out runs/env_speed
+
+# The wheels scripts/gpu_setup.sh installs on a GPU machine with no network (docs/usage.md, "Running on a GPU").
+gpu-wheels:
+	bash scripts/gpu_wheels.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache runs
