@@ -1,6 +1,7 @@
 """ampo_jax.compat gives the same behaviour on whichever jax of the tested range is installed."""
 
 import inspect
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -47,3 +48,17 @@ def test_shard_map_keeps_the_signature_and_behaviour_used_here():
     summed = jax.shard_map(lambda a: jax.lax.psum(a, "x"), mesh=mesh, in_specs=P("x"), out_specs=P(), check_vma=True)
     np.testing.assert_array_equal(np.asarray(jax.jit(doubled)(x)), [0.0, 2.0, 4.0, 6.0])
     np.testing.assert_array_equal(np.asarray(summed(x)), [0.0, 1.0, 2.0, 3.0])
+
+
+def test_single_device_sharding_equals_the_class_jax_0_12_deprecates_and_warns_not():
+    device = jax.devices()[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        got = compat.single_device_sharding(device)
+    assert got.device_set == {device} and got.is_fully_replicated
+    x = jax.device_put(jnp.arange(6.0).reshape(2, 3), got)
+    assert x.sharding.device_set == {device}
+    np.testing.assert_array_equal(np.asarray(x), np.arange(6.0).reshape(2, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        assert got == jax.sharding.SingleDeviceSharding(device)

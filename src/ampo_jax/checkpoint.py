@@ -25,7 +25,7 @@ from typing import Any, Optional
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import rundir
+from ampo_jax import compat, rundir
 
 
 class CheckpointError(ValueError):
@@ -115,7 +115,7 @@ class Checkpointer:
     def restore(self, epochs_done: int, like: Any) -> Any:
         """The state saved at ``epochs_done``, restored into the shapes, dtypes and device of ``like``
         (a pytree of arrays or ``jax.ShapeDtypeStruct``)."""
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        device = compat.single_device_sharding(jax.devices()[0])
         target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), like)
         args = self._ocp.args
         stored = self.manager.restore(
