@@ -3,15 +3,18 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# The exact set CI installs (Python 3.11); pyproject.toml holds the ranges. `make install CONSTRAINTS=`
+# installs the newest releases within the ranges instead (README, "Install").
+CONSTRAINTS ?= constraints/py311.txt
 
-.PHONY: install test test-slow run bench env-speed clean
+.PHONY: install test test-slow run bench env-speed gpu-wheels clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[test]'
 	touch $(STAMP)
 
 test: $(STAMP)
@@ -35,6 +38,10 @@ bench: $(STAMP)
 # Every env built, stepped with random actions and timed at batch 1 and 128 (the env table of docs/environments.md).
 env-speed: $(STAMP)
 	$(BIN)/python experiments/env_speed.py --out runs/env_speed
+
+# The wheels scripts/gpu_setup.sh installs on a GPU machine with no network (docs/usage.md, "Running on a GPU").
+gpu-wheels:
+	bash scripts/gpu_wheels.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache runs

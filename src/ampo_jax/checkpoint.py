@@ -25,7 +25,7 @@ from typing import Any, Optional
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import rundir
+from ampo_jax import compat, rundir
 
 
 class CheckpointError(ValueError):
@@ -117,7 +117,7 @@ class Checkpointer:
         ``like`` (a pytree of arrays or ``jax.ShapeDtypeStruct``; without a sharding: the first
         device). A state saved sharded over N devices restores onto any other sharding, 1 device
         included: orbax stores each array whole."""
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        device = compat.single_device_sharding(jax.devices()[0])
         target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
             x.shape, x.dtype, sharding=getattr(x, "sharding", None) or device), like)
         args = self._ocp.args

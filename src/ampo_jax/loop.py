@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import adaptation, algorithms, buffers, dynamics, evaluation, model_phase, sac
+from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, sac
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
@@ -399,10 +399,10 @@ class Trainer:
             raise ValueError(f"{config.seeds} seeds do not split evenly over {len(self.devices)} devices")
         sharded = len(self.devices) > 1
         if sharded:
-            self.mesh = jax.make_mesh((len(self.devices),), (SEED_AXIS,), devices=self.devices)
+            self.mesh = compat.make_mesh((len(self.devices),), (SEED_AXIS,), devices=self.devices)
             self.sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(SEED_AXIS))
         else:
-            self.mesh, self.sharding = None, jax.sharding.SingleDeviceSharding(self.devices[0])
+            self.mesh, self.sharding = None, compat.single_device_sharding(self.devices[0])
         program = make_train(config, env, progress, SEED_AXIS if sharded else None)
         self.init = self._over_seeds(program.init, (0,))
         self.explore = self._over_seeds(program.explore, (0,), donate=True)  # on explored_part(ts)
