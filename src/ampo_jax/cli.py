@@ -93,6 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--workers", type=int, default=1, metavar="N",
                        help="train up to N cells at once, each in a process of its own (default: 1, one "
                        "after another). On 2 CPU cores 2 workers finish small cells about 2x sooner")
+    sweep.add_argument("--executor", default="local", metavar="NAME",
+                       help="where the cells run: local (this machine; see --workers), submitit (a SLURM job "
+                       "array, requeued with resume on preemption or timeout) or ray (a Ray task per cell); "
+                       "resources from the file's [cluster] table (default: local)")
+    sweep.add_argument("--cluster", dest="cluster", action="append", default=[], metavar="KEY=VALUE",
+                       help="set a [cluster] key over the file's, e.g. gpus_per_cell=1 or partition=gpu (repeatable)")
+    sweep.add_argument("--ray-address", default=None, metavar="ADDR",
+                       help="the Ray cluster of --executor ray (default: $RAY_ADDRESS, else a local Ray)")
     sweep.add_argument("--cell", default=None, metavar="NAME",
                        help="train only this cell (what each worker runs; also for spreading cells "
                        "over machines that share --out: a cell being trained elsewhere is skipped)")
@@ -171,18 +179,21 @@ def _train(parser, args, argv) -> int:
 
 
 def _sweep(parser, args, argv) -> int:
-    from ampo_jax import checkpoint, run, sweep
+    from ampo_jax import checkpoint, executors, run, sweep
 
     def action():
+        cluster = executors.parse_cluster_flags(args.cluster)
         if args.dry_run:
-            _, cells = sweep.load(args.file, args.size)
+            spec, cells = sweep.load(args.file, args.size)
+            sweep.check_executor(spec, args.executor, cluster)
             print(sweep.format_plan(sweep.plan(cells, args.out)))
         else:
             sweep.run_sweep(args.file, args.out, size=args.size, progress=args.progress,
-                            checkpoint_every=args.checkpoint_every, workers=args.workers, cell=args.cell)
+                            checkpoint_every=args.checkpoint_every, workers=args.workers, cell=args.cell,
+                            executor=args.executor, cluster=cluster, ray_address=args.ray_address)
 
-    return _carry_out(parser, action, (config_lib.ConfigError, sweep.SweepError, run.RunDirError,
-                                       run.MemoryLimitError, checkpoint.CheckpointError),
+    return _carry_out(parser, action, (config_lib.ConfigError, sweep.SweepError, executors.ClusterError,
+                                       run.RunDirError, run.MemoryLimitError, checkpoint.CheckpointError),
                       interrupted="ampo: sweep stopped: {}; the same command resumes the sweep")
 
 

@@ -28,6 +28,18 @@ checkpoint (and is refused if the file now gives it another config). ``OUT/summa
 ``OUT/summary.md`` hold the final and best eval return per cell (mean +- std over seeds), rewritten
 after every cell; ``OUT/plan.json`` the plan. A SIGINT stops the cell in progress after its epoch,
 checkpointed: the same command resumes the sweep.
+
+Where the cells run (``executor``, ``ampo_jax.executors``): ``local`` (this process, or ``workers``
+``ampo sweep --cell`` processes at a time), ``submitit`` (a SLURM job array) or ``ray`` (a Ray task
+per cell); the optional ``[cluster]`` table gives their resources::
+
+    [cluster]
+    gpus_per_cell = 1
+    cpus_per_cell = 4
+    mem_gb = 32
+    timeout_min = 240           # SLURM's limit per job; a job that reaches it is requeued and resumes
+    partition = "gpu"
+    slurm_account = "myproject"  # any other submitit SLURM parameter, prefixed slurm_
 """
 
 from __future__ import annotations
@@ -49,13 +61,13 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ampo_jax import config as config_lib
-from ampo_jax import algorithms, envs, memory, run, rundir, sac, stats
+from ampo_jax import algorithms, envs, executors, memory, run, rundir, sac, stats
 from ampo_jax.bench import reference
 from ampo_jax.cli import EXIT_INTERRUPTED, EXIT_NONFINITE
 
 SIZES = ("full", "smoke")
 _KEYS = {"description", "envs", "algos", "seeds", "seed", "preset", "epochs", "set", "env_set", "variants",
-         "smoke"}
+         "cluster", "smoke"}
 _VARIANT_KEYS = {"name", "set", "algos", "envs"}
 
 
@@ -124,6 +136,10 @@ def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
     for key in ("envs", "algos"):
         if key not in spec:
             raise SweepError(f"{path}: {key} is required")
+    try:
+        spec["cluster"] = executors.check_cluster(path, spec.get("cluster", {}))
+    except executors.ClusterError as err:
+        raise SweepError(str(err)) from None
     env_names = _name_list(path, "envs", spec["envs"], envs.ENV_NAMES)
     algos = _name_list(path, "algos", spec["algos"], config_lib.ALGOS)
     common = _overrides(path, "set", spec.get("set", {}))
@@ -358,7 +374,14 @@ def _pid_alive(pid: int) -> bool:
 
 
 def _stale(holder: dict) -> bool:
-    """A lock of this host whose process is gone (another host's lock cannot be checked: held)."""
+    """A lock of this host whose process is gone (another host's lock cannot be checked: held), or
+    one taken by an earlier attempt of this very engine job (``$AMPO_JAX_CELL_JOB``, which the
+    submitit and Ray executors set: a requeued SLURM job or a retried Ray task keeps its id, and an
+    engine runs one attempt of a job at a time, so the holder is gone, on whatever host it ran)."""
+    job = os.environ.get(executors.CELL_JOB_ENV, "")
+    if job and holder.get("job") == job and (holder.get("host"), holder.get("pid")) != (
+            socket.gethostname(), os.getpid()):
+        return True
     return holder.get("host") == socket.gethostname() and isinstance(holder.get("pid"), int) \
         and holder["pid"] > 0 and not _pid_alive(holder["pid"])
 
@@ -368,8 +391,10 @@ def take_lock(path: str) -> Optional[dict]:
     process holding it. The record is written to a private file first and hard-linked into place,
     which fails if the lock exists: of two processes exactly one gets it, and no reader ever sees half
     a record. A stale lock (its process on this host is gone) is renamed aside, which only one of two
-    processes taking it over can do, and taken."""
+    processes taking it over can do, and taken (``_stale``)."""
     me = dict(host=socket.gethostname(), pid=os.getpid(), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    if os.environ.get(executors.CELL_JOB_ENV):
+        me["job"] = os.environ[executors.CELL_JOB_ENV]
     mine = f"{path}.{me['host']}.{me['pid']}.{threading.get_ident()}"
     with open(mine, "w") as f:
         json.dump(me, f)
@@ -438,12 +463,17 @@ def _relay(proc: subprocess.Popen, name: str, log: Callable[[str], None], lock: 
             log(f"[{name}] {line.rstrip()}")
 
 
-def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress: str, checkpoint_every: int,
-                 workers: int, log: Callable[[str], None]) -> tuple[list, list, bool]:
-    """Each cell not yet complete in its own ``ampo sweep --cell`` process, ``workers`` at a time.
-    Their output is relayed line by line, prefixed with the cell's name. A SIGINT is passed on to every
-    running cell once (each stops after its epoch, checkpointed; a second one stops them at once) and
-    no new cell starts. Returns (non-finite cells, other failures, interrupted)."""
+def _outcome(cell: Cell, code: int, interrupted: bool, nonfinite: list, failed: list) -> None:
+    """Sort a finished cell process by its exit code: the NaN guard's, a failure, or fine (0, or a
+    SIGINT's stop: 130 after its epoch, or killed by the signal while it was still compiling)."""
+    if code == EXIT_NONFINITE:
+        nonfinite.append(f"{cell.name}: stopped by the NaN guard")
+    elif code not in (0, EXIT_INTERRUPTED) and not (interrupted and code == -signal.SIGINT):
+        failed.append(f"{cell.name} (exit {code})")
+
+
+def _todo(cells: list[Cell], out_dir: str, log: Callable[[str], None]) -> list[tuple[int, Cell]]:
+    """The cells not yet complete (a done or NaN-stopped one is skipped with a line)."""
     todo = []
     for i, cell in enumerate(cells):
         state, _ = status(os.path.join(out_dir, cell.name))
@@ -451,6 +481,53 @@ def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress
             log(f"[{i + 1}/{len(cells)}] {cell.name}: {state}, skipped")
         else:
             todo.append((i, cell))
+    return todo
+
+
+def _lock_free(out_dir: str, name: str) -> bool:
+    holder = _read_lock(lock_path(out_dir, name))
+    return holder is None or _stale(holder)
+
+
+def _run_engine(executor: str, cells: list[Cell], path: str, out_dir: str, size: str, progress: str,
+                checkpoint_every: int, cluster: dict, ray_address: Optional[str],
+                log: Callable[[str], None]) -> tuple[list, list, bool]:
+    """The cells not yet complete as submitit jobs or Ray tasks (``executors``), each an ``ampo
+    sweep --cell`` process; the summary rewritten as each finishes. Returns (non-finite cells,
+    other failures, interrupted)."""
+    todo = [cell for _, cell in _todo(cells, out_dir, log)]
+    nonfinite, failed = [], []
+    if not todo:
+        return nonfinite, failed, False
+
+    def args_of(cell):
+        return executors.cell_args(path, out_dir, size, cell.name, progress, checkpoint_every)
+
+    def on_done(cell, code):  # a cancelled Ray task comes back as 130; a submitit job never sees the SIGINT
+        _outcome(cell, code, False, nonfinite, failed)
+        state, done = status(os.path.join(out_dir, cell.name))
+        log(f"{cell.name}: exit {code}, {state}" + (f" after epoch {done}" if state == "resume" else ""))
+        write_summary(cells, out_dir)
+
+    try:
+        if executor == "submitit":
+            name = "ampo-" + _slug(os.path.splitext(os.path.basename(path))[0])
+            interrupted = executors.run_submitit(todo, args_of, out_dir, cluster, name, log, on_done)
+        else:
+            interrupted = executors.run_ray(todo, args_of, cluster, ray_address, log, on_done,
+                                            stopped=lambda cell: _lock_free(out_dir, cell.name))
+    except executors.ClusterError as err:
+        raise SweepError(str(err)) from None
+    return nonfinite, failed, interrupted
+
+
+def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress: str, checkpoint_every: int,
+                 workers: int, log: Callable[[str], None]) -> tuple[list, list, bool]:
+    """Each cell not yet complete in its own ``ampo sweep --cell`` process, ``workers`` at a time.
+    Their output is relayed line by line, prefixed with the cell's name. A SIGINT is passed on to every
+    running cell once (each stops after its epoch, checkpointed; a second one stops them at once) and
+    no new cell starts. Returns (non-finite cells, other failures, interrupted)."""
+    todo = _todo(cells, out_dir, log)
     running, out_lock, nonfinite, failed = {}, threading.Lock(), [], []
     interrupted = False
 
@@ -483,11 +560,7 @@ def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress
             for proc in [p for p in running if p.poll() is not None]:
                 i, cell, relay = running.pop(proc)
                 relay.join()
-                code = proc.returncode
-                if code == EXIT_NONFINITE:
-                    nonfinite.append(f"{cell.name}: stopped by the NaN guard")
-                elif code not in (0, EXIT_INTERRUPTED):
-                    failed.append(f"{cell.name} (exit {code})")
+                _outcome(cell, proc.returncode, interrupted, nonfinite, failed)
                 write_summary(cells, out_dir)
     finally:
         if previous is not None:
@@ -495,13 +568,29 @@ def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress
     return nonfinite, failed, interrupted
 
 
+def check_executor(spec: dict, executor: str, cluster: Optional[dict]) -> dict:
+    """The [cluster] table with ``cluster`` (the --cluster flags) over it, checked for ``executor``,
+    whose engine must be installed: a one-line SweepError otherwise."""
+    try:
+        engine = executors.need(executor)
+        table = dict(spec.get("cluster", {}), **executors.check_cluster("--cluster", cluster or {}))
+        if executor == "submitit":
+            executors.check_submitit(engine, table)
+    except executors.ClusterError as err:
+        raise SweepError(str(err)) from None
+    return table
+
+
 def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "auto",
               checkpoint_every: int = 1, workers: int = 1, cell: Optional[str] = None,
+              executor: str = "local", cluster: Optional[dict] = None, ray_address: Optional[str] = None,
               log: Callable[[str], None] = print) -> list[dict]:
     """Train every cell not yet complete, one after another, or ``workers`` at a time in processes
-    of their own; ``cell``: that cell only. Returns the summary rows. Raises ``run.Interrupted`` if a
-    SIGINT stopped a cell, ``run.NonFiniteError`` (after all other cells) if one went non-finite,
-    ``SweepError`` for a bad ``cell``/``workers`` or a worker that failed."""
+    of their own, or (``executor``: submitit, ray) each as a job or task of that engine with the
+    [cluster] resources (``cluster``: keys over the file's); ``cell``: that cell only. Returns the
+    summary rows. Raises ``run.Interrupted`` if a SIGINT stopped a cell (or, for submitit, the
+    waiting), ``run.NonFiniteError`` (after all other cells) if one went non-finite, ``SweepError``
+    for a bad ``cell``/``workers``/``executor``/[cluster], a missing engine or a cell that failed."""
     spec, cells = load(path, size)
     if workers < 1:
         raise SweepError(f"--workers must be a positive integer, got {workers}")
@@ -510,6 +599,12 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
         raise SweepError(f"--cell {cell!r} is not a cell of {path} at size {size}; its cells: {', '.join(names)}")
     if cell is not None and workers > 1:
         raise SweepError("--cell trains one cell in this process: --workers does not apply to it")
+    table = check_executor(spec, executor, cluster)
+    if executor != "local" and cell is not None:
+        raise SweepError(f"--cell trains one cell in this process: --executor {executor} does not apply to it")
+    if executor != "local" and workers > 1:
+        raise SweepError(f"--workers is for --executor local; --executor {executor} runs every cell at once "
+                         "as far as the cluster's resources allow")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise SweepError(f"--out {out_dir!r} exists and is not a directory")
     os.makedirs(out_dir, exist_ok=True)
@@ -520,7 +615,16 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
             "cells": rows})
         log(format_plan(rows))
     failed = []
-    if workers > 1:
+    if executor != "local":
+        failed, errors, interrupted = _run_engine(executor, cells, path, out_dir, size, progress,
+                                                  checkpoint_every, table, ray_address, log)
+        if interrupted and executor == "submitit":
+            raise run.Interrupted("SIGINT: stopped waiting; the submitit jobs keep running (scancel stops them)")
+        if interrupted:
+            raise run.Interrupted("SIGINT: the running cells stopped after their epoch, checkpointed")
+        if errors:
+            raise SweepError(f"cells failed: {', '.join(errors)} (their output is in their job's log)")
+    elif workers > 1:
         failed, errors, interrupted = _run_workers(cells, path, out_dir, size, progress, checkpoint_every,
                                                    workers, log)  # it rewrites the summary after each cell
         if interrupted:
