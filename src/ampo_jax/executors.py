@@ -103,6 +103,7 @@ def need(executor: str):
         return None
     try:
         if executor == "ray":
+            os.environ.setdefault("RAY_DEDUP_LOGS", "0")  # every cell's lines, not one per group of alike ones
             import ray
             return ray
         import submitit
@@ -150,8 +151,10 @@ def wait_forwarding_sigint(proc: subprocess.Popen) -> int:
     """Wait for a cell process, passing a SIGINT (KeyboardInterrupt) of this process on to it: the
     cell stops after its epoch, checkpointed, and its exit code (130) is returned."""
     while True:
-        try:
-            return proc.wait()
+        try:  # polled: Ray's cancel (``_thread.interrupt_main``) cannot break a blocking wait
+            while proc.poll() is None:
+                time.sleep(0.1)
+            return proc.returncode
         except KeyboardInterrupt:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)

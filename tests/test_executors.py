@@ -1,0 +1,309 @@
+"""Where a sweep's cells run (``--executor local|submitit|ray``), Ctrl-C on the driver, requeue,
+and the cell locks between processes. The engines' tests skip without the ``cluster`` extra.
+
+The cells are test_sweep's two SAC cells at 100 epochs with the replay buffer held at the shared
+smoke runs' 300 slots: the same programs as the shared 4-epoch runs (so the compilation cache
+serves them), but enough epochs that a cell is still training when a test stops it."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from ampo_jax import cli, executors, run, rundir, sweep
+from test_sweep import SWEEP, read_rows, write
+
+for _engine in ("ray", "submitit"):  # imported at collection: their log handlers then bind to pytest's
+    try:  # session streams, not to a test's capsys streams (closed after the test, then written to)
+        __import__(_engine)
+    except ImportError:
+        pass
+
+EPOCHS = 100
+LONG = re.sub(r"^epochs = 4 .*$", f'epochs = {EPOCHS}\nset = {{"loop.replay_capacity" = 300}}', SWEEP,
+              flags=re.M)
+CELLS = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]
+DEADLINE_S = 600
+
+
+def metrics(out, name):
+    with open(os.path.join(out, name, "metrics.csv")) as f:
+        return f.read()
+
+
+def epochs_logged(out, name) -> int:
+    """Epochs in the cell's metrics.csv (2 seeds: 2 rows each), 0 before it has one."""
+    path = os.path.join(out, name, "metrics.csv")
+    if not os.path.exists(path):
+        return 0
+    with open(path) as f:
+        return max(0, (len(f.read().splitlines()) - 1) // 2)
+
+
+def wait_until(condition, what, proc=None):
+    deadline = time.time() + DEADLINE_S
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            pytest.fail(f"the sweep exited ({proc.returncode}) before {what}")
+        if time.time() > deadline:
+            pytest.fail(f"timed out waiting until {what}")
+        time.sleep(0.02)
+
+
+def assert_resumable(out, name):
+    """Stopped after an epoch, checkpointed: not complete, a checkpoint at the epochs done."""
+    summary = rundir.read_summary(os.path.join(out, name))
+    state, done = sweep.status(os.path.join(out, name))
+    assert state == "resume" and 0 < done < EPOCHS, (name, state, done)
+    assert not summary["complete"] and "--resume" in summary["stopped"]
+    assert os.listdir(os.path.join(out, name, rundir.CHECKPOINT_DIR)) == [str(done)]
+    assert epochs_logged(out, name) == done
+    assert not os.path.exists(sweep.lock_path(out, name))
+
+
+@pytest.fixture(scope="module")
+def long_sweep(tmp_path_factory):
+    """The long sweep's file and an uninterrupted run of it (its two cells side by side)."""
+    tmp = tmp_path_factory.mktemp("long")
+    path, out = write(tmp, LONG), str(tmp / "uninterrupted")
+    assert cli.main(["sweep", path, "--out", out, "--workers", "2"]) == 0
+    for name in CELLS:
+        assert rundir.read_summary(os.path.join(out, name))["sessions"] == 1
+        assert epochs_logged(out, name) == EPOCHS
+    return path, out
+
+
+def assert_equals_uninterrupted(out, reference):
+    for name in CELLS:
+        summary = rundir.read_summary(os.path.join(out, name))
+        assert summary["complete"] and summary["epochs_done"] == EPOCHS
+        assert metrics(out, name) == metrics(reference, name)
+        assert not os.path.exists(sweep.lock_path(out, name))
+    rows = read_rows(os.path.join(out, "summary.csv"))
+    assert [r["cell"] for r in rows] == CELLS and {r["status"] for r in rows} == {"done"}
+    assert {r["epochs_done"] for r in rows} == {str(EPOCHS)}
+    assert open(os.path.join(out, "summary.md")).read() == open(os.path.join(reference, "summary.md")).read()
+
+
+def test_ctrl_c_on_local_workers_stops_every_cell_checkpointed_and_the_same_command_continues(long_sweep, tmp_path):
+    path, reference = long_sweep
+    out = str(tmp_path / "out")
+    cmd = [sys.executable, "-m", "ampo_jax", "sweep", path, "--out", out, "--workers", "2"]
+    # as from a terminal: SIGINT not ignored (a test runner in the background may ignore it, and children inherit that)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        wait_until(lambda: all(epochs_logged(out, name) >= 1 for name in CELLS), "both cells logged an epoch", proc)
+        proc.send_signal(signal.SIGINT)
+        text, _ = proc.communicate(timeout=DEADLINE_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == cli.EXIT_INTERRUPTED, text[-3000:]
+    assert "the same command resumes the sweep" in text and "failed" not in text
+    for name in CELLS:
+        assert f"[{name}] interrupted: stopping after the epoch in progress" in text
+        assert_resumable(out, name)
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=DEADLINE_S)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    for name in CELLS:
+        assert f"[{name}] [" in again.stdout and f"{name}: resuming" in again.stdout
+        assert rundir.read_summary(os.path.join(out, name))["sessions"] == 2
+    assert_equals_uninterrupted(out, reference)
+
+
+def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep, tmp_path):
+    """Both cells as jobs of submitit's local executor; the first one is preempted mid-run: its
+    job gets submitit's signal (SIGUSR2, what SLURM sends), CellTask.checkpoint stops the cell
+    after its epoch and submitit requeues the job, whose ``--cell`` process resumes the cell."""
+    pytest.importorskip("submitit")
+    path, reference = long_sweep
+    out = str(tmp_path / "out")
+    lines, result = [], {}
+
+    def drive():
+        try:
+            result["rows"] = sweep.run_sweep(path, out, executor="submitit", log=lines.append,
+                                             cluster={"submitit_cluster": "local", "timeout_min": 30})
+        except BaseException as err:  # reported by the assertions below
+            result["error"] = err
+
+    driver = threading.Thread(target=drive)
+    driver.start()
+    try:
+        lock = sweep.lock_path(out, CELLS[0])
+        wait_until(lambda: epochs_logged(out, CELLS[0]) >= 1 or not driver.is_alive(), "the first cell logged an epoch")
+        holder = sweep._read_lock(lock)
+        assert holder is not None and epochs_logged(out, CELLS[0]) < EPOCHS, "the cell finished before its preemption"
+        with open(f"/proc/{holder['pid']}/stat") as f:
+            task_pid = int(f.read().rsplit(")", 1)[1].split()[1])  # the cell process's parent: submitit's task
+        os.kill(task_pid, signal.SIGUSR2)
+    finally:
+        driver.join(DEADLINE_S)
+    assert not driver.is_alive() and "error" not in result, result.get("error")
+    assert [r["cell"] for r in result["rows"]] == CELLS
+    text = "\n".join(lines)
+    assert all(f"{name}: submitit job" in text and f"{name}: exit 0, done" in text for name in CELLS)
+    logs = {name: open(next(os.path.join(out, "submitit", f) for f in os.listdir(os.path.join(out, "submitit"))
+                            if f.endswith("_0_log.out") and f"] {name}: " in open(os.path.join(out, "submitit", f)).read()
+                            )).read() for name in CELLS}
+    assert "cell stopped for requeue (exit 130)" in logs[CELLS[0]] and f"{CELLS[0]}: resuming" in logs[CELLS[0]]
+    assert "requeue" not in logs[CELLS[1]]
+    assert [rundir.read_summary(os.path.join(out, name))["sessions"] for name in CELLS] == [2, 1]
+    assert_equals_uninterrupted(out, reference)
+
+
+def test_ray_local_trains_the_sweep_and_ctrl_c_cancels_every_cell_checkpointed(long_sweep, tmp_path):
+    """A local Ray (2 CPUs, a cell each): Ctrl-C on the driver cancels both tasks, each passes
+    SIGINT on to its cell, which stops after its epoch; the same call then finishes the sweep."""
+    ray = pytest.importorskip("ray")
+    path, reference = long_sweep
+    out = str(tmp_path / "out")
+    ray.init(num_cpus=2, include_dashboard=False)
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
+    try:
+        def interrupt():
+            wait_until(lambda: all(epochs_logged(out, name) >= 1 for name in CELLS), "both cells logged an epoch")
+            os.kill(os.getpid(), signal.SIGINT)
+
+        watcher = threading.Thread(target=interrupt)
+        watcher.start()
+        lines = []
+        with pytest.raises(run.Interrupted, match="stopped after their epoch"):
+            sweep.run_sweep(path, out, executor="ray", log=lines.append)
+        watcher.join()
+        assert "cancelling 2 ray task(s)" in "\n".join(lines)
+        for name in CELLS:
+            assert_resumable(out, name)
+        lines.clear()
+        rows = sweep.run_sweep(path, out, executor="ray", log=lines.append)
+    finally:
+        signal.signal(signal.SIGINT, handler)
+        ray.shutdown()
+    assert [r["cell"] for r in rows] == CELLS
+    assert all(f"{name}: exit 0, done" in "\n".join(lines) for name in CELLS)
+    assert [rundir.read_summary(os.path.join(out, name))["sessions"] for name in CELLS] == [2, 2]
+    assert_equals_uninterrupted(out, reference)
+
+
+def test_two_processes_racing_for_one_cell_train_it_once(tmp_path):
+    """Two `ampo sweep --cell` processes started together on one cell: one trains it, the other
+    skips it (it is being trained, or already done), and the cell has one session."""
+    path, out = write(tmp_path, SWEEP), str(tmp_path / "out")
+    cmd = [sys.executable, "-m", "ampo_jax", "sweep", path, "--out", out, "--cell", CELLS[0]]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+    texts = [p.communicate(timeout=DEADLINE_S)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], texts
+    trained = [t for t in texts if f"{CELLS[0]}: starting" in t]
+    skipped = [t for t in texts if f"{CELLS[0]}: being trained by pid" in t or f"{CELLS[0]}: done, skipped" in t]
+    assert len(trained) == 1 and len(skipped) == 1, texts
+    summary = rundir.read_summary(os.path.join(out, CELLS[0]))
+    assert summary["complete"] and summary["sessions"] == 1
+    assert not os.path.exists(sweep.lock_path(out, CELLS[0]))
+
+
+def test_a_lock_of_an_earlier_attempt_of_the_same_engine_job_is_taken_over(tmp_path, monkeypatch):
+    """A requeued SLURM job (or retried Ray task) keeps its id: its own earlier attempt's lock, from
+    any host, is stale; another job's lock from another host is held."""
+    path = str(tmp_path / "cell.lock")
+    rundir.write_json(path, dict(host="node-17", pid=4242, started="2026-12-15T00:00:00", job="submitit:99_1"))
+    monkeypatch.delenv(executors.CELL_JOB_ENV, raising=False)
+    assert sweep.take_lock(path)["host"] == "node-17"  # outside an engine job: another host's lock holds
+    monkeypatch.setenv(executors.CELL_JOB_ENV, "submitit:99_2")
+    assert sweep.take_lock(path)["job"] == "submitit:99_1"  # another job's: held
+    monkeypatch.setenv(executors.CELL_JOB_ENV, "submitit:99_1")
+    assert sweep.take_lock(path) is None  # its own earlier attempt's: taken over
+    assert sweep._read_lock(path)["job"] == "submitit:99_1" and sweep._read_lock(path)["pid"] == os.getpid()
+    assert sweep.take_lock(path)["pid"] == os.getpid()  # and now held by this process, even for the same job
+    sweep.release_lock(path)
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--executor", "slurm"], "unknown executor 'slurm'; valid: local, submitit, ray"),
+    (["--cluster", "gpus=1"], "unknown [cluster] key 'gpus'; valid: gpus_per_cell"),
+    (["--cluster", "timeout_min=0"], "[cluster] timeout_min must be an integer > 0, got 0"),
+    (["--cluster", "partition"], "--cluster 'partition': expected KEY=VALUE"),
+])
+def test_bad_executor_or_cluster_flags_are_one_line_errors(tmp_path, capsys, argv, message):
+    out = tmp_path / "out"
+    for extra in ([], ["--dry-run"]):
+        with pytest.raises(SystemExit) as exit_:
+            cli.main(["sweep", write(tmp_path, SWEEP), "--out", str(out), *argv, *extra])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("table, message", [
+    ("[cluster]\ngpu = 1", "unknown [cluster] key 'gpu'"),
+    ("[cluster]\ncpus_per_cell = -2", "[cluster] cpus_per_cell must be a number > 0, got -2"),
+    ("[cluster]\nsubmitit_cluster = \"pbs\"", "[cluster] submitit_cluster must be one of slurm, local, got 'pbs'"),
+    ("cluster = 3", "[cluster] must be a table, got 3"),
+])
+def test_bad_cluster_tables_are_one_line_errors(tmp_path, capsys, table, message):
+    text = SWEEP.replace("[[variants]]", table + "\n\n[[variants]]", 1)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", write(tmp_path, text), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("engine", ["submitit", "ray"])
+def test_a_missing_engine_is_a_one_line_error_and_nothing_is_written(tmp_path, capsys, monkeypatch, engine):
+    monkeypatch.setitem(sys.modules, engine, None)  # `import ray` now raises ImportError
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", write(tmp_path, SWEEP), "--out", str(out), "--executor", engine])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert f"--executor {engine} needs {engine}: pip install 'ampo_jax[cluster]'" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--executor", "ray", "--workers", "2"], "--workers is for --executor local"),
+    (["--executor", "submitit", "--cell", CELLS[0]], "--executor submitit does not apply to it"),
+    (["--executor", "submitit", "--cluster", "slurm_acount=x"], "submitit's SLURM executor has no parameter 'acount'"),
+    (["--executor", "submitit", "--cluster", "gpus_per_cell=0.5"], "gpus_per_cell must be a whole number for submitit"),
+])
+def test_executor_options_that_do_not_fit_are_one_line_errors(tmp_path, capsys, argv, message):
+    pytest.importorskip(argv[1])
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", write(tmp_path, SWEEP), "--out", str(out), *argv])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_the_cluster_table_and_flags_become_the_sbatch_header(tmp_path, monkeypatch):
+    """[cluster] keys, with --cluster flags over them, as the SLURM job's #SBATCH lines (submitit
+    renders the script; a stand-in srun on PATH is all its SLURM executor needs to be built)."""
+    submitit = pytest.importorskip("submitit")
+    text = SWEEP.replace("[[variants]]", '[cluster]\ngpus_per_cell = 2\ncpus_per_cell = 8\nmem_gb = 40\n'
+                         'timeout_min = 240\npartition = "gpu"\nslurm_account = "proj"\n\n[[variants]]', 1)
+    spec, _ = sweep.load(write(tmp_path, text))
+    table = sweep.check_executor(spec, "submitit", executors.parse_cluster_flags(["timeout_min=60", "slurm_qos=high",
+                                                                                  "submitit_cluster=slurm"]))
+    assert table == dict(gpus_per_cell=2, cpus_per_cell=8, mem_gb=40, timeout_min=60, partition="gpu",
+                         slurm_account="proj", slurm_qos="high", submitit_cluster="slurm")
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "srun").write_text("#!/bin/sh\nexit 0\n")
+    (tmp_path / "bin" / "srun").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path / 'bin'}:{os.environ['PATH']}")
+    ex, delay = executors.submitit_executor(submitit, str(tmp_path / "out"), table, "ampo-s")
+    assert ex.cluster == "slurm" and delay == executors.DEFAULTS["signal_delay_s"] == 90
+    header = {line for line in ex._executor._make_submission_file_text("CMD", "x").splitlines()
+              if line.startswith("#SBATCH")}
+    assert {"#SBATCH --gpus-per-node=2", "#SBATCH --cpus-per-task=8", "#SBATCH --mem=40GB", "#SBATCH --time=60",
+            "#SBATCH --partition=gpu", "#SBATCH --account=proj", "#SBATCH --qos=high", "#SBATCH --nodes=1",
+            "#SBATCH --ntasks-per-node=1", "#SBATCH --job-name=ampo-s", "#SBATCH --signal=USR2@90"} <= header
+    assert f"#SBATCH --output={tmp_path / 'out' / 'submitit'}/%j_0_log.out" in header
