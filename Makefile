@@ -4,9 +4,13 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow run bench env-speed clean
+.PHONY: install install-cluster test test-slow run bench env-speed clean
 
 install: $(STAMP)
+
+# The cluster extra (submitit, Ray) for `ampo sweep --executor submitit|ray`; without it their tests skip.
+install-cluster: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test,cluster]'
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)

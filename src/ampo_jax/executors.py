@@ -118,19 +118,24 @@ def cell_args(path: str, out_dir: str, size: str, name: str, progress: str, chec
             "--progress", progress, "--checkpoint-every", str(checkpoint_every)]
 
 
-def _ignore_usr2() -> None:  # in the cell process before exec: an ignored signal stays ignored
+def _cell_signals() -> None:
+    """In the cell process before exec: no signal blocked (a Ray worker blocks SIGINT, and a child
+    inherits the mask: it would never see the SIGINT that stops it) and SIGUSR2 ignored (an ignored
+    signal stays ignored across exec)."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
     signal.signal(signal.SIGUSR2, signal.SIG_IGN)
 
 
 def start_cell(args: list[str], job: str = "") -> subprocess.Popen:
     """``python -m ampo_jax ARGS`` with this process's Python (the engine's worker's environment),
     in a session of its own (a signal to the worker's process group is not delivered twice) and with
-    submitit's checkpoint signal (SIGUSR2) ignored: the worker handles it and stops the cell."""
+    submitit's checkpoint signal (SIGUSR2) ignored: the worker handles it and stops the cell
+    (``_cell_signals``)."""
     env = dict(os.environ)
     if job:
         env[CELL_JOB_ENV] = job
     return subprocess.Popen([sys.executable, "-m", "ampo_jax", *args], env=env, start_new_session=True,
-                            preexec_fn=_ignore_usr2)
+                            preexec_fn=_cell_signals)
 
 
 def stop_cell(proc: subprocess.Popen, wait_s: float) -> int:
