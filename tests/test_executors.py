@@ -117,6 +117,15 @@ def test_ctrl_c_on_local_workers_stops_every_cell_checkpointed_and_the_same_comm
     assert_equals_uninterrupted(out, reference)
 
 
+def job_log(out, name) -> str:
+    """The submitit job log (OUT/submitit/<job id>_0_log.out, appended by every attempt) of a cell."""
+    folder = os.path.join(out, executors.OUT_SUBDIR)
+    texts = [open(os.path.join(folder, f)).read() for f in sorted(os.listdir(folder)) if f.endswith("_0_log.out")]
+    mine = [t for t in texts if f"] {name}: starting" in t]
+    assert len(mine) == 1, f"{len(mine)} job logs start {name}"
+    return mine[0]
+
+
 def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep, tmp_path):
     """Both cells as jobs of submitit's local executor; the first one is preempted mid-run: its
     job gets submitit's signal (SIGUSR2, what SLURM sends), CellTask.checkpoint stops the cell
@@ -149,9 +158,7 @@ def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep,
     assert [r["cell"] for r in result["rows"]] == CELLS
     text = "\n".join(lines)
     assert all(f"{name}: submitit job" in text and f"{name}: exit 0, done" in text for name in CELLS)
-    logs = {name: open(next(os.path.join(out, "submitit", f) for f in os.listdir(os.path.join(out, "submitit"))
-                            if f.endswith("_0_log.out") and f"] {name}: " in open(os.path.join(out, "submitit", f)).read()
-                            )).read() for name in CELLS}
+    logs = {name: job_log(out, name) for name in CELLS}
     assert "cell stopped for requeue (exit 130)" in logs[CELLS[0]] and f"{CELLS[0]}: resuming" in logs[CELLS[0]]
     assert "requeue" not in logs[CELLS[1]]
     assert [rundir.read_summary(os.path.join(out, name))["sessions"] for name in CELLS] == [2, 1]

@@ -42,6 +42,7 @@ CLUSTER_KEYS = {
 }
 DEFAULTS = {"gpus_per_cell": 0, "cpus_per_cell": 1, "timeout_min": 1440, "signal_delay_s": 90}
 CELL_JOB_ENV = "AMPO_JAX_CELL_JOB"  # the engine's id of the job running a cell (see sweep.take_lock)
+RAY_RETRIES = 3  # Ray's own default for tasks: retried after a system failure, not for an exit code
 OUT_SUBDIR = "submitit"  # OUT/submitit/: submitit's pickles and each job's log
 
 
@@ -210,7 +211,7 @@ def ray_cell(args: list[str]) -> int:
         import ray
 
         job = f"ray:{ray.get_runtime_context().get_task_id()}"
-    except Exception:  # outside a Ray worker (tests call it directly)
+    except Exception:  # no task id: the lock then records none
         pass
     return wait_forwarding_sigint(start_cell(args, job=job))
 
@@ -325,7 +326,8 @@ def run_ray(todo: list, args_of: Callable, cluster: dict, address: Optional[str]
         started = True
     try:
         options = dict(num_cpus=cluster.get("cpus_per_cell", DEFAULTS["cpus_per_cell"]),
-                       num_gpus=cluster.get("gpus_per_cell", DEFAULTS["gpus_per_cell"]), max_retries=0)
+                       num_gpus=cluster.get("gpus_per_cell", DEFAULTS["gpus_per_cell"]),
+                       max_retries=RAY_RETRIES)  # a task whose worker or node dies runs again and resumes
         if "mem_gb" in cluster:
             options["memory"] = int(cluster["mem_gb"] * 2 ** 30)
         task = ray.remote(ray_cell).options(**options)
