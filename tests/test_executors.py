@@ -314,3 +314,12 @@ def test_the_cluster_table_and_flags_become_the_sbatch_header(tmp_path, monkeypa
             "#SBATCH --partition=gpu", "#SBATCH --account=proj", "#SBATCH --qos=high", "#SBATCH --nodes=1",
             "#SBATCH --ntasks-per-node=1", "#SBATCH --job-name=ampo-s", "#SBATCH --signal=USR2@90"} <= header
     assert f"#SBATCH --output={tmp_path / 'out' / 'submitit'}/%j_0_log.out" in header
+
+
+def test_the_engines_workers_import_no_jax_to_run_a_cell():
+    """submitit's task and Ray's worker unpickle CellTask / ray_cell from ampo_jax.executors: that
+    module stays light (the cell's own process imports jax)."""
+    probe = ("import sys, pickle, ampo_jax.executors as e; pickle.loads(pickle.dumps(e.CellTask(['sweep']))); "
+             "print(sorted(m for m in ('jax', 'jaxlib', 'flax', 'ampo_jax.sweep', 'ampo_jax.run') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
