@@ -7,9 +7,13 @@ STAMP  := $(VENV)/.installed
 # installs the newest releases within the ranges instead (README, "Install").
 CONSTRAINTS ?= constraints/py311.txt
 
-.PHONY: install test test-slow run bench env-speed gpu-wheels clean
+.PHONY: install install-cluster test test-slow run bench env-speed gpu-wheels clean
 
 install: $(STAMP)
+
+# The cluster extra (submitit, Ray) for `ampo sweep --executor submitit|ray`; without it their tests skip.
+install-cluster: $(STAMP)
+	$(BIN)/python -m pip install --quiet $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[test,cluster]'
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
