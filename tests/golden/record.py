@@ -6,7 +6,10 @@ exactly as a user would. ``python tests/golden/record.py`` writes ``tests/golden
 test ``tests/test_golden.py`` does this). Recording also writes ``tests/golden/versions.json``: the
 jax, jaxlib, mujoco and mujoco-mjx versions, backend and CPU architecture the files were made with
 (jax/jaxlib 0.10.2, mujoco 3.17.0, an x86_64 CPU). Float rounding can differ on other CPUs or XLA
-versions, so the test compares only where ``installed_versions()`` equals that record.
+versions, so the test compares only where ``installed_versions()`` equals that record. Even two
+x86_64 CPUs can differ: on an AMD EPYC of 2026-12-17 the recorded sac and ampo files differed in the
+last digits of a few losses, from the code that recorded them as much as from the next commit. On
+such a machine, record at the commit before the change, then ``--check`` at the change.
 """
 
 from __future__ import annotations
