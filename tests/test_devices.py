@@ -119,6 +119,16 @@ def test_seeds_that_do_not_split_evenly_are_refused_naming_the_valid_counts(monk
     assert len(run.select_devices("all", 8)) == 4 and len(run.select_devices(2, 6)) == 2
 
 
+def test_the_default_all_takes_the_most_devices_the_seeds_split_over_and_says_so(monkeypatch):
+    monkeypatch.setattr(run.jax, "local_devices", lambda: [_Dev()] * 4)
+    lines = []
+    assert len(run.select_devices("all", 6, lines.append)) == 3
+    assert lines == ["6 seed(s) do not split evenly over the 4 local devices: sharding them over 3 "
+                     "(--devices picks another count)"]
+    assert len(run.select_devices("all", 1, lines.append)) == 1 and len(lines) == 2
+    assert len(run.select_devices("all", 4, lines.append)) == 4 and len(lines) == 2  # all fit: no line
+
+
 def test_the_memory_check_is_per_device_on_an_accelerator_and_for_all_seeds_on_a_cpu(monkeypatch):
     from ampo_jax import envs, memory
 

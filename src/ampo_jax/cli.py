@@ -91,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "(default: auto)")
     train.add_argument("--devices", type=_devices, default="all", metavar="N|all",
                        help="shard the seeds over N local devices of the default backend (the seeds must "
-                       "split evenly); a run may resume on another N (default: all)")
+                       "split evenly); all: every local device, or the most the seeds split over; a run may "
+                       "resume on another N (default: all)")
 
     sweep = sub.add_parser("sweep", help="train every cell (env x algo x variant) of a sweep file; "
                            "finished cells are skipped, started ones resume")

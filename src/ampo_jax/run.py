@@ -49,9 +49,10 @@ class NonFiniteError(RuntimeError):
     """A seed's loss, parameters or observations went non-finite; one line for the user."""
 
 
-def select_devices(choice, seeds: int) -> list:
-    """The local devices (of the default backend) a run's seeds are sharded over: ``choice`` is
-    ``"all"`` or a count; the seeds must split evenly over them."""
+def select_devices(choice, seeds: int, log: Callable[[str], None] = print) -> list:
+    """The local devices (of the default backend) a run's seeds are sharded over. ``choice``: a
+    count, over which the seeds must split evenly, or ``"all"``: every local device, or where the
+    seeds do not split over them, the most devices they do split over (said in a line)."""
     local = jax.local_devices()
     try:
         n = len(local) if choice == "all" else int(choice)
@@ -60,10 +61,15 @@ def select_devices(choice, seeds: int) -> list:
     if not 1 <= n <= len(local):
         raise config_lib.ConfigError(f"--devices {choice}: this machine has {len(local)} local "
                                      f"{local[0].platform} device(s); valid: 1 to {len(local)}, or all")
-    if seeds % n:
-        valid = ", ".join(str(d) for d in range(1, len(local) + 1) if seeds % d == 0)
+    valid = [d for d in range(1, len(local) + 1) if seeds % d == 0]
+    if choice == "all" and n not in valid:
+        n = valid[-1]
+        log(f"{seeds} seed(s) do not split evenly over the {len(local)} local devices: sharding them over "
+            f"{n} (--devices picks another count)")
+    if n not in valid:
         raise config_lib.ConfigError(f"--devices {choice}: {seeds} seed(s) do not split evenly over {n} "
-                                     f"devices; valid --devices for {seeds} seed(s): {valid}")
+                                     f"devices; valid --devices for {seeds} seed(s): "
+                                     f"{', '.join(str(d) for d in valid)}")
     return local[:n]
 
 
@@ -230,13 +236,13 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     The callbacks may change how XLA fuses the epoch, hence float rounding, so a resumed run keeps
     the setting it was started with (in config.json) and its metrics.csv stays exact.
 
-    ``devices`` (``"all"`` or a count of the local devices) splits the seeds evenly over that many
-    devices (``loop.Trainer``); a run may resume on another count than it started on. Its metrics
+    ``devices`` (``"all"`` or a count of the local devices, ``select_devices``) splits the seeds
+    evenly over that many devices (``loop.Trainer``); a run may resume on another count than it started on. Its metrics
     then agree with an uninterrupted run's to float rounding only: a device's block of seeds is
     compiled as a program of its own, and XLA fuses it differently."""
     if checkpoint_every < 0:
         raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {checkpoint_every}")
-    seed_devices = select_devices(devices, cfg.seeds)
+    seed_devices = select_devices(devices, cfg.seeds, log)
     if resume:
         check_resumable(cfg, out_dir)
         progress = bool(rundir.read_config(out_dir).get("progress", progress))
