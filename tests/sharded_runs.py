@@ -22,20 +22,6 @@ from ampo_jax import envs, loop, run
 import smoke_runs
 
 
-class Crash(Exception):
-    pass
-
-
-def crash_after(epoch_line):
-    """A log that stops the process, as a kill would, right after ``epoch_line`` is printed."""
-
-    def log(line):
-        if line.startswith(epoch_line):
-            raise Crash(line)
-
-    return log
-
-
 def leaf_shardings(tree) -> list:
     """Per leaf: its sharding's type, mesh axis of dim 0, device count, and dim 0 whole and per shard."""
     return [[type(x.sharding).__name__, getattr(x.sharding, "spec", [None])[0] if x.ndim else None,
@@ -63,11 +49,12 @@ def main(out: str) -> None:
     run.train(cfg, os.path.join(out, "two"), devices=2, log=quiet)
     seconds["two"] = time.perf_counter() - t0 - sum(seconds.values())
     moved = os.path.join(out, "moved")
-    for devices, resume, log in ((2, False, crash_after("epoch 2/4")), (2, True, crash_after("epoch 3/4")),
-                                 (1, True, quiet)):
+    sessions = ((2, False, smoke_runs.crash_after("epoch 2/4")), (2, True, smoke_runs.crash_after("epoch 3/4")),
+                (1, True, quiet))
+    for devices, resume, log in sessions:
         try:
             run.train(cfg, moved, devices=devices, resume=resume, log=log)
-        except Crash:
+        except smoke_runs.Crash:
             pass
         seconds[f"moved on {devices}"] = time.perf_counter() - t0 - sum(seconds.values())
     report["seconds"] = seconds  # how the test's time is spent (compiles, mostly)

@@ -39,3 +39,17 @@ def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
         metrics.append(jax.tree.map(lambda x: float(x[0]), m))
     states.append(jax.tree.map(np.asarray, ts))
     return cfg, trainer, states, metrics
+
+
+class Crash(Exception):
+    pass
+
+
+def crash_after(epoch_line):
+    """A log that stops the process, as a kill would, right after ``epoch_line`` is printed."""
+
+    def log(line):
+        if line.startswith(epoch_line):
+            raise Crash(line)
+
+    return log

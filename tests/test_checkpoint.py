@@ -27,20 +27,6 @@ def text(run_dir, name="metrics.csv"):
         return f.read()
 
 
-class Crash(Exception):
-    pass
-
-
-def crash_after(epoch_line):
-    """A log that stops the process, as a kill would, right after ``epoch_line`` is printed."""
-
-    def log(line):
-        if line.startswith(epoch_line):
-            raise Crash(line)
-
-    return log
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("ckpt") / "whole")
@@ -71,8 +57,8 @@ def test_checkpoint_restores_every_leaf_of_the_state(ampo_run, tmp_path):
 
 def test_resume_after_a_crash_between_epochs_equals_the_uninterrupted_run(uninterrupted, tmp_path):
     out = str(tmp_path / "crashed")
-    with pytest.raises(Crash):
-        run.train(CFG, out, log=crash_after("epoch 2/4"))  # epoch 2's rows are written, its checkpoint is not
+    with pytest.raises(smoke_runs.Crash):
+        run.train(CFG, out, log=smoke_runs.crash_after("epoch 2/4"))  # epoch 2's rows are written, its checkpoint is not
     assert len(text(out).splitlines()) == 1 + 2 * 2
     assert os.listdir(os.path.join(out, rundir.CHECKPOINT_DIR)) == ["1"]
     run.train(CFG, out, resume=True, log=lambda line: None)
@@ -166,8 +152,8 @@ def test_resume_with_another_config_is_refused(uninterrupted, capsys):
 
 def test_a_checkpoint_from_other_code_is_refused_and_not_loaded(tmp_path, monkeypatch, capsys):
     out = str(tmp_path / "old")
-    with pytest.raises(Crash):
-        run.train(CFG, out, log=crash_after("epoch 1/4"))
+    with pytest.raises(smoke_runs.Crash):
+        run.train(CFG, out, log=smoke_runs.crash_after("epoch 1/4"))
     before = text(out)
     monkeypatch.setattr(checkpoint, "source_hash", lambda: "0123456789abcdef")
     with pytest.raises(SystemExit) as exit_:
