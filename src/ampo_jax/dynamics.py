@@ -235,6 +235,11 @@ def _gather_members(params: ModelParams, idx: jax.Array) -> ModelParams:
     return ModelParams(features=jax.tree.map(lambda a: a[idx], params.features), decoder=dec)
 
 
+def elite_params(state: ModelState) -> ModelParams:
+    """The elites' sub-ensemble, in the order of ``state.elites``."""
+    return _gather_members(state.params, state.elites)
+
+
 _HOLDOUT_BLOCK = 500  # holdout rows evaluated per block
 
 
@@ -554,7 +559,7 @@ def step(state: ModelState, obs: jax.Array, act: jax.Array, key: jax.Array) -> t
     x = normalize(state.normalizer, model_inputs(obs, act))
     x = jnp.pad(x, ((0, P - B), (0, 0)))
     perm = jax.random.permutation(k_perm, P)  # slot s holds sample perm[s]; slot s is in group s // G
-    elites = _gather_members(state.params, state.elites)
+    elites = elite_params(state)
     D = elites.decoder["b"].shape[-1] // 2
     noise = jax.random.normal(k_noise, (K, G, D))
 
@@ -587,7 +592,7 @@ def predict_mean(state: ModelState, obs: jax.Array, act: jax.Array) -> tuple[jax
     lead, obs_dim = obs.shape[:-1], obs.shape[-1]
     obs = obs.reshape(-1, obs_dim)
     x = normalize(state.normalizer, model_inputs(obs, act.reshape(obs.shape[0], -1)))
-    mean, _ = apply(_gather_members(state.params, state.elites), x)  # [K, B, D]
+    mean, _ = apply(elite_params(state), x)  # [K, B, D]
     next_obs, reward = _split_sample(obs, jnp.mean(mean, axis=0))
     return next_obs.reshape(lead + (obs_dim,)), reward.reshape(lead)
 

@@ -1,0 +1,196 @@
+"""PETS' planner: the cross-entropy method over action sequences, scored through the ensemble.
+
+At every real step ``plan`` optimizes a sequence of ``horizon`` actions for the current state and
+returns its first action (Chua et al. 2018; docs/algorithms.md, "PETS"):
+
+- ``cem``: ``iterations`` rounds (fewer if every variance falls below ``min_variance``) of
+  ``population`` sequences drawn from a normal around the mean, truncated at 2 standard deviations,
+  the deviation capped at half the distance to the nearer action bound so no sample leaves the
+  bounds; the mean and variance move towards the ``num_elites`` best sequences' with momentum
+  ``alpha``. The mean starts from the previous step's solution shifted by one step (the last step
+  filled with the bounds' midpoint); the variance restarts at (ub - lb)^2 / 16 on every call.
+- ``sequence_returns``: a sequence's score is the mean over ``particles`` particles of the
+  undiscounted sum of model-predicted rewards. Each particle is a sample path through one ensemble
+  member: with ``ts-inf`` particle p of every sequence stays with member p // (particles / members)
+  for the whole horizon; with ``ts-1`` the particles are re-dealt over the members at every step.
+  A particle whose predicted state ends the episode (the env's termination function) counts that
+  step's reward and nothing after it. A sequence whose score is not finite scores ``NAN_RETURN``.
+
+The functions take the model as a ``MemberStep``, so the tests drive them with toy models and the
+loop with the ensemble's elites (``ensemble_step``). Everything is shape-static: one real step's plan
+is a ``while_loop`` over the CEM iterations around a ``scan`` over the horizon, all sequences and
+particles in one batched forward pass per member and step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from ampo_jax import dynamics
+
+PROPAGATIONS = ("ts-inf", "ts-1")
+NAN_RETURN = -1e6  # the score of a sequence whose predicted return is not finite (the PETS code's cost 1e6)
+ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every env's actions are scaled to [-1, 1] (envs.MjxEnv.action_to_ctrl)
+PLAN_METRICS = ("plan_return", "plan_iterations", "plan_elite_spread")
+
+# (obs [M, R, obs_dim], act [M, R, act_dim], key) -> (next_obs [M, R, obs_dim], reward [M, R]): one
+# stochastic step of R rows through each of M members.
+MemberStep = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """The planner's numbers (defaults: the PETS code's halfcheetah settings)."""
+
+    horizon: int = 30  # actions per sequence
+    population: int = 500  # sequences per CEM iteration
+    num_elites: int = 50  # the best sequences the distribution moves towards
+    iterations: int = 5  # CEM iterations per real step (at most)
+    alpha: float = 0.1  # momentum: new = alpha * old + (1 - alpha) * elites'
+    particles: int = 20  # sample paths per sequence; a multiple of the model's elites
+    propagation: str = "ts-inf"  # ts-inf: a particle keeps its member; ts-1: re-dealt every step
+    min_variance: float = 0.001  # CEM stops early once every variance is below this
+
+    def __post_init__(self):
+        for name in ("horizon", "population", "num_elites", "iterations", "particles"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"planner.{name} must be a positive integer, got {getattr(self, name)}")
+        if self.num_elites > self.population:
+            raise ValueError(f"planner.num_elites ({self.num_elites}) must be <= planner.population "
+                             f"({self.population})")
+        if not 0 <= self.alpha < 1:
+            raise ValueError(f"planner.alpha must be in [0, 1), got {self.alpha}")
+        if self.propagation not in PROPAGATIONS:
+            raise ValueError(f"unknown planner.propagation {self.propagation!r}; valid: {', '.join(PROPAGATIONS)}")
+
+
+def ensemble_step(model: dynamics.ModelState) -> MemberStep:
+    """The ensemble's elites as a ``MemberStep``: row block m goes through elite m, next state and
+    reward sampled from its Gaussian (mean + std * noise), as in the model's rollouts."""
+    elites = dynamics.elite_params(model)
+
+    def step(obs, act, key):
+        x = dynamics.normalize(model.normalizer, dynamics.model_inputs(obs, act))
+        mean, logvar = dynamics.apply(elites, x)
+        sample = mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
+        return obs + sample[..., 1:], sample[..., 0]
+
+    return step
+
+
+def particle_returns(step: MemberStep, termination_fn: Callable, obs: jax.Array, seqs: jax.Array,
+                     key: jax.Array, members: int, particles: int, propagation: str = "ts-inf") -> jax.Array:
+    """Each particle's predicted return of each sequence from ``obs``: the summed rewards until its
+    state terminates. obs [obs_dim], seqs [N, H, act_dim] -> [particles, N]. Particle slot p runs
+    through member p // (particles / members); ``ts-1`` permutes the particles over the slots before
+    every step (one permutation for all sequences)."""
+    if particles % members:
+        raise ValueError(f"{particles} particles do not split evenly over {members} members")
+    N, H, A = seqs.shape
+    per_member = particles // members
+    s = jnp.broadcast_to(obs, (particles, N, obs.shape[-1]))
+
+    def body(carry, xs):
+        s, ret, alive = carry
+        act, k = xs  # act [N, A]
+        k_perm, k_step = jax.random.split(k)
+        if propagation == "ts-1":
+            perm = jax.random.permutation(k_perm, particles)
+            s, ret, alive = s[perm], ret[perm], alive[perm]
+        a = jnp.broadcast_to(act, (particles, N, A))
+        nxt, r = step(s.reshape(members, per_member * N, -1), a.reshape(members, per_member * N, A), k_step)
+        nxt, r = nxt.reshape(particles, N, -1), r.reshape(particles, N)
+        ret = ret + jnp.where(alive, r, 0.0)
+        alive = alive & ~termination_fn(nxt)
+        return (jnp.where(alive[..., None], nxt, s), ret, alive), None
+
+    carry = (s, jnp.zeros((particles, N), s.dtype), jnp.ones((particles, N), bool))
+    (_, ret, _), _ = jax.lax.scan(body, carry, (jnp.swapaxes(seqs, 0, 1), jax.random.split(key, H)))
+    return ret
+
+
+def sequence_returns(step: MemberStep, termination_fn: Callable, obs: jax.Array, seqs: jax.Array,
+                     key: jax.Array, members: int, particles: int, propagation: str = "ts-inf") -> jax.Array:
+    """Each sequence's score: the mean of its ``particle_returns``, ``NAN_RETURN`` where that is not
+    finite. -> [N]."""
+    mean = jnp.mean(particle_returns(step, termination_fn, obs, seqs, key, members, particles, propagation), axis=0)
+    return jnp.where(jnp.isfinite(mean), mean, NAN_RETURN)
+
+
+def initial_variance(shape) -> jax.Array:
+    """(ub - lb)^2 / 16 everywhere: the variance every CEM call starts from."""
+    return jnp.full(shape, (ACTION_HIGH - ACTION_LOW) ** 2 / 16, jnp.float32)
+
+
+def cem(score: Callable, mean: jax.Array, key: jax.Array, config: PlannerConfig):
+    """Maximize ``score(seqs [N, H, A], key) -> [N]`` over sequences within the action bounds,
+    starting from ``mean`` [H, A]. -> (mean [H, A], {iterations, elite_spread}); elite_spread is the
+    standard deviation of the last iteration's elite scores."""
+    lb, ub = ACTION_LOW, ACTION_HIGH
+    c = config
+
+    def cond(carry):
+        i, _, var, _, _ = carry
+        return (i < c.iterations) & (jnp.max(var) > c.min_variance)
+
+    def body(carry):
+        i, mean, var, key, _ = carry
+        key, k_sample, k_score = jax.random.split(key, 3)
+        sd = jnp.sqrt(jnp.minimum(var, jnp.minimum(jnp.square((mean - lb) / 2), jnp.square((ub - mean) / 2))))
+        noise = jax.random.truncated_normal(k_sample, -2.0, 2.0, (c.population,) + mean.shape)
+        seqs = jnp.clip(mean + sd * noise, lb, ub)
+        top, idx = jax.lax.top_k(score(seqs, k_score), c.num_elites)
+        elite = seqs[idx]
+        mean = c.alpha * mean + (1 - c.alpha) * jnp.mean(elite, axis=0)
+        var = c.alpha * var + (1 - c.alpha) * jnp.var(elite, axis=0)
+        return i + 1, mean, var, key, jnp.std(top)
+
+    carry = (jnp.zeros((), jnp.int32), mean, initial_variance(mean.shape), key, jnp.zeros((), mean.dtype))
+    i, mean, _, _, spread = jax.lax.while_loop(cond, body, carry)
+    return mean, dict(iterations=i, elite_spread=spread)
+
+
+def shift(mean: jax.Array) -> jax.Array:
+    """The warm start of the next step: the solution shifted by one step, the bounds' midpoint last."""
+    fill = jnp.full_like(mean[:1], (ACTION_LOW + ACTION_HIGH) / 2)
+    return jnp.concatenate([mean[1:], fill], axis=0)
+
+
+def initial_plan(config: PlannerConfig, act_dim: int) -> jax.Array:
+    """The mean an episode starts from: the bounds' midpoint at every step, [H, act_dim]."""
+    return jnp.full((config.horizon, act_dim), (ACTION_LOW + ACTION_HIGH) / 2, jnp.float32)
+
+
+def plan(step: MemberStep, termination_fn: Callable, obs: jax.Array, warm: jax.Array, key: jax.Array,
+         config: PlannerConfig, members: int):
+    """One real step's plan from ``obs`` [obs_dim], CEM starting at ``warm`` [H, A] (the previous
+    solution shifted, or ``initial_plan``). -> (action [A]: the final mean's first action, the next
+    step's warm start, metrics ``PLAN_METRICS``: plan_return is the final mean sequence's predicted
+    return, scored with fresh particles)."""
+    k_cem, k_return = jax.random.split(key)
+
+    def score(seqs, k):
+        return sequence_returns(step, termination_fn, obs, seqs, k, members, config.particles, config.propagation)
+
+    mean, stats = cem(score, warm, k_cem, config)
+    metrics = dict(plan_return=score(mean[None], k_return)[0], plan_iterations=stats["iterations"].astype(jnp.float32),
+                   plan_elite_spread=stats["elite_spread"])
+    return mean[0], shift(mean), metrics
+
+
+def forward_passes(config: PlannerConfig) -> int:
+    """Member forward passes (rows through one member) of one real step's plan at most:
+    iterations x population x particles x horizon, plus the final sequence's particles x horizon."""
+    c = config
+    return (c.iterations * c.population + 1) * c.particles * c.horizon
+
+
+def flops_per_step(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim: int, act_dim: int) -> int:
+    """Multiply-add FLOPs (2 per MAC) of the member forward passes of one real step's plan."""
+    sizes = (obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),)
+    per_pass = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+    return forward_passes(config) * per_pass
