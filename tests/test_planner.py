@@ -149,8 +149,8 @@ def test_ensemble_step_runs_each_block_through_its_elite():
 
 
 def test_config_refuses_bad_values():
-    with pytest.raises(ValueError, match="num_elites"):
-        PlannerConfig(population=10, num_elites=11)
+    with pytest.raises(ValueError, match="horizon"):
+        PlannerConfig(horizon=0)
     with pytest.raises(ValueError, match="propagation"):
         PlannerConfig(propagation="ts-2")
 

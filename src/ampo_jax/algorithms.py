@@ -34,14 +34,23 @@ class Variant(NamedTuple):
 
 
 class Algorithm(NamedTuple):
-    """One row of the table. model_based: trains the dynamics ensemble and learns from its rollouts
-    (MBPO's model phase); adaptation: the variant of its adaptation phase, None if it has none;
-    adapts: the adaptation changes the model's features (False for mbpo's monitoring critic)."""
+    """One row of the table. model_based: trains the dynamics ensemble (MBPO's model phase);
+    planner: acts by planning through the model (PETS' CEM, ``planner``) instead of with a SAC agent,
+    so it has no agent, no rollouts and no model pool; adaptation: the variant of its adaptation
+    phase, None if it has none; presets: the ``config`` presets it has; adapts: the adaptation changes
+    the model's features (False for mbpo's monitoring critic)."""
 
     name: str
     model_based: bool
     adaptation: Optional[Variant] = None
     description: str = ""
+    planner: bool = False
+    presets: tuple = ("paper", "mbpo", "smoke")
+
+    @property
+    def rollouts(self) -> bool:
+        """Learns a SAC agent from branched model rollouts (MBPO and the AMPO variants)."""
+        return self.model_based and not self.planner
 
     @property
     def adapts(self) -> bool:
@@ -67,6 +76,8 @@ ALGORITHMS = {a.name: a for a in (
               description="adaptation with the real-data extractor frozen (ADDA)"),
     Algorithm("ampo-nostop", model_based=True, adaptation=Variant("wgan", stops=False),
               description="ampo with adaptation never stopped"),
+    Algorithm("pets", model_based=True, planner=True, presets=("paper", "cpu", "smoke"),
+              description="PETS: the same ensemble, CEM planning through it at every real step"),
 )}
 NAMES = tuple(ALGORITHMS)
 
@@ -108,8 +119,8 @@ def schedule_value(schedule, epoch):
 
 
 def rollout_length(cfg: "Config", epoch):
-    """k(e): model rollout steps in epoch ``epoch`` (``mbpo.rollout_schedule``); 0 for model-free."""
-    if not get(cfg.algo).model_based:
+    """k(e): model rollout steps in epoch ``epoch`` (``mbpo.rollout_schedule``); 0 without rollouts."""
+    if not get(cfg.algo).rollouts:
         if isinstance(epoch, int):
             return 0
         import jax.numpy as jnp
@@ -157,7 +168,7 @@ def replay_capacity(cfg: "Config") -> int:
 
 def real_batch_size(cfg: "Config") -> int:
     """Real transitions in each SAC batch: ``int(batch * real_ratio)`` (MBPO's split); all for SAC."""
-    if not get(cfg.algo).model_based:
+    if not get(cfg.algo).rollouts:
         return cfg.sac.batch_size
     return int(cfg.sac.batch_size * cfg.mbpo.real_ratio)
 

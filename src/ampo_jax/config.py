@@ -12,13 +12,15 @@ import dataclasses
 import difflib
 from typing import Any, Mapping, Sequence
 
-from ampo_jax import adaptation, algorithms, dynamics, sac
+from ampo_jax import adaptation, algorithms, dynamics, planner, sac
 from ampo_jax.envs import ENV_NAMES
 
 ALGOS = algorithms.NAMES
-# paper: the AMPO paper's settings (for mbpo too: the paper compares both under them);
-# mbpo: the MBPO paper's own settings (G3 and rollout schedule); smoke: tiny sizes for CI.
-PRESETS = ("paper", "mbpo", "smoke")
+# paper: the AMPO paper's settings (for mbpo too: the paper compares both under them; for pets the
+# PETS code's planner); mbpo: the MBPO paper's own settings (G3 and rollout schedule); cpu (pets): a
+# planner 2 CPU cores can carry; smoke: tiny sizes for CI. Each algorithm has some of them
+# (``algorithms.Algorithm.presets``).
+PRESETS = ("paper", "mbpo", "cpu", "smoke")
 
 
 class ConfigError(ValueError):
@@ -64,6 +66,7 @@ class Config:
     model: dynamics.DynamicsConfig = dynamics.DynamicsConfig()
     mbpo: MBPOConfig = MBPOConfig()
     adapt: adaptation.AdaptConfig = adaptation.AdaptConfig()
+    planner: planner.PlannerConfig = planner.PlannerConfig()
 
     @property
     def model_based(self) -> bool:
@@ -134,6 +137,22 @@ MBPO_OWN = {
     "halfcheetah": dict(epochs=400, mbpo=dict(rollout_schedule=(0, 1, 1, 1))),
     "ant": dict(mbpo=dict(rollout_schedule=(20, 100, 1, 25))),
 }
+# PETS (docs/algorithms.md): the ensemble as for MBPO, trained on all real data every
+# mbpo.model_train_freq real steps; paper: the PETS code's planner (PlannerConfig's defaults) and one
+# model training per epoch (a PETS trial: an episode's worth of steps); cpu: a planner about 66 times
+# cheaper per step, an epoch of 1000 steps (a trial) with the model trained every 250 and 2
+# evaluation episodes (an evaluation step costs a training step's plan per episode).
+PAPER_PETS = {env: dict(mbpo=dict(model_train_freq=facts["epoch_length"])) for env, facts in PAPER_ENV.items()}
+CPU_PETS = dict(
+    loop=dict(epoch_length=1000, eval_episodes=2),
+    mbpo=dict(model_train_freq=250),
+    planner=dict(horizon=15, population=100, num_elites=10, iterations=3, particles=5),
+)
+SMOKE_PETS = dict(
+    mbpo=dict(model_train_freq=25),
+    model=dict(hidden_sizes=(32, 32, 32, 32), batch_size=32, max_passes=10),
+    planner=dict(horizon=5, population=16, num_elites=4, iterations=2, particles=5),
+)
 # Tiny sizes that finish in seconds on 2 CPU cores (the CLI smoke tests and CI).
 SMOKE = dict(
     epochs=2,
@@ -242,8 +261,17 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sac.gamma must be in [0, 1], got {cfg.sac.gamma}")
     if not cfg.sac.hidden_sizes or min(cfg.sac.hidden_sizes) < 1:
         raise ConfigError(f"sac.hidden_sizes must be positive layer widths, got {cfg.sac.hidden_sizes}")
+    if cfg.preset not in algorithms.get(cfg.algo).presets:
+        raise ConfigError(f"preset {cfg.preset!r} is not defined for {cfg.algo}; valid: "
+                          f"{', '.join(algorithms.get(cfg.algo).presets)}")
     if cfg.model_based:
         _validate_model_based(cfg)
+    if algorithms.get(cfg.algo).planner and cfg.planner.num_elites > cfg.planner.population:
+        raise ConfigError(f"planner.num_elites ({cfg.planner.num_elites}) must be <= planner.population "
+                          f"({cfg.planner.population})")
+    if algorithms.get(cfg.algo).planner and cfg.planner.particles % cfg.model.num_elites:
+        raise ConfigError(f"planner.particles ({cfg.planner.particles}) must be a multiple of model.num_elites "
+                          f"({cfg.model.num_elites}): each elite propagates the same number of particles")
 
 
 def _validate_model_based(cfg: Config) -> None:
@@ -276,6 +304,9 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
     """The full config of a run: defaults <- paper tables (<- MBPO's own) <- smoke <- ``top`` <- overrides."""
     _one_of("env", env, ENV_NAMES)
     _one_of("preset", preset, PRESETS)
+    _one_of("algo", algo, ALGOS)
+    if preset not in algorithms.get(algo).presets:
+        raise ConfigError(f"preset {preset!r} is not defined for {algo}; valid: {', '.join(algorithms.get(algo).presets)}")
     cfg = Config(env=env, algo=algo, preset=preset)
     facts = PAPER_ENV[env]
     cfg = _apply_dict(cfg, {
@@ -283,7 +314,12 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         "loop": {"epoch_length": facts["epoch_length"], "init_steps": facts["init_steps"]},
         "sac": {"target_entropy": facts["target_entropy"]},
     })
-    if algo in ALGOS and algorithms.get(algo).model_based:
+    row = algorithms.get(algo)
+    if row.planner:
+        cfg = _apply_dict(cfg, PAPER_PETS[env])
+        if preset == "cpu":
+            cfg = _apply_dict(cfg, dict(CPU_PETS, epochs=max(1, facts["epochs"] * facts["epoch_length"] // 1000)))
+    elif row.model_based:
         cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
         cfg = _apply_dict(cfg, {"adapt": PAPER_ADAPT[env]})
         if algo == "ampo-mmd":
@@ -294,7 +330,9 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         cfg = _apply_dict(cfg, PAPER_SAC)
     if preset == "smoke":
         cfg = _apply_dict(cfg, SMOKE)
-        if algo in ALGOS and algorithms.get(algo).model_based:
+        if row.planner:
+            cfg = _apply_dict(cfg, SMOKE_PETS)
+        elif row.model_based:
             cfg = _apply_dict(cfg, SMOKE_MODEL_BASED)
     cfg = _apply_dict(cfg, {k: v for k, v in top.items() if v is not None})
     valid = field_names(cfg)

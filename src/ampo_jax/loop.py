@@ -38,19 +38,19 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, sac
+from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
 from ampo_jax.model_phase import finite
-from ampo_jax.rundir import ADAPT_METRICS, PHASES, SAC_METRICS
+from ampo_jax.rundir import ADAPT_METRICS, PHASES, PLAN_METRICS, SAC_METRICS
 
 
 class TrainState(struct.PyTreeNode):
     """Everything one seed's training carries between epochs (a pytree; vmapped over seeds)."""
 
     env_state: EnvState
-    agent: sac.SACState
+    agent: Optional[sac.SACState]  # None for a planner (pets)
     buffer: buffers.BufferState  # real transitions
     key: jax.Array
     episode_return: jax.Array  # [] running return of the current training episode
@@ -58,6 +58,7 @@ class TrainState(struct.PyTreeNode):
     model: Optional[dynamics.ModelState] = None  # model-based algorithms only
     model_buffer: Optional[buffers.BufferState] = None  # model rollouts (model-based only)
     adapt: Optional[adaptation.AdaptState] = None  # critic and optimizer states (an adaptation phase only)
+    plan: Optional[jax.Array] = None  # [H, act_dim] the planner's warm start for the next real step (pets)
 
 
 def real_rows(config: Config, epoch_index, steps_done) -> jax.Array:
@@ -91,17 +92,20 @@ class Steps(NamedTuple):
 
 class Program(NamedTuple):
     """One seed's pure functions and the components they are made of (``None`` where the algorithm
-    has no such phase)."""
+    has no such phase). ``policy_state(ts)`` is what the evaluation's policy reads (the agent's
+    state; a planner's model) and ``evaluate_metrics`` takes."""
 
     init: Callable
     explore: Callable
     epoch: Callable
     evaluate_metrics: Callable
     steps: Steps
-    agent: sac.Agent
+    agent: Optional[sac.Agent]
     model: Optional[model_phase.ModelPhase]
     adaptation: Optional[adaptation.Adaptation]
     evaluate: Callable
+    policy_state: Callable
+    plan: Optional[Callable] = None  # (model, obs, warm, key) -> (action, warm, metrics) (pets)
 
 
 # Live progress points inside a model-based epoch, at chunk boundaries: each chunk's start (model
@@ -118,28 +122,39 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
     program runs sharded over (``Trainer``), so that only its first shard reports progress."""
     lc = config.loop
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
-    agent = sac.make_agent(config.sac, obs_dim, act_dim)
-    model = model_phase.make_model_phase(config, env, agent) if algorithms.get(config.algo).model_based else None
+    row = algorithms.get(config.algo)
+    agent = None if row.planner else sac.make_agent(config.sac, obs_dim, act_dim)
+    model = model_phase.make_model_phase(config, env, agent) if row.model_based else None
+    plan = planner.make_plan(config.planner, env.termination_fn, config.model.num_elites) if row.planner else None
     variant = algorithms.adaptation_variant(config)
     adapter = (adaptation.make_adaptation(config.adapt, variant, config.model.weight_decays)
                if variant is not None else None)
-    evaluate = evaluation.make_evaluate(env, agent.act_deterministic, lc.eval_episodes, lc.eval_max_steps)
+    if plan is None:
+        evaluate = evaluation.make_evaluate(env, agent.act_deterministic, lc.eval_episodes, lc.eval_max_steps)
+        policy_state = lambda ts: ts.agent  # noqa: E731
+    else:  # the planner, each episode with its own warm start
+        evaluate = evaluation.make_evaluate(env, planner.batched(plan), lc.eval_episodes, lc.eval_max_steps,
+                                            memory=lambda n: jnp.stack([planner.initial_plan(config.planner, act_dim)] * n))
+        policy_state = lambda ts: ts.model  # noqa: E731
 
     def init(key: jax.Array) -> TrainState:
         key, env_key, agent_key, model_key = jax.random.split(key, 4)
         example = transition_example(obs_dim, act_dim)
-        ts = TrainState(env_state=env.reset(env_key), agent=agent.init(agent_key),
+        ts = TrainState(env_state=env.reset(env_key), agent=agent.init(agent_key) if agent else None,
                         buffer=buffers.init(algorithms.replay_capacity(config), example), key=key,
                         episode_return=jnp.zeros(()), env_steps=jnp.zeros((), jnp.int32))
         if model is not None:
-            ts = ts.replace(model=dynamics.init(model_key, obs_dim, act_dim, config.model),
-                            model_buffer=buffers.init(algorithms.model_buffer_capacity(config), example))
+            ts = ts.replace(model=dynamics.init(model_key, obs_dim, act_dim, config.model))
+        if row.rollouts:
+            ts = ts.replace(model_buffer=buffers.init(algorithms.model_buffer_capacity(config), example))
+        if plan is not None:
+            ts = ts.replace(plan=planner.initial_plan(config.planner, act_dim))
         if adapter is not None:
             ts = ts.replace(adapt=adapter.init(jax.random.fold_in(model_key, 1), ts.model.params))
         return ts
 
     env_step, explore = _make_env_steps(env, lc.init_steps)
-    sac_batch, sac_updates = _make_sac_steps(config, agent, model)
+    sac_batch, sac_updates = _make_sac_steps(config, agent, model) if agent else (None, None)
     adapt = _make_adapt_step(config, model, adapter) if adapter is not None else None
 
     def real_step(window, carry, _):
@@ -154,11 +169,24 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
                     env_ok=sums["env_ok"] & env_ok, sac_ok=sums["sac_ok"] & jnp.all(jnp.isfinite(m)))
         return (ts.replace(agent=agent_state), sums), None
 
+    def plan_step(window, carry, _):
+        """One real env step with the planner's action; a new episode starts from a fresh warm start."""
+        ts, sums = carry
+        key, k_plan = jax.random.split(ts.key)
+        action, warm, m = plan(ts.model, ts.env_state.obs, ts.plan, k_plan)
+        ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
+        m = jnp.stack([m[name] for name in PLAN_METRICS])
+        sums = dict(sums, plan=sums["plan"] + m, episodes=sums["episodes"] + done,
+                    train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
+                    env_ok=sums["env_ok"] & env_ok, plan_ok=sums["plan_ok"] & jnp.all(jnp.isfinite(action)))
+        return (ts.replace(plan=jnp.where(done, planner.initial_plan(config.planner, act_dim), warm)), sums), None
+
     steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt)
-    epoch = _make_epoch(config, model, adapt, real_step, progress, seed_axis)
+    epoch = _make_epoch(config, model, adapt, plan_step if plan else real_step, progress, seed_axis)
     return Program(init=init, explore=explore, epoch=epoch,
-                   evaluate_metrics=lambda agent_state, key: eval_metrics(evaluate(agent_state, key)),
-                   steps=steps, agent=agent, model=model, adaptation=adapter, evaluate=evaluate)
+                   evaluate_metrics=lambda state, key: eval_metrics(evaluate(state, key)),
+                   steps=steps, agent=agent, model=model, adaptation=adapter, evaluate=evaluate,
+                   policy_state=policy_state, plan=plan)
 
 
 def _make_env_steps(env: MjxEnv, init_steps: int):
@@ -247,6 +275,8 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
     of the evaluation that follows (``evaluate_metrics``)."""
     n_chunks = algorithms.chunks_per_epoch(config)
     chunk_len = config.loop.epoch_length // n_chunks
+    row = algorithms.get(config.algo)
+    rollouts = row.rollouts
 
     def first_shard(shard, *args):
         if shard == 0:
@@ -275,10 +305,13 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
                 trained_model, model_stats, model_ok = model.train(
                     ts.model, ts.buffer, real_rows(config, epoch_index, c * chunk_len), k_model)
                 ts = ts.replace(key=key, model=trained_model)
-                mbuf, roll_stats, roll_ok = model.rollout(ts.model, ts.agent, ts.buffer, ts.model_buffer, k, k_roll)
-                ts = ts.replace(model_buffer=mbuf)
-                stats = dict(**model_stats, **{f"rollout_{n}": v for n, v in roll_stats.items()})
-                sums = dict(sums, model_ok=sums["model_ok"] & model_ok, rollout_ok=sums["rollout_ok"] & roll_ok)
+                stats = dict(model_stats)
+                sums = dict(sums, model_ok=sums["model_ok"] & model_ok)
+                if rollouts:
+                    mbuf, roll_stats, roll_ok = model.rollout(ts.model, ts.agent, ts.buffer, ts.model_buffer, k, k_roll)
+                    ts = ts.replace(model_buffer=mbuf)
+                    stats.update({f"rollout_{n}": v for n, v in roll_stats.items()})
+                    sums = dict(sums, rollout_ok=sums["rollout_ok"] & roll_ok)
             if adapt is not None:
                 trained = ts.model.params  # the model the rollouts used
                 # its own key stream: mbpo's monitoring critic leaves the training trajectory unchanged
@@ -291,8 +324,11 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
             return (ts, sums, trained), stats
 
         zero, yes = jnp.zeros(()), jnp.asarray(True)
-        sums = dict(sac=jnp.zeros(len(SAC_METRICS)), episodes=zero, train_return=zero, env_ok=yes,
-                    sac_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
+        sums = dict(episodes=zero, train_return=zero, env_ok=yes, model_ok=yes, rollout_ok=yes, adapt_ok=yes)
+        if row.planner:
+            sums.update(plan=jnp.zeros(len(PLAN_METRICS)), plan_ok=yes)
+        else:
+            sums.update(sac=jnp.zeros(len(SAC_METRICS)), sac_ok=yes)
         trained = ts.model.params if adapt is not None else None
         (ts, sums, trained), chunk_stats = jax.lax.scan(chunk, (ts, sums, trained), jnp.arange(n_chunks))
         key, eval_key = jax.random.split(ts.key)
@@ -301,7 +337,7 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
             # the compounding error of the model as the epoch's last training left it, before any
             # adaptation: the one whose rollouts SAC learned from, comparable with MBPO's
             trained_model = ts.model if adapt is None else ts.model.replace(params=trained)
-            metrics.update(_model_metrics(chunk_stats, k, ts.model_buffer, window),
+            metrics.update(_model_metrics(chunk_stats, k, ts.model_buffer, window, rollouts),
                            compounding_error=model.compounding_error(trained_model, ts.buffer))
         if adapt is not None:
             # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
@@ -319,32 +355,43 @@ def eval_metrics(returns: jax.Array) -> dict:
 
 
 def _epoch_metrics(config: Config, ts: TrainState, sums: dict) -> dict:
-    """Every algorithm's per-epoch metrics but the evaluation's: training returns, SAC means, NaN-guard
-    flags."""
-    sac_means = sums["sac"] / config.loop.epoch_length
-    ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"], adapt=sums["adapt_ok"],
-              sac=sums["sac_ok"] & finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha)))
-    return dict(
+    """Every algorithm's per-epoch metrics but the evaluation's: training returns, the SAC means (or
+    the planner's), NaN-guard flags."""
+    ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"], adapt=sums["adapt_ok"])
+    metrics = dict(
         train_return=jnp.where(sums["episodes"] > 0, sums["train_return"] / sums["episodes"], jnp.nan),
         train_episodes=sums["episodes"],
         env_steps_total=ts.env_steps,
-        **{f"sac_{name}": sac_means[i] for i, name in enumerate(SAC_METRICS)},
-        **{f"nonfinite_{phase}": 1.0 - ok[phase].astype(jnp.float32) for phase in PHASES if phase in ok},
     )
+    if "sac" in sums:
+        sac_means = sums["sac"] / config.loop.epoch_length
+        ok["sac"] = sums["sac_ok"] & finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha))
+        metrics.update({f"sac_{name}": sac_means[i] for i, name in enumerate(SAC_METRICS)})
+    else:
+        plan_means = sums["plan"] / config.loop.epoch_length
+        ok["plan"] = sums["plan_ok"]
+        metrics.update({name: plan_means[i] for i, name in enumerate(PLAN_METRICS)})
+    # a phase the algorithm lacks is never bad (the evaluation's flag comes with its metrics)
+    metrics.update({f"nonfinite_{phase}": 1.0 - jnp.asarray(ok.get(phase, True)).astype(jnp.float32)
+                    for phase in PHASES if phase != "eval"})
+    return metrics
 
 
-def _model_metrics(chunk_stats: dict, k, model_buffer: buffers.BufferState, window) -> dict:
+def _model_metrics(chunk_stats: dict, k, model_buffer: buffers.BufferState, window, rollouts: bool) -> dict:
     """The model phase's per-epoch metrics (``rundir.MODEL_METRICS`` but the compounding error): the last
-    training's losses, the mean passes, k, the pool's size, the share of stored samples that ended."""
-    stored = jnp.sum(chunk_stats["rollout_stored"])
+    training's losses, the mean passes, and with rollouts k, the pool's size, the share of stored
+    samples that ended."""
     metrics = dict(
         model_train_loss=chunk_stats["train_loss"][-1],
         model_val_loss=chunk_stats["val_loss"][-1],
         model_passes=jnp.mean(chunk_stats["passes"]),
-        rollout_length=k.astype(jnp.float32),
-        model_buffer_size=buffers.recent_size(model_buffer, window).astype(jnp.float32),
-        rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0),
     )
+    if rollouts:
+        stored = jnp.sum(chunk_stats["rollout_stored"])
+        metrics.update(
+            rollout_length=k.astype(jnp.float32),
+            model_buffer_size=buffers.recent_size(model_buffer, window).astype(jnp.float32),
+            rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0))
     return metrics
 
 
@@ -374,10 +421,11 @@ class CompiledEpoch(NamedTuple):
     lower_s: float
     compile_s: float
     evaluate_compile_s: float
+    policy_state: Callable  # Program.policy_state
 
     def __call__(self, ts, epoch_index):
         ts, metrics, eval_keys = self.epoch(ts, epoch_index)
-        return ts, {**metrics, **self.evaluate(ts.agent, eval_keys)}
+        return ts, {**metrics, **self.evaluate(self.policy_state(ts), eval_keys)}
 
 
 SEED_AXIS = "seed"  # the mesh axis a run's seeds are sharded over
@@ -404,6 +452,7 @@ class Trainer:
         else:
             self.mesh, self.sharding = None, compat.single_device_sharding(self.devices[0])
         program = make_train(config, env, progress, SEED_AXIS if sharded else None)
+        self.policy_state = program.policy_state
         self.init = self._over_seeds(program.init, (0,))
         self.explore = self._over_seeds(program.explore, (0,), donate=True)  # on explored_part(ts)
         self.epoch = self._over_seeds(program.epoch, (0, None), donate=True)
@@ -426,8 +475,10 @@ class Trainer:
         t_lowered = time.perf_counter()
         epoch = lowered.compile()
         t_epoch = time.perf_counter()
-        evaluate = self.evaluate.lower(ts.agent, ts.key).compile()  # eval keys: shaped like the state's
-        return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch)
+        # eval keys: shaped like the state's
+        evaluate = self.evaluate.lower(self.policy_state(ts), ts.key).compile()
+        return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch,
+                             self.policy_state)
 
     def start(self) -> Any:
         keys = jax.device_put(seed_keys(self.config.seed, self.config.seeds), self.sharding)
@@ -443,4 +494,4 @@ class Trainer:
     def run_epoch(self, ts, epoch_index: int):
         """One epoch and its evaluation -> (ts, metrics)."""
         ts, metrics, eval_keys = self.epoch(ts, jnp.asarray(epoch_index, jnp.int32))
-        return ts, {**metrics, **self.evaluate(ts.agent, eval_keys)}
+        return ts, {**metrics, **self.evaluate(self.policy_state(ts), eval_keys)}

@@ -31,11 +31,11 @@ import jax
 import jax.numpy as jnp
 
 from ampo_jax import dynamics
+from ampo_jax.rundir import PLAN_METRICS  # noqa: F401  (the metrics ``plan`` returns)
 
 PROPAGATIONS = ("ts-inf", "ts-1")
 NAN_RETURN = -1e6  # the score of a sequence whose predicted return is not finite (the PETS code's cost 1e6)
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every env's actions are scaled to [-1, 1] (envs.MjxEnv.action_to_ctrl)
-PLAN_METRICS = ("plan_return", "plan_iterations", "plan_elite_spread")
 
 # (obs [M, R, obs_dim], act [M, R, act_dim], key) -> (next_obs [M, R, obs_dim], reward [M, R]): one
 # stochastic step of R rows through each of M members.
@@ -44,7 +44,8 @@ MemberStep = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Ar
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    """The planner's numbers (defaults: the PETS code's halfcheetah settings)."""
+    """The planner's numbers (defaults: the PETS code's halfcheetah settings). ``config.validate``
+    checks what involves two fields (num_elites <= population, particles over the model's elites)."""
 
     horizon: int = 30  # actions per sequence
     population: int = 500  # sequences per CEM iteration
@@ -59,9 +60,6 @@ class PlannerConfig:
         for name in ("horizon", "population", "num_elites", "iterations", "particles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"planner.{name} must be a positive integer, got {getattr(self, name)}")
-        if self.num_elites > self.population:
-            raise ValueError(f"planner.num_elites ({self.num_elites}) must be <= planner.population "
-                             f"({self.population})")
         if not 0 <= self.alpha < 1:
             raise ValueError(f"planner.alpha must be in [0, 1), got {self.alpha}")
         if self.propagation not in PROPAGATIONS:
@@ -180,6 +178,27 @@ def plan(step: MemberStep, termination_fn: Callable, obs: jax.Array, warm: jax.A
     metrics = dict(plan_return=score(mean[None], k_return)[0], plan_iterations=stats["iterations"].astype(jnp.float32),
                    plan_elite_spread=stats["elite_spread"])
     return mean[0], shift(mean), metrics
+
+
+def make_plan(config: PlannerConfig, termination_fn: Callable, members: int) -> Callable:
+    """``plan`` through the ensemble's elites: ``(model, obs, warm, key) -> (action, warm, metrics)``."""
+
+    def act(model: dynamics.ModelState, obs, warm, key):
+        return plan(ensemble_step(model), termination_fn, obs, warm, key, config, members)
+
+    return act
+
+
+def batched(act: Callable) -> Callable:
+    """``make_plan``'s function over a batch of envs sharing one model, each with its own warm start
+    and key: ``(model, obs [N, obs_dim], warm [N, H, A], key) -> (actions [N, A], warm)``."""
+
+    def act_all(model, obs, warm, key):
+        actions, warm, _ = jax.vmap(act, in_axes=(None, 0, 0, 0))(model, obs, warm,
+                                                                   jax.random.split(key, obs.shape[0]))
+        return actions, warm
+
+    return act_all
 
 
 def forward_passes(config: PlannerConfig) -> int:

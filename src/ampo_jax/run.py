@@ -36,7 +36,7 @@ import numpy as np
 from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax import loop, memory, rundir
+from ampo_jax import algorithms, loop, memory, rundir
 from ampo_jax.loop import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
 
@@ -184,8 +184,9 @@ class _Progress:
         epoch, steps_done = int(epoch), int(steps_done)
         length, epochs = self.cfg.loop.epoch_length, self.cfg.epochs
         critic = ", adaptation" if self.cfg.adapts else ", W1 critic" if self.cfg.adaptation_phase else ""
-        what = "model training, rollouts" + critic
-        what = what if int(phase) == loop.PHASE_MODEL else "env steps, SAC updates"
+        planning = algorithms.get(self.cfg.algo).planner
+        what = "model training" + ("" if planning else ", rollouts") + critic
+        what = what if int(phase) == loop.PHASE_MODEL else "env steps, planning" if planning else "env steps, SAC updates"
         done = steps_done / length
         epoch_eta = (now - self.epoch_start) * (1 - done) / done if done > 0 else math.nan
         later = self.epoch_s * (epochs - epoch - 1)
@@ -350,7 +351,7 @@ def _run_epochs(s: _Session, checkpoint_every: int, resume: bool) -> Optional[st
     from tensorboardX import SummaryWriter
 
     cfg, lc = s.cfg, s.cfg.loop
-    columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase)
+    columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase, algorithms.get(cfg.algo).planner)
     series = [c for c in columns if c not in rundir.HOST_COLUMNS]
     metrics_path, times_path = os.path.join(s.out_dir, rundir.METRICS), os.path.join(s.out_dir, rundir.TIMES)
     rundir.write_csv(metrics_path, columns, s.rows)
@@ -423,8 +424,11 @@ def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, env_steps: int, e
     for the algorithms that have them, and the ETA from the recent epochs."""
     ret = np.asarray(metrics["eval_return"])
     eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
-    model = (f" | k {int(metrics['rollout_length'][0])} | model holdout mse "
-             f"{np.mean(metrics['model_val_loss']):.4g}") if cfg.model_based else ""
+    model = f" | model holdout mse {np.mean(metrics['model_val_loss']):.4g}" if cfg.model_based else ""
+    if "rollout_length" in metrics:
+        model = f" | k {int(metrics['rollout_length'][0])}" + model
+    if "plan_return" in metrics:
+        model += f" | planned return {np.mean(metrics['plan_return']):.4g}"
     for name, shown in (("wasserstein", "W1"), ("mmd", "MMD^2")) if cfg.adaptation_phase else ():
         if np.isfinite(metrics[name]).any():  # empty after the stop epoch
             model += f" | {shown} {np.nanmean(metrics[name]):.4g}"

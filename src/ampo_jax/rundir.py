@@ -58,22 +58,27 @@ SAC_METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean
 MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length",
                  "model_buffer_size", "rollout_terminal_frac", "compounding_error")
 ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
-PHASES = ("env", "model", "rollout", "adapt", "sac", "eval")  # the NaN guard names the phase that went bad
+PHASES = ("env", "model", "rollout", "adapt", "sac", "plan", "eval")  # the NaN guard names the phase that went bad
 
-METRIC_COLUMNS = (
-    "seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
-    "train_episodes", *(f"sac_{m}" for m in SAC_METRICS),
-)
+PLAN_METRICS = ("plan_return", "plan_iterations", "plan_elite_spread")  # a planner's (pets), per-step means
+ROLLOUT_METRICS = ("rollout_length", "model_buffer_size", "rollout_terminal_frac")  # of MODEL_METRICS
+BASE_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
+                "train_episodes")
+METRIC_COLUMNS = BASE_COLUMNS + tuple(f"sac_{m}" for m in SAC_METRICS)
 # the columns the host fills in; the others are the epoch program's metrics of the same name
 HOST_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total")
 # times.csv: wall-clock per epoch, apart from metrics.csv, which is a pure function of config and code
 TIME_COLUMNS = ("epoch", "env_steps", "epoch_time_s", "wall_time_s")
 
 
-def metric_columns(model_based: bool, adaptation_phase: bool) -> tuple:
-    """The columns of ``metrics.csv``: the SAC ones, then the model's for a model-based algorithm,
-    then the adaptation phase's for an epoch that has one. A value that does not exist in an epoch
-    (no training episode ended, no h-step window of real data within one episode) is an empty cell."""
+def metric_columns(model_based: bool, adaptation_phase: bool, planner: bool = False) -> tuple:
+    """The columns of ``metrics.csv``: the SAC ones (a planner's instead for ``planner``), then the
+    model's for a model-based algorithm (without the rollout ones for a planner), then the adaptation
+    phase's for an epoch that has one. A value that does not exist in an epoch (no training episode
+    ended, no h-step window of real data within one episode) is an empty cell."""
+    if planner:
+        model = tuple(m for m in MODEL_METRICS if m not in ROLLOUT_METRICS)
+        return BASE_COLUMNS + PLAN_METRICS + model
     return METRIC_COLUMNS + (MODEL_METRICS if model_based else ()) + (ADAPT_METRICS if adaptation_phase else ())
 
 
