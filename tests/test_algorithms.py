@@ -25,7 +25,7 @@ def test_adaptation_runs_while_epoch_le_stop_except_for_nostop_and_never_without
     monitored = {"adapt.stop_epoch": "3", "adapt.monitor": "true"}
     on = {name: [algorithms.adapting(C.resolve("hopper", name, "paper", monitored), e)
                  for e in range(6)] for name in algorithms.NAMES}
-    assert on["sac"] == [False] * 6
+    assert on["sac"] == on["pets"] == [False] * 6
     assert on["ampo-nostop"] == [True] * 6
     for name in ("mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda"):
         assert on[name] == [True] * 4 + [False] * 2, name
@@ -35,14 +35,17 @@ def test_adaptation_runs_while_epoch_le_stop_except_for_nostop_and_never_without
 
 def test_the_table_decides_what_the_config_says_an_algorithm_is():
     expected = {"sac": (False, False), "mbpo": (True, False), "ampo": (True, True), "ampo-mmd": (True, True),
-                "ampo-sw": (True, True), "ampo-adda": (True, True), "ampo-nostop": (True, True)}
+                "ampo-sw": (True, True), "ampo-adda": (True, True), "ampo-nostop": (True, True),
+                "pets": (True, False)}
     assert set(expected) == set(algorithms.NAMES) == set(C.ALGOS)
     for name, (model_based, adapts) in expected.items():
         cfg = C.resolve("hopper", name, "smoke")
         assert (cfg.model_based, cfg.adapts) == (model_based, adapts), name
         assert algorithms.get(name).monitored == (name == "mbpo")
-    with pytest.raises(KeyError, match="unknown algo 'pets'; valid: sac, mbpo"):
-        algorithms.get("pets")
+        assert algorithms.get(name).rollouts == (model_based and name != "pets")
+    assert algorithms.rollout_length(C.resolve("hopper", "pets", "paper"), 10) == 0
+    with pytest.raises(KeyError, match="unknown algo 'slbo'; valid: sac, mbpo"):
+        algorithms.get("slbo")
 
 
 def test_sizes_follow_the_schedules_largest_and_current_k():

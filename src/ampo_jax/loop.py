@@ -82,12 +82,14 @@ class Steps(NamedTuple):
 
     env_step(ts, action) -> (ts, done, episode return so far, finite); sac_batch(ts, window, key) ->
     Transition; sac_updates(ts, window, key) -> (agent, mean metrics [len(SAC_METRICS)]);
-    adapt(ts, steps, window, key) -> (ts, metrics, finite)."""
+    adapt(ts, steps, window, key) -> (ts, metrics, finite); plan_step(ts) -> (ts, done, return so
+    far, finite, action, plan metrics) (pets: a real step with the planner's action)."""
 
     env_step: Callable
-    sac_batch: Callable
-    sac_updates: Callable
+    sac_batch: Optional[Callable]
+    sac_updates: Optional[Callable]
     adapt: Optional[Callable]
+    plan_step: Optional[Callable] = None
 
 
 class Program(NamedTuple):
@@ -169,19 +171,25 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
                     env_ok=sums["env_ok"] & env_ok, sac_ok=sums["sac_ok"] & jnp.all(jnp.isfinite(m)))
         return (ts.replace(agent=agent_state), sums), None
 
-    def plan_step(window, carry, _):
-        """One real env step with the planner's action; a new episode starts from a fresh warm start."""
-        ts, sums = carry
+    def planned_env_step(ts: TrainState):
+        """One real env step with the planner's action; a new episode starts from a fresh warm start.
+        -> (ts, done, episode return so far, env finite, action, plan metrics [len(PLAN_METRICS)])."""
         key, k_plan = jax.random.split(ts.key)
         action, warm, m = plan(ts.model, ts.env_state.obs, ts.plan, k_plan)
         ts, done, ret, env_ok = env_step(ts.replace(key=key), action)
-        m = jnp.stack([m[name] for name in PLAN_METRICS])
+        ts = ts.replace(plan=jnp.where(done, planner.initial_plan(config.planner, act_dim), warm))
+        return ts, done, ret, env_ok, action, jnp.stack([m[name] for name in PLAN_METRICS])
+
+    def plan_step(window, carry, _):
+        ts, sums = carry
+        ts, done, ret, env_ok, action, m = planned_env_step(ts)
         sums = dict(sums, plan=sums["plan"] + m, episodes=sums["episodes"] + done,
                     train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
                     env_ok=sums["env_ok"] & env_ok, plan_ok=sums["plan_ok"] & jnp.all(jnp.isfinite(action)))
-        return (ts.replace(plan=jnp.where(done, planner.initial_plan(config.planner, act_dim), warm)), sums), None
+        return (ts, sums), None
 
-    steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt)
+    steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt,
+                  plan_step=planned_env_step if plan else None)
     epoch = _make_epoch(config, model, adapt, plan_step if plan else real_step, progress, seed_axis)
     return Program(init=init, explore=explore, epoch=epoch,
                    evaluate_metrics=lambda state, key: eval_metrics(evaluate(state, key)),

@@ -6,7 +6,7 @@ import os
 
 import jax
 
-from ampo_jax import algorithms
+from ampo_jax import algorithms, planner
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
 from ampo_jax.loop import make_train
@@ -20,7 +20,8 @@ def nbytes(tree) -> int:
 def estimate(config: Config, env: MjxEnv) -> dict:
     """Bytes one seed needs: its training state (from the shapes ``init`` returns, nothing allocated)
     and the largest temporaries of the epoch (model training's standardized copy of the real data,
-    its [E, N] bootstrap and shuffle indices, a rollout step's F-row arrays)."""
+    its [E, N] bootstrap and shuffle indices, a rollout step's F-row arrays, or the planner's particle
+    buffers: ``planner_buffers``, of the evaluation's episodes planned at once)."""
     shapes = jax.eval_shape(make_train(config, env).init, jax.random.PRNGKey(0))
     per_seed = dict(real_buffer=nbytes(shapes.buffer), model_buffer=nbytes(shapes.model_buffer),
                     state=nbytes(shapes))
@@ -29,7 +30,13 @@ def estimate(config: Config, env: MjxEnv) -> dict:
         n = algorithms.replay_capacity(config)
         d_in, d_out = env.spec.obs_dim + env.spec.act_dim, 1 + env.spec.obs_dim
         work += 4 * n * (2 * (d_in + d_out) + 4 * config.model.ensemble_size)
+    if algorithms.get(config.algo).rollouts:
         work += 4 * 8 * config.mbpo.rollout_batch_size * (2 * env.spec.obs_dim + env.spec.act_dim + 2)
+    per_seed["planner_buffers"] = 0
+    if algorithms.get(config.algo).planner:
+        per_seed["planner_buffers"] = planner.working_bytes(config.planner, config.model, env.spec.obs_dim,
+                                                            env.spec.act_dim, max(1, config.loop.eval_episodes))
+        work += per_seed["planner_buffers"]
     per_seed["working"] = work
     per_seed["total"] = per_seed["state"] + work
     return per_seed

@@ -208,6 +208,17 @@ def forward_passes(config: PlannerConfig) -> int:
     return (c.iterations * c.population + 1) * c.particles * c.horizon
 
 
+def working_bytes(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim: int, act_dim: int,
+                  envs: int = 1) -> int:
+    """Bytes of the largest temporaries of ``envs`` plans at once (float32): per particle row the
+    state, next state and input, a few live hidden activations and the output; the sampled sequences,
+    their noise and the elite copy."""
+    c = config
+    rows = c.population * c.particles
+    per_row = 3 * obs_dim + 2 * act_dim + 3 * max(model.hidden_sizes) + 2 * (1 + obs_dim) + 4
+    return 4 * envs * (rows * per_row + 4 * c.population * c.horizon * act_dim)
+
+
 def flops_per_step(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim: int, act_dim: int) -> int:
     """Multiply-add FLOPs (2 per MAC) of the member forward passes of one real step's plan."""
     sizes = (obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),)

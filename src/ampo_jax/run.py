@@ -84,7 +84,9 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
     seeds_here = cfg.seeds // devices if per_device else cfg.seeds
     need = est["total"] * seeds_here
     mib = rundir.format_bytes
-    model = f", model buffer {mib(est['model_buffer'])}" if cfg.model_based else ""
+    row = algorithms.get(cfg.algo)
+    model = f", model buffer {mib(est['model_buffer'])}" if row.rollouts else ""
+    model += f", planner buffers {mib(est['planner_buffers'])}" if row.planner else ""
     where = f" over {devices} devices: {mib(need)} per device" if devices > 1 else f": {mib(total)}"
     log(f"memory per seed: real buffer {mib(est['real_buffer'])}{model}, all state {mib(est['state'])} + "
         f"working {mib(est['working'])}; {cfg.seeds} seed(s){where} of {mib(limit)} {what}")
@@ -94,8 +96,25 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
         raise MemoryLimitError(
             f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {mib(need)}{' per device' if per_device else ''} "
             f"({mib(per_seed)} per seed) but only {mib(limit)} of {what} is there; at most {fits} seed(s) fit "
-            f"(smaller buffers: --set mbpo.rollout_batch_size=..., loop.replay_capacity=...)")
+            f"(smaller buffers: --set {'planner.population=..., loop.eval_episodes' if row.planner else 'mbpo.rollout_batch_size'}"
+            f"=..., loop.replay_capacity=...)")
     return dict(est, seeds_total=total, limit=limit)
+
+
+def planner_cost(cfg: config_lib.Config, env) -> str:
+    """The planner's cost line: member forward passes and FLOPs per real step, and a rough time per
+    epoch (its real steps and its evaluation episodes each plan at every step) on 2 CPU cores."""
+    from ampo_jax import planner, sweep
+
+    p = cfg.planner
+    flops = planner.flops_per_step(p, cfg.model, env.spec.obs_dim, env.spec.act_dim)
+    epoch_s = sweep.estimate_seconds(cfg, env.spec.obs_dim, env.spec.act_dim, 1) - \
+        sweep.reference.section("sweep_estimate")["compile_s"]
+    return (f"planner: ({p.iterations} x {p.population} + 1) sequences x {p.particles} particles x {p.horizon} "
+            f"steps = {planner.forward_passes(p):,} member forward passes ({flops / 1e9:.2g} GFLOP) per real step; "
+            f"{cfg.loop.epoch_length} real steps and {cfg.loop.eval_episodes} eval episodes of up to "
+            f"{cfg.loop.eval_max_steps} steps per epoch: about {rundir.format_duration(epoch_s)} per epoch for "
+            f"{cfg.seeds} seed(s) on 2 CPU cores (a rough estimate)")
 
 
 def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optional[str]:
@@ -255,6 +274,8 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
         rundir.check_out_dir(out_dir, overwrite)
     env = envs.make(cfg.env)
     mem = check_memory(cfg, env, log, len(seed_devices))
+    if algorithms.get(cfg.algo).planner:
+        log(planner_cost(cfg, env))
     if not resume:
         _start_run_dir(cfg, out_dir, overwrite, command, sweep, progress, len(seed_devices))
     session = _Session(cfg, env, out_dir, _Progress(cfg, log, progress_every_s), progress, seed_devices, log)

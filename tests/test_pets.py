@@ -1,0 +1,127 @@
+"""PETS in the compiled loop: the shared smoke run (2 seeds, 4 epochs), the warm start across real
+steps and episodes, resume, presets and refusals."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ampo_jax import cli, config, envs, loop, planner, rundir, run
+import smoke_runs
+
+CFG = smoke_runs.smoke_config("pets")
+
+
+@pytest.fixture(scope="module")
+def pets_run():
+    return smoke_runs.run_epochs("pets", smoke_runs.EPOCHS)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("pets") / "whole")
+    run.train(CFG, out, log=lambda line: None)
+    return out
+
+
+def text(run_dir, name=rundir.METRICS):
+    with open(os.path.join(run_dir, name)) as f:
+        return f.read()
+
+
+def test_the_epoch_compiles_once_and_carries_no_agent(pets_run):
+    cfg, trainer, states, metrics = pets_run
+    assert trainer.epoch._cache_size() == 1
+    ts = states[-1]
+    assert ts.agent is None and ts.model_buffer is None
+    assert ts.plan.shape == (cfg.seeds, cfg.planner.horizon, 1)
+    assert [int(s.buffer.size[0]) for s in states[1:]] == [150, 200, 250, 300]
+    for m in metrics:
+        for name in rundir.PLAN_METRICS + ("model_val_loss", "eval_return"):
+            assert np.isfinite(m[name]), name
+        assert 1 <= m["plan_iterations"] <= cfg.planner.iterations
+        assert all(m[f"nonfinite_{p}"] == 0 for p in rundir.PHASES)
+    # the model trains on the growing real data: its holdout error falls from the first epoch's
+    assert metrics[-1]["model_val_loss"] < metrics[0]["model_val_loss"]
+
+
+def test_warm_start_is_the_shifted_solution_and_resets_with_the_episode(pets_run):
+    """Real steps one by one: within an episode the next warm start ends in the midpoint and carries
+    the solution's later steps; after a terminal step it is the midpoint everywhere."""
+    cfg, trainer, states, _ = pets_run
+    program = loop.make_train(cfg, envs.make(cfg.env))
+    ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])  # seed 0 after a model training
+    step = jax.jit(program.steps.plan_step)
+    seen_done = seen_mid = False
+    for _ in range(60):
+        ts, done, _, ok, action, m = step(ts)
+        assert bool(ok) and np.all(np.abs(np.asarray(action)) <= 1)
+        warm = np.asarray(ts.plan)
+        if bool(done):
+            seen_done = True
+            np.testing.assert_array_equal(warm, np.zeros_like(warm))
+        else:
+            seen_mid = True
+            assert warm[-1, 0] == 0.0 and np.any(warm[:-1] != 0.0)
+    assert seen_done and seen_mid
+
+
+def test_run_writes_the_planner_columns(uninterrupted):
+    header = text(uninterrupted).splitlines()[0].split(",")
+    assert tuple(header) == rundir.metric_columns(True, False, planner=True)
+    assert "sac_q_loss" not in header and "rollout_length" not in header
+    assert len(text(uninterrupted).splitlines()) == 1 + smoke_runs.EPOCHS * smoke_runs.SEEDS
+
+
+def test_resume_after_a_crash_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+    out = str(tmp_path / "crashed")
+    with pytest.raises(smoke_runs.Crash):
+        run.train(CFG, out, log=smoke_runs.crash_after("epoch 2/4"))
+    run.train(CFG, out, resume=True, log=lambda line: None)
+    assert text(out) == text(uninterrupted)
+    assert rundir.read_summary(out)["sessions"] == 2
+
+
+def test_presets():
+    paper = config.resolve("hopper", "pets", "paper")
+    assert paper.planner == planner.PlannerConfig()  # the PETS code's planner
+    assert paper.mbpo.model_train_freq == paper.loop.epoch_length == 1000
+    assert (paper.model.ensemble_size, paper.model.num_elites) == (7, 5)
+    cpu = config.resolve("inverted_pendulum", "pets", "cpu")
+    p = cpu.planner
+    assert (p.population, p.num_elites, p.iterations, p.horizon, p.particles) == (100, 10, 3, 15, 5)
+    assert cpu.loop.epoch_length == 1000 and cpu.epochs == 20  # the paper's 20,000 steps
+    assert planner.forward_passes(p) == 22575
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--preset", "mbpo"], "preset 'mbpo' is not defined for pets; valid: paper, cpu, smoke"),
+    (["--set", "planner.particles=7"], "planner.particles (7) must be a multiple of model.num_elites (5)"),
+    (["--set", "planner.num_elites=99"], "planner.num_elites (99) must be <= planner.population (16)"),
+    (["--set", "planner.propagation=ts9"], "unknown planner.propagation 'ts9'; valid: ts-inf, ts-1"),
+])
+def test_bad_planner_input_is_one_line_exit_2(args, message, tmp_path, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["train", "--env", "inverted_pendulum", "--algo", "pets", "--preset", "smoke",
+                  "--out", str(out)] + args)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_planner_buffers_that_do_not_fit_are_refused(monkeypatch):
+    cfg = config.resolve("inverted_pendulum", "pets", "smoke", {"planner.population": "200000"})
+    monkeypatch.setattr(run.memory, "available", lambda: (2 ** 30, "test memory"))
+    lines = []
+    with pytest.raises(run.MemoryLimitError, match="planner.population"):
+        run.check_memory(cfg, envs.make(cfg.env), lines.append)
+    assert "planner buffers" in lines[0]
+
+
+def test_the_cost_line_names_passes_and_time():
+    cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3)
+    line = run.planner_cost(cfg, envs.make(cfg.env))
+    assert "22,575 member forward passes" in line and "per epoch for 3 seed(s)" in line
