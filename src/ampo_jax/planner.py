@@ -1,7 +1,7 @@
 """PETS' planner: the cross-entropy method over action sequences, scored through the ensemble.
 
 At every real step ``plan`` optimizes a sequence of ``horizon`` actions for the current state and
-returns its first action (Chua et al. 2018; docs/algorithms.md, "PETS"):
+returns its first action (Chua et al. 2018; docs/design.md, "PETS: planning through the ensemble"):
 
 - ``cem``: ``iterations`` rounds (fewer if every variance falls below ``min_variance``) of
   ``population`` sequences drawn from a normal around the mean, truncated at 2 standard deviations,
