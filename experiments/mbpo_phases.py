@@ -37,7 +37,7 @@ from ampo_jax import algorithms, envs, loop
 from ampo_jax import config as C
 from ampo_jax.bench.harness import call_timed, compile_timed, load
 
-MODEL_BASED = [name for name in algorithms.NAMES if algorithms.get(name).model_based]
+MODEL_BASED = [name for name in algorithms.NAMES if algorithms.get(name).rollouts]  # SAC on model rollouts
 
 
 def timed(fn, *args, repeats):

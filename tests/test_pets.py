@@ -125,3 +125,14 @@ def test_the_cost_line_names_passes_and_time():
     cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3)
     line = run.planner_cost(cfg, envs.make(cfg.env))
     assert "22,575 member forward passes" in line and "per epoch for 3 seed(s)" in line
+
+
+@pytest.mark.slow
+def test_pets_balances_the_pendulum_within_3000_steps(tmp_path):
+    """experiments/pets.toml: the cpu preset, 3 seeds, 3 epochs of 1,000 real steps after 300 random
+    ones; the mean eval return over the seeds reaches 900 (of 1,000) by the last epoch (docs/results.md
+    has the curve and the time: about 35 min on 2 cores)."""
+    cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3, epochs=3)
+    rows = run.train(cfg, str(tmp_path / "run"), log=print)
+    means = [np.mean([r["eval_return"] for r in rows if r["epoch"] == e]) for e in range(3)]
+    assert max(means) >= 900, means

@@ -13,7 +13,7 @@ import threading
 import numpy as np
 import pytest
 
-from ampo_jax import cli, run, rundir, stats, sweep
+from ampo_jax import cli, planner, run, rundir, stats, sweep
 from ampo_jax.bench import reference
 
 SWEEP = """
@@ -77,7 +77,7 @@ preset = "smoke"
 
 def test_every_experiment_file_loads_at_both_sizes():
     files = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "*.toml")))
-    assert len(files) == 8
+    assert len(files) == 9
     for path in files:
         for size in sweep.SIZES:
             _, cells = sweep.load(path, size)
@@ -130,6 +130,11 @@ def test_estimate_scales_with_seeds_and_epochs():
     # 10 epochs of 1000 SAC updates at the measured 91 updates/s, plus env steps and evaluation
     assert 10 * 1000 / 91 * 0.8 < sac_s < 10 * 1000 / 91 * 1.4
     assert one > 20 * sac_s  # G3 = 20 and the model on top
+    pets = next(c.config for c in cells if c.name == "hopper-pets")
+    pets_s = sweep.estimate_seconds(dataclasses.replace(pets, seeds=1), 11, 3, 1) - compile_s
+    # an epoch plans 1,000 real steps and 10 x 1,000 evaluation steps at 1.5M member passes each
+    per_plan = planner.flops_per_step(pets.planner, pets.model, 11, 3) / (reference.section("sweep_estimate")["planner_gflops"] * 1e9)
+    assert 11_000 * per_plan < pets_s < 11_000 * per_plan * 1.2
 
 
 def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):

@@ -1,8 +1,9 @@
 """The compiled training loop: the components composed into one seed's ``init / explore / epoch``.
 
 ``make_train(config, env)`` builds the components the algorithm's row of ``algorithms.ALGORITHMS``
-names (always the SAC agent and the evaluation; the model phase if model-based; the adaptation phase
-if it has one) and returns a ``Program`` of pure functions of one seed's ``TrainState``:
+names (the SAC agent, or for pets the planner; the evaluation; the model phase if model-based; the
+adaptation phase if it has one) and returns a ``Program`` of pure functions of one seed's
+``TrainState``:
 
 - ``init(key) -> TrainState``: env, agent, replay buffer(s), dynamics model, RNG;
 - ``explore(ts) -> ts``: ``loop.init_steps`` uniform random actions, stored (one ``lax.scan``;
@@ -13,7 +14,8 @@ if it has one) and returns a ``Program`` of pure functions of one seed's ``Train
   phase if ``algorithms.adapting`` (a ``lax.cond`` on the unbatched epoch index, G2 =
   ``algorithms.adapt_steps`` a traced loop count); each real step is followed by G3 =
   ``loop.updates_per_step`` SAC updates on batches of ``real_ratio`` real and the rest model data
-  (all real for SAC);
+  (all real for SAC). For pets a chunk trains the model and each real step executes the planner's
+  action (``planner.plan``), with no rollouts and no SAC;
 - ``evaluate_metrics(agent_state, eval_key) -> metrics``: then ``loop.eval_episodes`` deterministic
   episodes, in a program of their own (``Trainer``): the epoch program then holds one copy of the
   env's step rather than two (compiling MuJoCo's step is most of an epoch's compile time), and the
