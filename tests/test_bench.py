@@ -1,6 +1,7 @@
 """`ampo bench`: its three timing modes run the same unit, its units are the epoch's (the components'
-public functions, driven one call at a time, reproduce what the compiled phases compute), its
-targets and reference data, its CLI, and the quick bench end to end (valid JSON, no timing asserts)."""
+public functions, driven one call at a time, reproduce what the compiled phases compute), the
+planner step's per-step driver computes ``planner.plan``'s plan, its targets and reference data, its
+CLI, and the quick bench end to end (valid JSON, no timing asserts)."""
 
 import dataclasses
 import json
@@ -13,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, sac
-from ampo_jax.bench import epochs, harness, phases, reference, report, units
+from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, planner, sac
+from ampo_jax.bench import epochs, harness, phases, plans, reference, report, units
 
 
 def _toy_step(c, i, w):
@@ -143,6 +144,52 @@ def test_per_step_epoch_runs():
     assert (r["k"], r["chunks"], r["model_passes"]) == (1, 2, cfg.model.max_passes) and r["g2"] > 0
 
 
+MATMUL = dict(small=dict(n=256, gflops=50.0), large=dict(n=2048, gflops=80.0))  # a stand-in matmul limit
+
+
+def test_per_step_plan_is_the_plan():
+    """The planner step's per-step driver (one jitted ``cem_iteration`` per call while the host reads
+    ``cem_continues``, then the final scoring) returns ``planner.plan``'s action, warm start and
+    metrics, here with CEM stopping early on its variance: as many calls as the plan's iterations."""
+    cfg = config_lib.resolve("inverted_pendulum", "pets", "smoke",
+                             {"planner.iterations": "6", "planner.min_variance": "0.1"})
+    env, pc, dc = envs.make(cfg.env), cfg.planner, cfg.model
+    key = jax.random.PRNGKey(4)
+    model = dynamics.init(key, env.spec.obs_dim, env.spec.act_dim, dc)
+    obs = jax.jit(env.reset)(key).obs
+    warm = planner.shift(jax.random.uniform(key, (pc.horizon, env.spec.act_dim), minval=-0.5, maxval=0.5))
+    whole = jax.jit(planner.make_plan(pc, env.termination_fn, dc.num_elites))(model, obs, warm, key)
+    programs = [jax.jit(f) for f in plans.per_step_programs(pc, env.termination_fn, dc.num_elites)]
+    mine, calls = plans.per_step_plan(*programs, model, obs, warm, key)
+    assert 0 < calls == int(whole[2]["plan_iterations"]) < pc.iterations
+    assert set(mine[2]) == set(whole[2])
+    for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(whole)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
+def test_planner_row_is_consistent():
+    """A planner row at tiny sizes: both modes ran the configured iterations and agree, its FLOPs are
+    ``planner.flops_per_step``'s, its rates and matmul shares are those FLOPs over its best times."""
+    cfg = config_lib.resolve("inverted_pendulum", "pets", "smoke", {})
+    env, pc = envs.make(cfg.env), cfg.planner
+    r = plans.plan_row(cfg, env, 2, MATMUL)
+    o, a = env.spec.obs_dim, env.spec.act_dim
+    assert r["iterations"] == r["per_step_iterations"] == pc.iterations
+    assert r["action_max_diff"] < 1e-6 and r["plan_return"] == pytest.approx(r["per_step_plan_return"], abs=1e-6)
+    assert r["forward_passes"] == planner.forward_passes(pc)
+    assert r["flops"] == planner.flops_per_step(pc, cfg.model, o, a) > 0
+    assert len(r["compiled_times_s"]) == len(r["per_step_times_s"]) == 2
+    assert r["compiled_s"] == min(r["compiled_times_s"]) > 0 and r["per_step_s"] == min(r["per_step_times_s"]) > 0
+    assert r["compiled_gflops"] == pytest.approx(r["flops"] / r["compiled_s"] / 1e9)
+    assert r["per_step_gflops"] == pytest.approx(r["flops"] / r["per_step_s"] / 1e9)
+    assert r["compiled_over_per_step"] == pytest.approx(r["per_step_s"] / r["compiled_s"])
+    assert r["matmul_share"] == pytest.approx(dict(small=r["compiled_gflops"] / 50, large=r["compiled_gflops"] / 80))
+    assert r["compiled_compile_s"] > 0 and r["per_step_compile_s"] > 0
+    per_pass = planner.flops_per_step(pc, cfg.model, o, a) // planner.forward_passes(pc)
+    assert plans.plan_flops(pc, cfg.model, o, a, 0) == (pc.particles * pc.horizon,
+                                                         pc.particles * pc.horizon * per_pass)
+
+
 def _result(ratio=2.0):
     """A result with every measured target met; PyTorch ratios ``ratio`` (None: torch not installed)."""
     ph = {name: dict(compiled_over_per_step=5.0, compiled_gflops=60.0) for name in report.PHASES}
@@ -254,10 +301,19 @@ def test_quick_bench_writes_valid_json_and_a_table(tmp_path):
     assert (ps["k"], ps["chunks"]) == (algorithms.rollout_length(cfg, 0), algorithms.chunks_per_epoch(cfg))
     assert result["machine"]["versions"]["jax"] == jax.__version__
     assert len(result["targets"]) == 10  # no 4-seed point in --quick
+    p = result["planner"]
+    assert p["env"] == "hopper" and list(p["presets"]) == list(plans.PRESETS)
+    for name, row in p["presets"].items():
+        pc = config_lib.resolve("hopper", "pets", name).planner
+        assert (row["population"], row["num_elites"], row["horizon"], row["particles"]) == \
+            (pc.population, pc.num_elites, pc.horizon, pc.particles)
+        assert row["iterations"] == row["per_step_iterations"] and row["compiled_s"] > 0 and row["per_step_s"] > 0
+        assert row["compiled_gflops"] == pytest.approx(row["flops"] / row["compiled_s"] / 1e9)
     for name in phases.PEER_UNITS:
         assert set(phases.PYTORCH_NULL) <= set(result["phases"]["phases"][name]["pytorch"])
     table = (out / "bench.md").read_text()
     assert "| SAC update |" in table and "## Targets" in table and "## JAX compiled vs PyTorch" in table
+    assert "## PETS planner step (hopper" in table and "| paper | 1,500,600 |" in table
     assert f"{reference.section('pytorch_mbpo_hopper')['seconds_per_1000_steps']} s per 1000 steps" in table
     assert not [name for name in os.listdir(out) if name.endswith(".tmp")]
 

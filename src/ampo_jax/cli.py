@@ -130,13 +130,15 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--ci", default="std", choices=("std", "bootstrap"),
                       help="each line's band: std, the mean +- one std over seeds; bootstrap, the "
                       "interquartile mean with its 95%% bootstrap confidence interval (default: std)")
-    bench = sub.add_parser("bench", help="throughput per phase (eager, per-step jit, compiled), seeds scaling, "
-                           "FLOPs against the matmul limit, compile times; writes bench.json and bench.md")
+    bench = sub.add_parser("bench", help="throughput per phase (eager, per-step jit, compiled), the PETS planner "
+                           "step, seeds scaling, FLOPs against the matmul limit, compile times; writes bench.json "
+                           "and bench.md")
     bench.add_argument("--out", required=True, metavar="DIR", help="folder for bench.json and bench.md")
     bench.add_argument("--quick", action="store_true",
                        help="fewer units per mode and seeds 1, 2 only (a few minutes on 2 cores; for CI)")
     bench.add_argument("--env", default="hopper", metavar="ENV",
-                       help=f"env of the paper-preset phases, one of: {', '.join(ENV_NAMES)} (default: hopper)")
+                       help=f"env of the paper-preset phases and the planner step, one of: {', '.join(ENV_NAMES)} "
+                       "(default: hopper)")
     bench.add_argument("--epoch-env", default=None, metavar="ENV",
                        help="env of the smoke-size epoch (per-step vs compiled, seeds scaling, compile "
                        "times) (default: --env; inverted_pendulum with --quick, the fastest to compile)")

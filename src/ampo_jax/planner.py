@@ -17,15 +17,17 @@ returns its first action (Chua et al. 2018; docs/algorithms.md, "PETS"):
   step's reward and nothing after it. A sequence whose score is not finite scores ``NAN_RETURN``.
 
 The functions take the model as a ``MemberStep``, so the tests drive them with toy models and the
-loop with the ensemble's elites (``ensemble_step``). Everything is shape-static: one real step's plan
-is a ``while_loop`` over the CEM iterations around a ``scan`` over the horizon, all sequences and
-particles in one batched forward pass per member and step.
+loop with the ensemble's elites (``ensemble_step``). ``cem``'s loop is made of ``cem_start``,
+``cem_continues`` and ``cem_iteration``, and ``plan`` of ``plan_score`` and ``plan_outputs`` around
+it, so that ``ampo bench`` can run the same plan one jitted iteration at a time. Everything is
+shape-static: one real step's plan is a ``while_loop`` over the CEM iterations around a ``scan`` over
+the horizon, all sequences and particles in one batched forward pass per member and step.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -124,32 +126,52 @@ def initial_variance(shape) -> jax.Array:
     return jnp.full(shape, (ACTION_HIGH - ACTION_LOW) ** 2 / 16, jnp.float32)
 
 
+class CEMCarry(NamedTuple):
+    """CEM's state between iterations: iterations done, the distribution's mean and variance [H, A],
+    the key, and the last iteration's elite spread (the standard deviation of its elite scores)."""
+
+    iteration: jax.Array
+    mean: jax.Array
+    var: jax.Array
+    key: jax.Array
+    elite_spread: jax.Array
+
+
+def cem_start(mean: jax.Array, key: jax.Array) -> CEMCarry:
+    """The carry ``cem`` starts from: ``mean`` [H, A] and ``initial_variance``, no iteration done."""
+    return CEMCarry(jnp.zeros((), jnp.int32), mean, initial_variance(mean.shape), key, jnp.zeros((), mean.dtype))
+
+
+def cem_continues(carry: CEMCarry, config: PlannerConfig) -> jax.Array:
+    """Whether ``cem`` runs another iteration: fewer than ``iterations`` done and some variance
+    still above ``min_variance``."""
+    return (carry.iteration < config.iterations) & (jnp.max(carry.var) > config.min_variance)
+
+
+def cem_iteration(score: Callable, carry: CEMCarry, config: PlannerConfig) -> CEMCarry:
+    """One CEM iteration: ``population`` sequences sampled around the mean, scored by ``score``, the
+    mean and variance moved towards the ``num_elites`` best ones'."""
+    lb, ub, c = ACTION_LOW, ACTION_HIGH, config
+    key, k_sample, k_score = jax.random.split(carry.key, 3)
+    mean, var = carry.mean, carry.var
+    sd = jnp.sqrt(jnp.minimum(var, jnp.minimum(jnp.square((mean - lb) / 2), jnp.square((ub - mean) / 2))))
+    noise = jax.random.truncated_normal(k_sample, -2.0, 2.0, (c.population,) + mean.shape)
+    seqs = jnp.clip(mean + sd * noise, lb, ub)
+    top, idx = jax.lax.top_k(score(seqs, k_score), c.num_elites)
+    elite = seqs[idx]
+    mean = c.alpha * mean + (1 - c.alpha) * jnp.mean(elite, axis=0)
+    var = c.alpha * var + (1 - c.alpha) * jnp.var(elite, axis=0)
+    return CEMCarry(carry.iteration + 1, mean, var, key, jnp.std(top))
+
+
 def cem(score: Callable, mean: jax.Array, key: jax.Array, config: PlannerConfig):
     """Maximize ``score(seqs [N, H, A], key) -> [N]`` over sequences within the action bounds,
-    starting from ``mean`` [H, A]. -> (mean [H, A], {iterations, elite_spread}); elite_spread is the
-    standard deviation of the last iteration's elite scores."""
-    lb, ub = ACTION_LOW, ACTION_HIGH
-    c = config
-
-    def cond(carry):
-        i, _, var, _, _ = carry
-        return (i < c.iterations) & (jnp.max(var) > c.min_variance)
-
-    def body(carry):
-        i, mean, var, key, _ = carry
-        key, k_sample, k_score = jax.random.split(key, 3)
-        sd = jnp.sqrt(jnp.minimum(var, jnp.minimum(jnp.square((mean - lb) / 2), jnp.square((ub - mean) / 2))))
-        noise = jax.random.truncated_normal(k_sample, -2.0, 2.0, (c.population,) + mean.shape)
-        seqs = jnp.clip(mean + sd * noise, lb, ub)
-        top, idx = jax.lax.top_k(score(seqs, k_score), c.num_elites)
-        elite = seqs[idx]
-        mean = c.alpha * mean + (1 - c.alpha) * jnp.mean(elite, axis=0)
-        var = c.alpha * var + (1 - c.alpha) * jnp.var(elite, axis=0)
-        return i + 1, mean, var, key, jnp.std(top)
-
-    carry = (jnp.zeros((), jnp.int32), mean, initial_variance(mean.shape), key, jnp.zeros((), mean.dtype))
-    i, mean, _, _, spread = jax.lax.while_loop(cond, body, carry)
-    return mean, dict(iterations=i, elite_spread=spread)
+    starting from ``mean`` [H, A]: ``cem_iteration`` while ``cem_continues``. -> (mean [H, A],
+    {iterations, elite_spread}); elite_spread is the standard deviation of the last iteration's
+    elite scores."""
+    carry = jax.lax.while_loop(lambda c: cem_continues(c, config), lambda c: cem_iteration(score, c, config),
+                               cem_start(mean, key))
+    return carry.mean, dict(iterations=carry.iteration, elite_spread=carry.elite_spread)
 
 
 def shift(mean: jax.Array) -> jax.Array:
@@ -163,21 +185,36 @@ def initial_plan(config: PlannerConfig, act_dim: int) -> jax.Array:
     return jnp.full((config.horizon, act_dim), (ACTION_LOW + ACTION_HIGH) / 2, jnp.float32)
 
 
+def plan_score(step: MemberStep, termination_fn: Callable, obs: jax.Array, config: PlannerConfig,
+               members: int) -> Callable:
+    """``plan``'s ``score(seqs, key) -> [N]``: ``sequence_returns`` from ``obs`` with the config's
+    particles and propagation."""
+
+    def score(seqs, key):
+        return sequence_returns(step, termination_fn, obs, seqs, key, members, config.particles, config.propagation)
+
+    return score
+
+
+def plan_outputs(score: Callable, mean: jax.Array, stats: dict, key: jax.Array):
+    """What ``plan`` returns from CEM's final ``mean`` and ``stats``: the first action, the next
+    step's warm start and the metrics, plan_return scored with ``key``'s fresh particles."""
+    metrics = dict(plan_return=score(mean[None], key)[0], plan_iterations=stats["iterations"].astype(jnp.float32),
+                   plan_elite_spread=stats["elite_spread"])
+    return mean[0], shift(mean), metrics
+
+
 def plan(step: MemberStep, termination_fn: Callable, obs: jax.Array, warm: jax.Array, key: jax.Array,
          config: PlannerConfig, members: int):
     """One real step's plan from ``obs`` [obs_dim], CEM starting at ``warm`` [H, A] (the previous
     solution shifted, or ``initial_plan``). -> (action [A]: the final mean's first action, the next
     step's warm start, metrics ``PLAN_METRICS``: plan_return is the final mean sequence's predicted
-    return, scored with fresh particles)."""
+    return, scored with fresh particles). ``cem`` gets the first key of ``jax.random.split(key)``, the
+    final scoring the second."""
     k_cem, k_return = jax.random.split(key)
-
-    def score(seqs, k):
-        return sequence_returns(step, termination_fn, obs, seqs, k, members, config.particles, config.propagation)
-
+    score = plan_score(step, termination_fn, obs, config, members)
     mean, stats = cem(score, warm, k_cem, config)
-    metrics = dict(plan_return=score(mean[None], k_return)[0], plan_iterations=stats["iterations"].astype(jnp.float32),
-                   plan_elite_spread=stats["elite_spread"])
-    return mean[0], shift(mean), metrics
+    return plan_outputs(score, mean, stats, k_return)
 
 
 def make_plan(config: PlannerConfig, termination_fn: Callable, members: int) -> Callable:

@@ -1,7 +1,7 @@
 """``ampo bench`` and the measurement code it shares with the speed scripts in experiments/.
 
 What a run costs, phase by phase, and how far the compiled pipeline is from eager code, from
-hand-written per-step jit code and from the hardware. Four parts, measured in one invocation (on a
+hand-written per-step jit code and from the hardware. Five parts, measured in one invocation (on a
 shared machine only ratios measured side by side mean much; the load is recorded before and after):
 
 1. **Phases** (``phases``) at the paper preset of ``--env`` (default hopper), one seed, AMPO's sizes.
@@ -15,6 +15,9 @@ shared machine only ratios measured side by side mean much; the load is recorded
 3. **Seeds scaling**: that epoch vmapped over 1, 2, 4, 8 seeds (1, 2 with ``--quick``), with peak RSS
    and XLA's memory figures.
 4. **Compile time** of that epoch program cold and from the persistent cache.
+5. **PETS planner step** (``plans``): one real step's CEM plan on ``--env`` at the pets paper and
+   cpu presets, the whole plan compiled as one program against one jitted CEM iteration per call
+   from Python, with its FLOPs against the same matmul chains.
 
 Parts 2 to 4 run in child processes (``python -m ampo_jax.bench WORKER_JSON``). ``run_bench``
 (``suite``) writes ``bench.json`` and ``bench.md`` (``report``). ``harness`` is the one timing

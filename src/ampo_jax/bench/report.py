@@ -211,11 +211,36 @@ def _epochs(result: dict) -> list[str]:
     return lines
 
 
+def _planner(result: dict) -> list[str]:
+    """One real step's PETS plan per pets preset, compiled against per-step jit; its GFLOP/s over both
+    matmul chains."""
+    p, mm = result["planner"], result["matmul"]
+    small, large = mm["small"]["n"], mm["large"]["n"]
+    lines = ["", f"## PETS planner step ({p['env']}, one real step's plan)", "",
+             "| preset | passes per step | GFLOP per step | compile s (per-step, compiled) | per-step jit | compiled "
+             f"| compiled / per-step | compiled GFLOP/s | share of matmul limit ({small}-wide, {large}-wide) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in p["presets"].items():
+        share = r["matmul_share"]
+        lines.append(f"| {name} | {r['forward_passes']:,} | {r['flops'] / 1e9:.2f} "
+                     f"| {r['per_step_compile_s']:.1f}, {r['compiled_compile_s']:.1f} | {fmt_s(r['per_step_s'])} "
+                     f"| {fmt_s(r['compiled_s'])} | {r['compiled_over_per_step']:.2f}x | {r['compiled_gflops']:.1f} "
+                     f"| {share['small']:.0%}, {share['large']:.0%} |")
+    lines += ["", "Passes: member forward passes (rows through one member) of the iterations the plan ran; FLOPs: "
+              f"their matmuls (`planner.flops_per_step`). The planner's matmuls are 200 wide: the {small}-wide "
+              "chain is the nearer limit. Compiled: the whole plan as one program; per-step jit: one jitted "
+              "CEM iteration per call from Python, then the final scoring; compile s: tracing, lowering and the XLA "
+              "compile (short where the persistent cache holds the program). The best of "
+              f"{p['repeats']} call{'s' if p['repeats'] != 1 else ''} per mode after a warm-up call, the modes "
+              f"alternating. A fresh ensemble, an `env.reset` observation, seed {p['seed']}."]
+    return lines + [f"- {name}: {r['note']}" for name, r in p["presets"].items()]
+
+
 def markdown(result: dict) -> str:
     """bench.md: the machine, the matmul limit, the phases, JAX compiled vs PyTorch, the paper-preset
-    epoch, the epochs and the seeds scaling, the targets."""
+    epoch, the epochs and the seeds scaling, the PETS planner step, the targets."""
     lines = _header(result) + _phases(result) + _pytorch(result)
-    lines += _paper_epoch(result, reference.section("pytorch_mbpo_hopper")) + _epochs(result)
+    lines += _paper_epoch(result, reference.section("pytorch_mbpo_hopper")) + _epochs(result) + _planner(result)
     lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     met = {True: "yes", False: "no", None: "n/a"}
     lines += [f"| {t['target']} | {t['value']} | {met[t['met']]} |" for t in result["targets"]]

@@ -7,7 +7,7 @@ import time
 from typing import Callable, Optional
 
 from ampo_jax import envs
-from ampo_jax.bench import BenchError, epochs, harness, phases, report
+from ampo_jax.bench import BenchError, epochs, harness, phases, plans, report
 
 
 def check_out_dir(out_dir: str, overwrite: bool) -> None:
@@ -27,8 +27,9 @@ def check_env(name: str) -> None:
 def run_bench(out_dir: str, quick: bool = False, env_name: str = "hopper", epoch_env: Optional[str] = None,
               overwrite: bool = False, log: Callable[[str], None] = print) -> dict:
     """Measure everything and write ``out_dir/bench.json`` and ``bench.md`` (``report.write``). The
-    phases run at ``env_name``'s paper preset; the epoch parts at ``epoch_env``'s smoke preset
-    (default: inverted_pendulum with ``quick``, else ``env_name``)."""
+    phases run at ``env_name``'s paper preset, the planner step on ``env_name`` at the pets presets;
+    the epoch parts at ``epoch_env``'s smoke preset (default: inverted_pendulum with ``quick``, else
+    ``env_name``)."""
     check_env(env_name)
     epoch_env = epoch_env or ("inverted_pendulum" if quick else env_name)
     check_env(epoch_env)
@@ -42,6 +43,7 @@ def run_bench(out_dir: str, quick: bool = False, env_name: str = "hopper", epoch
     log(f"matmul limit: {result['matmul']['large']['gflops']:.1f} GFLOP/s (2048 wide), "
         f"{result['matmul']['small']['gflops']:.1f} GFLOP/s (256 wide)")
     result["phases"] = phases.bench_phases(env_name, quick, repeats, log)
+    result["planner"] = plans.bench_planner(env_name, repeats, result["matmul"], log)
     result["epochs"] = epochs.bench_epochs(epoch_env, (1, 2) if quick else (1, 2, 4, 8), 3 if quick else 10, log)
     result["load_after"] = harness.load()
     result["wall_s"] = time.perf_counter() - t0
