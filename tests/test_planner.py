@@ -75,16 +75,17 @@ def test_ts_inf_particles_keep_their_member():
 
 
 def test_ts1_particles_switch_members():
-    """TS-1 re-deals particles every step: returns mix the members, with the same mean number of
-    member-1 steps (H/2 per particle)."""
-    H, particles = 8, 4
+    """TS-1 re-deals each sequence's particles every step: returns mix the members, every sequence
+    with H/2 member-1 steps per particle on average, each with its own deal."""
+    H, particles, N = 8, 4, 3
     step = lambda obs, act, key: (obs + jnp.asarray([0.0, 1.0])[:, None, None], jnp.asarray([0.0, 1.0])[:, None]
                                   * jnp.ones(obs.shape[:2]))
-    ret = planner.particle_returns(step, never, jnp.zeros(1), jnp.zeros((1, H, 1)), jax.random.PRNGKey(5),
+    ret = planner.particle_returns(step, never, jnp.zeros(1), jnp.zeros((N, H, 1)), jax.random.PRNGKey(5),
                                    members=2, particles=particles, propagation="ts-1")
-    ret = np.asarray(ret)[:, 0]  # member-1 steps of each particle
-    assert ret.sum() == particles * H / 2
-    assert not set(ret) <= {0.0, H}  # some particle took both members
+    ret = np.asarray(ret)  # member-1 steps of each particle of each sequence
+    np.testing.assert_array_equal(ret.sum(axis=0), np.full(N, particles * H / 2))
+    assert not set(ret.ravel()) <= {0.0, H}  # some particle took both members
+    assert len({tuple(ret[:, n]) for n in range(N)}) > 1  # the sequences are dealt apart
 
 
 def test_termination_stops_a_particles_reward():

@@ -137,7 +137,7 @@ MBPO_OWN = {
     "halfcheetah": dict(epochs=400, mbpo=dict(rollout_schedule=(0, 1, 1, 1))),
     "ant": dict(mbpo=dict(rollout_schedule=(20, 100, 1, 25))),
 }
-# PETS (docs/algorithms.md): the ensemble as for MBPO, trained on all real data every
+# PETS (docs/design.md, "PETS: planning through the ensemble"): the ensemble as for MBPO, trained on all real data every
 # mbpo.model_train_freq real steps; paper: the PETS code's planner (PlannerConfig's defaults) and one
 # model training per epoch (a PETS trial: an episode's worth of steps); cpu: a planner about 66 times
 # cheaper per step, an epoch of 1000 steps (a trial) with the model trained every 250 and 2

@@ -86,8 +86,8 @@ def particle_returns(step: MemberStep, termination_fn: Callable, obs: jax.Array,
                      key: jax.Array, members: int, particles: int, propagation: str = "ts-inf") -> jax.Array:
     """Each particle's predicted return of each sequence from ``obs``: the summed rewards until its
     state terminates. obs [obs_dim], seqs [N, H, act_dim] -> [particles, N]. Particle slot p runs
-    through member p // (particles / members); ``ts-1`` permutes the particles over the slots before
-    every step (one permutation for all sequences)."""
+    through member p // (particles / members); ``ts-1`` permutes each sequence's particles over the
+    slots before every step (a permutation per sequence, as the PETS code does)."""
     if particles % members:
         raise ValueError(f"{particles} particles do not split evenly over {members} members")
     N, H, A = seqs.shape
@@ -99,8 +99,9 @@ def particle_returns(step: MemberStep, termination_fn: Callable, obs: jax.Array,
         act, k = xs  # act [N, A]
         k_perm, k_step = jax.random.split(k)
         if propagation == "ts-1":
-            perm = jax.random.permutation(k_perm, particles)
-            s, ret, alive = s[perm], ret[perm], alive[perm]
+            perm = jnp.argsort(jax.random.uniform(k_perm, (particles, N)), axis=0)  # [P, N]
+            s = jnp.take_along_axis(s, perm[..., None], axis=0)
+            ret, alive = jnp.take_along_axis(ret, perm, axis=0), jnp.take_along_axis(alive, perm, axis=0)
         a = jnp.broadcast_to(act, (particles, N, A))
         nxt, r = step(s.reshape(members, per_member * N, -1), a.reshape(members, per_member * N, A), k_step)
         nxt, r = nxt.reshape(particles, N, -1), r.reshape(particles, N)
