@@ -261,9 +261,7 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sac.gamma must be in [0, 1], got {cfg.sac.gamma}")
     if not cfg.sac.hidden_sizes or min(cfg.sac.hidden_sizes) < 1:
         raise ConfigError(f"sac.hidden_sizes must be positive layer widths, got {cfg.sac.hidden_sizes}")
-    if cfg.preset not in algorithms.get(cfg.algo).presets:
-        raise ConfigError(f"preset {cfg.preset!r} is not defined for {cfg.algo}; valid: "
-                          f"{', '.join(algorithms.get(cfg.algo).presets)}")
+    _check_preset(cfg.algo, cfg.preset)
     if cfg.model_based:
         _validate_model_based(cfg)
     if algorithms.get(cfg.algo).planner and cfg.planner.num_elites > cfg.planner.population:
@@ -272,6 +270,12 @@ def validate(cfg: Config) -> None:
     if algorithms.get(cfg.algo).planner and cfg.planner.particles % cfg.model.num_elites:
         raise ConfigError(f"planner.particles ({cfg.planner.particles}) must be a multiple of model.num_elites "
                           f"({cfg.model.num_elites}): each elite propagates the same number of particles")
+
+
+def _check_preset(algo: str, preset: str) -> None:
+    """Each algorithm has some of the presets (``algorithms.Algorithm.presets``)."""
+    if preset not in algorithms.get(algo).presets:
+        raise ConfigError(f"preset {preset!r} is not defined for {algo}; valid: {', '.join(algorithms.get(algo).presets)}")
 
 
 def _validate_model_based(cfg: Config) -> None:
@@ -305,8 +309,7 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
     _one_of("env", env, ENV_NAMES)
     _one_of("preset", preset, PRESETS)
     _one_of("algo", algo, ALGOS)
-    if preset not in algorithms.get(algo).presets:
-        raise ConfigError(f"preset {preset!r} is not defined for {algo}; valid: {', '.join(algorithms.get(algo).presets)}")
+    _check_preset(algo, preset)
     cfg = Config(env=env, algo=algo, preset=preset)
     facts = PAPER_ENV[env]
     cfg = _apply_dict(cfg, {
