@@ -264,11 +264,17 @@ def validate(cfg: Config) -> None:
     _check_preset(cfg.algo, cfg.preset)
     if cfg.model_based:
         _validate_model_based(cfg)
-    if algorithms.get(cfg.algo).planner and cfg.planner.num_elites > cfg.planner.population:
-        raise ConfigError(f"planner.num_elites ({cfg.planner.num_elites}) must be <= planner.population "
-                          f"({cfg.planner.population})")
-    if algorithms.get(cfg.algo).planner and cfg.planner.particles % cfg.model.num_elites:
-        raise ConfigError(f"planner.particles ({cfg.planner.particles}) must be a multiple of model.num_elites "
+    if algorithms.get(cfg.algo).planner:
+        _validate_planner(cfg)
+
+
+def _validate_planner(cfg: Config) -> None:
+    """What involves two fields (``planner.PlannerConfig`` checks each field alone)."""
+    p = cfg.planner
+    if p.num_elites > p.population:
+        raise ConfigError(f"planner.num_elites ({p.num_elites}) must be <= planner.population ({p.population})")
+    if p.particles % cfg.model.num_elites:
+        raise ConfigError(f"planner.particles ({p.particles}) must be a multiple of model.num_elites "
                           f"({cfg.model.num_elites}): each elite propagates the same number of particles")
 
 

@@ -17,36 +17,14 @@ def make_evaluate(env: MjxEnv, act_deterministic: Callable, episodes: int, max_s
     truncated or reaches ``max_steps``; the loop ends when every episode has ended.
     ``act_deterministic(agent_state, obs [N, obs_dim]) -> actions [N, act_dim]``; with ``memory``
     (``N -> the episodes' initial policy memory``, e.g. a planner's warm starts) it is
-    ``(state, obs, memory, key) -> (actions, memory)``, with a fresh key every step."""
-    if memory is not None:
-        return _make_evaluate_with_memory(env, act_deterministic, episodes, max_steps, memory)
-
-    def evaluate(agent_state, key):
-        states = jax.vmap(env.reset)(jax.random.split(key, episodes))
-        alive = jnp.ones((episodes,), bool)
-        returns = jnp.zeros((episodes,))
-
-        def cond(carry):
-            t, _, _, alive = carry
-            return jnp.logical_and(t < max_steps, jnp.any(alive))
-
-        def body(carry):
-            t, states, returns, alive = carry
-            states = jax.vmap(env.step)(states, act_deterministic(agent_state, states.obs))
-            returns = returns + jnp.where(alive, states.reward, 0.0)
-            alive = alive & ~(states.terminated | states.truncated)
-            return t + 1, states, returns, alive
-
-        _, _, returns, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), states, returns, alive))
-        return returns
-
-    return evaluate
-
-
-def _make_evaluate_with_memory(env: MjxEnv, act: Callable, episodes: int, max_steps: int, memory: Callable):
-    """``make_evaluate`` for a policy that carries memory between steps and draws random numbers (a
-    planner: its sampling is not exploration noise; the action it executes is its deterministic
-    choice). The episodes' resets use the same keys as the memoryless evaluation's."""
+    ``(state, obs, memory, key) -> (actions, memory)``, with a fresh key every step (a planner's
+    sampling: not exploration noise, the action it executes is its deterministic choice). The resets
+    use the same keys either way."""
+    if memory is None:
+        act = lambda state, obs, mem, key: (act_deterministic(state, obs), mem)  # noqa: E731
+        memory = lambda n: None  # noqa: E731
+    else:
+        act = act_deterministic
 
     def evaluate(state, key):
         states = jax.vmap(env.reset)(jax.random.split(key, episodes))

@@ -27,13 +27,12 @@ the horizon, all sequences and particles in one batched forward pass per member 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
 from ampo_jax import dynamics
-from ampo_jax.rundir import PLAN_METRICS  # noqa: F401  (the metrics ``plan`` returns)
 
 PROPAGATIONS = ("ts-inf", "ts-1")
 NAN_RETURN = -1e6  # the score of a sequence whose predicted return is not finite (the PETS code's cost 1e6)
@@ -209,7 +208,7 @@ def plan(step: MemberStep, termination_fn: Callable, obs: jax.Array, warm: jax.A
          config: PlannerConfig, members: int):
     """One real step's plan from ``obs`` [obs_dim], CEM starting at ``warm`` [H, A] (the previous
     solution shifted, or ``initial_plan``). -> (action [A]: the final mean's first action, the next
-    step's warm start, metrics ``PLAN_METRICS``: plan_return is the final mean sequence's predicted
+    step's warm start, metrics ``rundir.PLAN_METRICS``: plan_return is the final mean sequence's predicted
     return, scored with fresh particles). ``cem`` gets the first key of ``jax.random.split(key)``, the
     final scoring the second."""
     k_cem, k_return = jax.random.split(key)
@@ -239,11 +238,13 @@ def batched(act: Callable) -> Callable:
     return act_all
 
 
-def forward_passes(config: PlannerConfig) -> int:
-    """Member forward passes (rows through one member) of one real step's plan at most:
-    iterations x population x particles x horizon, plus the final sequence's particles x horizon."""
+def forward_passes(config: PlannerConfig, iterations: Optional[int] = None) -> int:
+    """Member forward passes (rows through one member) of one real step's plan: iterations x
+    population x particles x horizon, plus the final sequence's particles x horizon. ``iterations``:
+    the CEM iterations it ran (default ``config.iterations``, the most)."""
     c = config
-    return (c.iterations * c.population + 1) * c.particles * c.horizon
+    iterations = c.iterations if iterations is None else iterations
+    return (iterations * c.population + 1) * c.particles * c.horizon
 
 
 def working_bytes(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim: int, act_dim: int,
@@ -257,8 +258,10 @@ def working_bytes(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim
     return 4 * envs * (rows * per_row + 4 * c.population * c.horizon * act_dim)
 
 
-def flops_per_step(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim: int, act_dim: int) -> int:
-    """Multiply-add FLOPs (2 per MAC) of the member forward passes of one real step's plan."""
+def flops_per_step(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_dim: int, act_dim: int,
+                   iterations: Optional[int] = None) -> int:
+    """Multiply-add FLOPs (2 per MAC) of the member forward passes of one real step's plan
+    (``forward_passes``, at ``iterations``)."""
     sizes = (obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),)
     per_pass = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-    return forward_passes(config) * per_pass
+    return forward_passes(config, iterations) * per_pass

@@ -36,7 +36,7 @@ import numpy as np
 from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax import algorithms, loop, memory, rundir
+from ampo_jax import algorithms, loop, memory, planner, rundir
 from ampo_jax.loop import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
 
@@ -104,7 +104,7 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
 def planner_cost(cfg: config_lib.Config, env) -> str:
     """The planner's cost line: member forward passes and FLOPs per real step, and a rough time per
     epoch (its real steps and its evaluation episodes each plan at every step) on 2 CPU cores."""
-    from ampo_jax import planner, sweep
+    from ampo_jax import sweep  # sweep imports run
 
     p = cfg.planner
     flops = planner.flops_per_step(p, cfg.model, env.spec.obs_dim, env.spec.act_dim)

@@ -77,9 +77,7 @@ def plan_flops(pc: planner.PlannerConfig, dc: dynamics.DynamicsConfig, obs_dim: 
                iterations: int) -> tuple[int, int]:
     """(member forward passes, FLOPs) of a plan that ran ``iterations`` CEM iterations (CEM can stop
     before ``pc.iterations``): ``planner.forward_passes`` and ``flops_per_step`` at that count."""
-    per_pass = planner.flops_per_step(pc, dc, obs_dim, act_dim) // planner.forward_passes(pc)
-    passes = (iterations * pc.population + 1) * pc.particles * pc.horizon
-    return passes, passes * per_pass
+    return planner.forward_passes(pc, iterations), planner.flops_per_step(pc, dc, obs_dim, act_dim, iterations)
 
 
 def plan_row(cfg: config_lib.Config, env, repeats: int, matmul: dict) -> dict:
