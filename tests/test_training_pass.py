@@ -19,7 +19,7 @@ def test_train_pass_equals_minibatch_steps_over_pass_rows():
     d = dynamics.prepare(data, jnp.int32(size), jax.random.split(k[5]), dc)
     key = jax.random.PRNGKey(7)
 
-    got = jax.jit(lambda p, o, d: dynamics.train_pass(p, o, d, key, dc))(state.params, state.opt_state, d)
+    got = jax.jit(lambda p, o, d: dynamics.train_pass(p, o, d, key, dc)[:3])(state.params, state.opt_state, d)
 
     def reference(params, opt_state, d):
         rows = dynamics.pass_rows(d, key, dc)

@@ -34,6 +34,9 @@ from ampo_jax import nets
 # ----------------------------------------------------------------------------------------------
 
 
+LOSSES = ("nll", "multistep", "nll+multistep")  # ``DynamicsConfig.loss``
+
+
 @dataclasses.dataclass(frozen=True)
 class DynamicsConfig:
     """Every number of the dynamics model (docs/design.md). Frozen and hashable: a static arg."""
@@ -58,12 +61,29 @@ class DynamicsConfig:
     init_min_logvar: float = -10.0
     logvar_bound_coef: float = 0.01  # loss += coef * (sum max_logvar - sum min_logvar)
     history_length: int = 0  # > 0: metrics carry the per-pass holdout MSE [history_length, E]
+    # What trains the means (docs/design.md, "The multi-step model loss (SLBO)"): "nll" the Gaussian
+    # NLL; "multistep" SLBO's H-step loss alone (the log-variance head still fits the one-step
+    # spread by the NLL, with the mean stop-gradiented); "nll+multistep" their sum.
+    loss: str = "nll"
+    multistep_h: int = 2  # H: transitions per window of the multi-step loss (SLBO's default 2)
+    # The multi-step errors are divided by the targets' per-dim std over the training rows; a dim
+    # with std < floor gets std 1 (the input normalizer's rule: a constant reward stays in its units).
+    target_std_floor: float = 1e-6
 
     def __post_init__(self):
         if len(self.weight_decays) != len(self.hidden_sizes) + 1:
             raise ValueError("weight_decays needs one coefficient per hidden layer plus the output layer")
         if not 0 < self.num_elites <= self.ensemble_size:
             raise ValueError("need 0 < num_elites <= ensemble_size")
+        if self.loss not in LOSSES:
+            raise ValueError(f"model loss {self.loss!r} is not one of {', '.join(LOSSES)}")
+        if isinstance(self.multistep_h, bool) or not isinstance(self.multistep_h, int) or self.multistep_h < 1:
+            raise ValueError(f"multistep_h must be an integer >= 1, got {self.multistep_h!r}")
+
+    @property
+    def multistep(self) -> bool:
+        """The loss includes SLBO's multi-step loss (``loss`` is "multistep" or "nll+multistep")."""
+        return self.loss != "nll"
 
 
 class Normalizer(struct.PyTreeNode):
@@ -194,6 +214,65 @@ def model_loss(params: ModelParams, x: jax.Array, y: jax.Array, mask: jax.Array,
     return total, nll
 
 
+def _safe_sqrt(u: jax.Array) -> jax.Array:
+    """sqrt(u) for u >= 0 with gradient 0 (not NaN) where u == 0."""
+    pos = u > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, u, 1.0)), 0.0)
+
+
+def multistep_loss(params: ModelParams, normalizer: Normalizer, obs_w: jax.Array, act_w: jax.Array,
+                   y_w: jax.Array, cont_w: jax.Array, valid_w: jax.Array, target_std: jax.Array) -> jax.Array:
+    """SLBO's multi-step loss (Luo et al. 2019; facebookresearch/slbo, slbo/loss/multi_step_loss.py) per
+    member: [E]. Each member unrolls its mean prediction over its own windows of H real transitions.
+
+    obs_w [E, B, H, obs_dim] real states s_{i+j} (raw), act_w [E, B, H, act_dim] real actions,
+    y_w [E, B, H, 1 + obs_dim] true targets [r, s' - s] of rows i+j, cont_w [E, B, H] (row i+j
+    continues into row i+j+1: ``continues``), valid_w [E, B, H] (step j counts; a window is counted
+    iff its step 0 is valid), target_std [1 + obs_dim] (per-dim target std, floored).
+
+    s_hat_0 = s_i; y_hat_j = mean(normalize([s_hat_j, a_{i+j}])); e_j = (y_hat_j - y_{i+j}) / std;
+    l_j = sqrt(mean_dims e_j^2); s_hat_{j+1} = s_hat_j + ds_hat_j if row i+j continues, else the
+    real s_{i+j+1} (SLBO's fallback at an episode's end). Unlike SLBO, whose reward is known, e_j
+    includes the reward dim: our model predicts the reward too. The loss of a window is the mean of
+    l_j over its valid steps, a member's loss the mean over its valid windows. Gradients flow
+    through the unrolled predictions. H is static and small: the unroll is a Python loop.
+    """
+    H = obs_w.shape[2]
+    s_hat = obs_w[:, :, 0]  # [E, B, obs_dim]
+    step_losses = []
+    for j in range(H):
+        mean, _ = apply(params, normalize(normalizer, model_inputs(s_hat, act_w[:, :, j])))  # [E, B, D]
+        e = (mean - y_w[:, :, j]) / target_std
+        step_losses.append(_safe_sqrt(jnp.mean(jnp.square(e), axis=-1)))  # l_j = ||e_j||_rms: [E, B]
+        if j + 1 < H:
+            s_hat = jnp.where(cont_w[:, :, j, None], s_hat + mean[..., 1:], obs_w[:, :, j + 1])
+    losses = jnp.stack(step_losses, axis=-1)  # [E, B, H]
+    steps = jnp.sum(valid_w, axis=-1)  # [E, B]
+    # L = mean_windows (1 / H_valid) sum_j l_j
+    window = jnp.sum(jnp.where(valid_w, losses, 0.0), axis=-1) / jnp.maximum(steps, 1)
+    counted = valid_w[:, :, 0]
+    return jnp.sum(jnp.where(counted, window, 0.0), axis=-1) / jnp.maximum(jnp.sum(counted, axis=-1), 1)
+
+
+def multistep_training_loss(params: ModelParams, x: jax.Array, y: jax.Array, mask: jax.Array, windows: tuple,
+                            normalizer: Normalizer, target_std: jax.Array, config: DynamicsConfig):
+    """The training loss of ``loss`` "multistep" or "nll+multistep": x [E, B, in] standardized,
+    y [E, B, D], mask [B] as ``model_loss``; windows = (obs_w, act_w, y_w, cont_w, valid_w) of
+    ``multistep_loss`` for the same rows. Returns (total, (nll [E], multistep [E])) with
+    total = sum_e (nll_e + multistep_e) + weight_decay_loss + logvar_bound_penalty. For "multistep"
+    the NLL sees the mean stop-gradiented: the means learn from the multi-step loss alone, the
+    log-variance head (and through it the shared features) from the NLL's spread term.
+    """
+    mean, logvar = apply(params, x)
+    if config.loss == "multistep":
+        mean = jax.lax.stop_gradient(mean)
+    per_row = jnp.mean(gaussian_nll(mean, logvar, y), axis=-1)  # [E, B]
+    nll = jnp.sum(jnp.where(mask, per_row, 0.0), axis=-1) / jnp.maximum(jnp.sum(mask), 1)
+    ms = multistep_loss(params, normalizer, *windows, target_std)
+    total = jnp.sum(nll) + jnp.sum(ms) + weight_decay_loss(params, config) + logvar_bound_penalty(params, config)
+    return total, (nll, ms)
+
+
 # ----------------------------------------------------------------------------------------------
 # Data plumbing
 # ----------------------------------------------------------------------------------------------
@@ -211,6 +290,19 @@ def model_inputs(obs: jax.Array, act: jax.Array) -> jax.Array:
 def model_targets(obs: jax.Array, reward: jax.Array, next_obs: jax.Array) -> jax.Array:
     """Targets y = [r, s' - s]: [..., 1 + obs_dim] (reward first)."""
     return jnp.concatenate([reward[..., None], next_obs - obs], axis=-1)
+
+
+def continues(data, size) -> jax.Array:
+    """Which rows continue into the next one: bool [N], row i iff i + 1 < size, it did not terminate
+    and the next row starts where it ended (obs[i+1] == next_obs[i] exactly, which no reset, after a
+    terminal or a time-limit cut, passes). The real buffer is one env's steps in order and never
+    wraps in a run (``algorithms.replay_capacity`` clips it to the run's steps); were it to wrap, its
+    newest row would be ptr - 1, not size - 1, and the chaining test still refuses the seam.
+    data: as ``train``'s (obs, next_obs, terminated); size: the fill level (may be traced)."""
+    obs, next_obs = _field(data, "obs"), _field(data, "next_obs")
+    following = jnp.roll(obs, -1, axis=0)  # obs[i+1]; row N-1 gets row 0, refused by i + 1 < size
+    chained = jnp.all(following == next_obs, axis=-1)
+    return (jnp.arange(obs.shape[0]) + 1 < size) & chained & (_field(data, "terminated") == 0)
 
 
 def normalize(normalizer: Normalizer, x: jax.Array) -> jax.Array:
@@ -326,6 +418,16 @@ def _rows_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows_
     return params, opt_state, nll
 
 
+def _windows_step(params: ModelParams, opt_state, d: "TrainingData", rows_b: jax.Array, valid: jax.Array,
+                  config: DynamicsConfig):
+    """``_rows_step`` with a multi-step loss (``multistep_training_loss``): the windows start at the
+    minibatch's rows. Returns (params, opt_state, nll [E], multistep [E])."""
+    params, opt_state, _, (nll, ms) = nets.gradient_step(
+        _optimizer(config), multistep_training_loss, params, opt_state, d.x[rows_b], d.y[rows_b], valid,
+        windows(d, rows_b, valid, config), d.normalizer, d.target_std, config)
+    return params, opt_state, nll, ms
+
+
 def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows: jax.Array, b, n_train,
                    config: DynamicsConfig):
     """One Adam step of all members: member e's minibatch ``b`` is rows ``rows[e, b*bs : (b+1)*bs]`` of
@@ -340,7 +442,8 @@ class TrainingData(NamedTuple):
     """One training's data, prepared once (``prepare``): standardized inputs ``x [N, in]`` and targets
     ``y [N, D]`` of every buffer row (rows >= size zeroed), each member's bootstrap rows
     ``train_rows [E, N]`` (the first ``n_train`` are its sample), the holdout ``xh [H, in]``,
-    ``yh [H, D]`` (the first ``n_hold`` rows are used), the refit normalizer and the counts."""
+    ``yh [H, D]`` (the first ``n_hold`` rows are used), the refit normalizer and the counts; with a
+    multi-step loss also what its windows need."""
 
     x: jax.Array
     y: jax.Array
@@ -350,6 +453,13 @@ class TrainingData(NamedTuple):
     normalizer: Normalizer
     n_train: jax.Array
     n_hold: jax.Array
+    # The multi-step loss's (``DynamicsConfig.multistep``; None otherwise): the raw inputs
+    # x_raw [N, in] (rows >= size zeroed), cont [N] (``continues``), the floored target std [D]
+    # over the training rows, and size.
+    x_raw: Any = None
+    cont: Any = None
+    target_std: Any = None
+    size: Any = None
 
 
 def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
@@ -387,8 +497,32 @@ def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
 
     # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
     train_rows = perm[n_hold + bootstrap_indices(k_boot, E, N, n_train)]  # [E, N], all valid rows
+    extra = {}
+    if config.multistep:  # 4. what the windows of the multi-step loss read
+        extra = dict(x_raw=x_raw, cont=continues(data, size), size=size,
+                     target_std=masked_std(y_all, w, n_train, config.target_std_floor))
     return TrainingData(x=x_all, y=y_all, train_rows=train_rows, xh=x_all[hold_rows], yh=y_all[hold_rows],
-                        normalizer=normalizer, n_train=n_train, n_hold=n_hold)
+                        normalizer=normalizer, n_train=n_train, n_hold=n_hold, **extra)
+
+
+def masked_std(v: jax.Array, w: jax.Array, n, floor: float) -> jax.Array:
+    """Per-dim std of the rows of v [N, D] with weight w [N, 1] in {0, 1} summing to n: [D]; a dim
+    with std < floor gets std 1."""
+    mean = jnp.sum(v * w, axis=0) / n
+    std = jnp.sqrt(jnp.sum(jnp.square(v - mean) * w, axis=0) / n)
+    return jnp.where(std < floor, 1.0, std)
+
+
+def windows(d: TrainingData, rows_b: jax.Array, valid: jax.Array, config: DynamicsConfig) -> tuple:
+    """The multi-step loss's windows starting at rows rows_b [E, B] (``valid`` [B] as a minibatch's):
+    rows i, ..., i + H - 1 gathered from the prepared data as (obs_w, act_w, y_w, cont_w, valid_w) of
+    ``multistep_loss``, [E, B, H, ...]; a step past the last filled row is not valid."""
+    N, obs_dim = d.x.shape[0], d.y.shape[-1] - 1
+    rows_w = rows_b[..., None] + jnp.arange(config.multistep_h)  # [E, B, H]
+    idx = jnp.minimum(rows_w, N - 1)
+    x_w = d.x_raw[idx]  # [E, B, H, in]
+    valid_w = valid[:, None] & (rows_w < d.size)
+    return x_w[..., :obs_dim], x_w[..., obs_dim:], d.y[idx], d.cont[idx], valid_w
 
 
 def num_minibatches(d: TrainingData, config: DynamicsConfig) -> jax.Array:
@@ -409,15 +543,18 @@ def pass_rows(d: TrainingData, key: jax.Array, config: DynamicsConfig) -> jax.Ar
     return jnp.take_along_axis(d.train_rows, order, axis=-1)
 
 
-def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, config: DynamicsConfig):
+def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, config: DynamicsConfig,
+               num_steps=None):
     """One pass (step 4 of ``train``): every member walks a fresh shuffle of its bootstrap in
-    minibatches (the rows of ``pass_rows``). Returns (params, opt_state, mean minibatch NLL [E]).
+    minibatches (the rows of ``pass_rows``); ``num_steps`` (may be traced) stops after that many
+    minibatches (default: all, ``num_minibatches``). Returns (params, opt_state, mean minibatch NLL
+    [E], mean minibatch multi-step loss [E]; NaN when the loss has none).
 
     Below 2^20 buffer rows each minibatch's rows are computed from the affine shuffle directly (the
     same rows ``pass_rows`` lists, so the same numbers), rather than listing all [E, capacity] of
     them every pass: that per-pass work grew with the buffer's capacity, not with its fill."""
     E, bs, N = config.ensemble_size, config.batch_size, d.x.shape[0]
-    num_batches = num_minibatches(d, config)
+    num_batches = num_minibatches(d, config) if num_steps is None else num_steps
     if N >= _AFFINE_LIMIT:
         rows = pass_rows(d, key, config)
         minibatch = lambda b: rows[:, jnp.minimum(b * bs + jnp.arange(bs), N - 1)]
@@ -426,14 +563,26 @@ def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, 
         minibatch = lambda b: jnp.take_along_axis(
             d.train_rows, _affine_order(a, c, n, jnp.minimum(b * bs + jnp.arange(bs), N - 1)[None, :]), axis=-1)
 
-    def step(b, carry):
-        params, opt_state, nll_sum = carry
-        valid = b * bs + jnp.arange(bs) < d.n_train
-        params, opt_state, nll = _rows_step(params, opt_state, d.x, d.y, minibatch(b), valid, config)
-        return params, opt_state, nll_sum + nll
+    if not config.multistep:
+        def step(b, carry):
+            params, opt_state, nll_sum = carry
+            valid = b * bs + jnp.arange(bs) < d.n_train
+            params, opt_state, nll = _rows_step(params, opt_state, d.x, d.y, minibatch(b), valid, config)
+            return params, opt_state, nll_sum + nll
 
-    params, opt_state, nll_sum = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, jnp.zeros((E,))))
-    return params, opt_state, nll_sum / num_batches
+        params, opt_state, nll_sum = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, jnp.zeros((E,))))
+        return params, opt_state, nll_sum / num_batches, jnp.full((E,), jnp.nan)
+
+    def ms_step(b, carry):
+        params, opt_state, nll_sum, ms_sum = carry
+        valid = b * bs + jnp.arange(bs) < d.n_train
+        params, opt_state, nll, ms = _windows_step(params, opt_state, d, minibatch(b), valid, config)
+        return params, opt_state, nll_sum + nll, ms_sum + ms
+
+    zero = jnp.zeros((E,))
+    params, opt_state, nll_sum, ms_sum = jax.lax.fori_loop(0, num_batches, ms_step, (params, opt_state, zero, zero))
+    count = jnp.maximum(num_batches, 1)
+    return params, opt_state, nll_sum / count, ms_sum / count
 
 
 def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig):
@@ -458,17 +607,20 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
        reference code. Elites = the ``num_elites`` members with the lowest holdout MSE after restore.
     Returns (state, metrics) with metrics: passes, grad_steps, stopped_early, n_train, n_holdout,
     train_nll [E] (mean over the last pass), holdout_mse [E], elites [K], elite_holdout_mse
-    (mean over elites), and holdout_mse_history [history_length, E] if configured (NaN after the end).
+    (mean over elites), multistep_loss (the last pass's mean multi-step loss, averaged over members;
+    NaN when ``config.loss`` is "nll") and holdout_mse_history [history_length, E] if configured
+    (NaN after the end). With a multi-step loss (``config.loss``) each minibatch step also unrolls
+    H-step windows from its rows (``multistep_training_loss``); early stopping stays on the one-step
+    holdout MSE.
     """
-    E, K = config.ensemble_size, config.num_elites
-    if state.params.decoder["w"].shape[0] != E or state.elites.shape[0] != K:
-        raise ValueError("state was not initialized with this config (ensemble_size / num_elites)")
+    E = config.ensemble_size
+    _check_state(state, config)
     prepare_keys, k_loop = training_keys(key)
     d = prepare(data, size, prepare_keys, config)
 
     def one_pass(c):
         key, k_shuf = jax.random.split(c["key"])
-        params, opt_state, train_nll = train_pass(c["params"], c["opt_state"], d, k_shuf, config)
+        params, opt_state, train_nll, train_ms = train_pass(c["params"], c["opt_state"], d, k_shuf, config)
         mse = holdout_mse(params, d.xh, d.yh, d.n_hold)
         improved = mse < (1.0 - config.improvement_threshold) * c["ref_mse"]
         better = mse < c["best_mse"]
@@ -480,6 +632,7 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
             since=jnp.where(jnp.any(improved), 0, c["since"] + 1),
             passes=c["passes"] + 1,
             train_nll=train_nll,
+            train_multistep=train_ms,
         )
         if config.history_length > 0:
             out["history"] = c["history"].at[c["passes"]].set(mse, mode="drop")
@@ -492,11 +645,55 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
     carry = dict(
         key=k_loop, params=state.params, opt_state=state.opt_state, best_params=state.params,
         best_mse=inf, ref_mse=inf, since=jnp.zeros((), jnp.int32), passes=jnp.zeros((), jnp.int32),
-        train_nll=jnp.full((E,), jnp.nan),
+        train_nll=jnp.full((E,), jnp.nan), train_multistep=jnp.full((E,), jnp.nan),
     )
     if config.history_length > 0:
         carry["history"] = jnp.full((config.history_length, E), jnp.nan)
     return _finish(jax.lax.while_loop(keep_going, one_pass, carry), d, config)
+
+
+def _check_state(state: ModelState, config: DynamicsConfig) -> None:
+    if state.params.decoder["w"].shape[0] != config.ensemble_size or state.elites.shape[0] != config.num_elites:
+        raise ValueError("state was not initialized with this config (ensemble_size / num_elites)")
+
+
+def train_steps(state: ModelState, data, size, n_steps, key: jax.Array, config: DynamicsConfig):
+    """Exactly ``n_steps`` Adam minibatch steps (SLBO's fixed model steps between policy updates), no
+    early stopping: ``train``'s steps 1-3 (same keys, so the same holdout split, normalizer refit and
+    bootstraps), then passes of ``train_pass`` as in ``train`` (the same shuffles), the last one cut
+    after the remaining steps. ``n_steps`` may be traced (a pass loop of traced length) or a Python
+    int. No weights are restored; the elites are the ``num_elites`` members of lowest holdout MSE at
+    the end (``trained_state``). Returns (state, metrics) with metrics: passes (begun), grad_steps,
+    stopped_early (False), n_train, n_holdout, train_nll [E] and multistep_loss (means over the last
+    pass's steps; multistep_loss averaged over members, NaN for loss "nll"), holdout_mse [E],
+    elites [K], elite_holdout_mse: the keys of ``train``'s metrics.
+    """
+    E = config.ensemble_size
+    _check_state(state, config)
+    prepare_keys, k_loop = training_keys(key)
+    d = prepare(data, size, prepare_keys, config)
+    per_pass = num_minibatches(d, config)
+    n_steps = jnp.maximum(jnp.asarray(n_steps, jnp.int32), 0)
+
+    def one_pass(c):
+        key, k_shuf = jax.random.split(c["key"])
+        steps = jnp.minimum(per_pass, n_steps - c["done"])
+        params, opt_state, nll, ms = train_pass(c["params"], c["opt_state"], d, k_shuf, config, steps)
+        return dict(key=key, params=params, opt_state=opt_state, done=c["done"] + steps,
+                    passes=c["passes"] + 1, train_nll=nll, train_multistep=ms)
+
+    zero = jnp.zeros((), jnp.int32)
+    c = jax.lax.while_loop(lambda c: c["done"] < n_steps, one_pass, dict(
+        key=k_loop, params=state.params, opt_state=state.opt_state, done=zero, passes=zero,
+        train_nll=jnp.full((E,), jnp.nan), train_multistep=jnp.full((E,), jnp.nan)))
+    new_state, mse = trained_state(c["params"], c["opt_state"], d, config)
+    elites = new_state.elites
+    metrics = dict(
+        passes=c["passes"], grad_steps=c["done"], stopped_early=jnp.asarray(False), n_train=d.n_train,
+        n_holdout=d.n_hold, train_nll=c["train_nll"], holdout_mse=mse, elites=elites,
+        elite_holdout_mse=jnp.mean(mse[elites]), multistep_loss=jnp.mean(c["train_multistep"]),
+    )
+    return new_state, metrics
 
 
 def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
@@ -509,7 +706,7 @@ def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
         passes=c["passes"], grad_steps=c["passes"] * num_minibatches(d, config),
         stopped_early=c["since"] > config.patience, n_train=d.n_train, n_holdout=d.n_hold,
         train_nll=c["train_nll"], holdout_mse=mse, elites=elites,
-        elite_holdout_mse=jnp.mean(mse[elites]),
+        elite_holdout_mse=jnp.mean(mse[elites]), multistep_loss=jnp.mean(c["train_multistep"]),
     )
     if config.history_length > 0:
         metrics["holdout_mse_history"] = c["history"]
