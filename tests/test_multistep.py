@@ -2,6 +2,7 @@
 the loss against a brute-force unroll, which rows continue, that it trains what it should, that
 the default "nll" trains exactly as before, ``train_steps``, and the CLI's refusal of a bad value."""
 
+import csv
 import dataclasses
 import hashlib
 import os
@@ -287,4 +288,6 @@ def test_smoke_mbpo_run_with_nll_plus_multistep_completes(tmp_path):
     out = tmp_path / "run"
     assert cli.main(["train", "--algo", "mbpo", "--set", "model.loss=nll+multistep", "--out", str(out)] + ARGS
                     + ["--progress", "off"]) == 0
-    assert (out / "metrics.csv").exists()
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 4 and all(np.isfinite(float(r["model_val_loss"])) for r in rows)

@@ -11,6 +11,9 @@ Each of E members maps standardized ``x = [s, a]`` to a diagonal Gaussian over t
 The model is exactly ``decode(params.decoder, features(params.features, x))``. All E members live in
 stacked weight arrays ``w: [E, in, out]`` and are evaluated with one batched matmul per layer.
 
+The means are trained by the Gaussian NLL (``model_loss``), or with ``DynamicsConfig.loss`` by SLBO's
+multi-step loss over H-step windows of real transitions, alone or added (``multistep_loss``).
+
 Components follow the optax style: pure functions of pytrees (``init``, ``train``, ``step``), with
 the numbers of docs/design.md ("Dynamics model") in ``DynamicsConfig``. ``train`` is jittable with the config as a
 static argument (``jax.jit(train, static_argnames="config")``); buffer capacity is static, the fill
