@@ -236,12 +236,27 @@ def test_train_steps_takes_exactly_n_adam_steps_across_passes_without_recompilin
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-# Recorded with the code before the multi-step option (commit db6a27c) on the golden files' versions.
+# The trained state's sha256, recorded with the code before the multi-step option (commit db6a27c)
+# with the golden files' versions on an "AMD EPYC" CPU. Rounding differs between CPUs (see
+# tests/golden/record.py), so it is compared only there; elsewhere, record at db6a27c and compare.
 NLL_FINGERPRINT = "6a54d83114c542edee984c006945237602fc8f3c9ca23062ae94a0b8e551ff15"
+FINGERPRINT_CPU = "AMD EPYC"
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        return ""
+
+
 _DIFF = {k: v for k, v in record.recorded_versions().items() if record.installed_versions().get(k) != v}
+if _cpu_model() != FINGERPRINT_CPU:
+    _DIFF["cpu"] = FINGERPRINT_CPU
 
 
-@pytest.mark.skipif(bool(_DIFF), reason=f"fingerprint recorded with other versions: {_DIFF}")
+@pytest.mark.skipif(bool(_DIFF), reason=f"fingerprint recorded with other versions or CPU: {_DIFF}")
 def test_default_nll_loss_trains_bit_for_bit_as_before_the_option():
     cfg = dyn.DynamicsConfig(ensemble_size=3, num_elites=2, hidden_sizes=(8, 8), weight_decays=(1e-4,) * 3,
                              batch_size=32, max_passes=20)
