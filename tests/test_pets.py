@@ -70,7 +70,7 @@ def test_warm_start_is_the_shifted_solution_and_resets_with_the_episode(pets_run
 
 def test_run_writes_the_planner_columns(uninterrupted):
     header = text(uninterrupted).splitlines()[0].split(",")
-    assert tuple(header) == rundir.metric_columns(True, False, planner=True)
+    assert tuple(header) == rundir.metric_columns(True, False, learner="planner")
     assert "sac_q_loss" not in header and "rollout_length" not in header
     assert len(text(uninterrupted).splitlines()) == 1 + smoke_runs.EPOCHS * smoke_runs.SEEDS
 

@@ -35,22 +35,34 @@ class Variant(NamedTuple):
 
 class Algorithm(NamedTuple):
     """One row of the table. model_based: trains the dynamics ensemble (MBPO's model phase);
-    planner: acts by planning through the model (PETS' CEM, ``planner``) instead of with a SAC agent,
-    so it has no agent, no rollouts and no model pool; adaptation: the variant of its adaptation
-    phase, None if it has none; presets: the ``config`` presets it has; adapts: the adaptation changes
-    the model's features (False for mbpo's monitoring critic)."""
+    learner: what acts and learns, one of ``LEARNERS``: ``"sac"`` (a SAC agent), ``"planner"`` (PETS'
+    CEM through the model, ``planner``: no agent, no rollouts, no model pool) or ``"trpo"`` (SLBO's
+    stages: TRPO on virtual rollouts from start states, ``slbo``); adaptation: the variant of its
+    adaptation phase, None if it has none; presets: the ``config`` presets it has; adapts: the
+    adaptation changes the model's features (False for mbpo's monitoring critic)."""
 
     name: str
     model_based: bool
     adaptation: Optional[Variant] = None
     description: str = ""
-    planner: bool = False
+    learner: str = "sac"
     presets: tuple = ("paper", "mbpo", "smoke")
+
+    @property
+    def planner(self) -> bool:
+        """Acts by planning through the model (pets)."""
+        return self.learner == "planner"
+
+    @property
+    def stages(self) -> bool:
+        """Trains in SLBO's stages (slbo): an epoch collects real data, then alternates model steps
+        and TRPO updates on model rollouts from start states."""
+        return self.learner == "trpo"
 
     @property
     def rollouts(self) -> bool:
         """Learns a SAC agent from branched model rollouts (MBPO and the AMPO variants)."""
-        return self.model_based and not self.planner
+        return self.model_based and self.learner == "sac"
 
     @property
     def adapts(self) -> bool:
@@ -76,9 +88,12 @@ ALGORITHMS = {a.name: a for a in (
               description="adaptation with the real-data extractor frozen (ADDA)"),
     Algorithm("ampo-nostop", model_based=True, adaptation=Variant("wgan", stops=False),
               description="ampo with adaptation never stopped"),
-    Algorithm("pets", model_based=True, planner=True, presets=("paper", "cpu", "smoke"),
+    Algorithm("pets", model_based=True, learner="planner", presets=("paper", "cpu", "smoke"),
               description="PETS: the same ensemble, CEM planning through it at every real step"),
+    Algorithm("slbo", model_based=True, learner="trpo", presets=("paper", "cpu", "smoke"),
+              description="SLBO: the ensemble on the multi-step loss, TRPO on its rollouts from start states"),
 )}
+LEARNERS = ("sac", "planner", "trpo")
 NAMES = tuple(ALGORITHMS)
 
 
@@ -156,8 +171,10 @@ def adapting(cfg: "Config", epoch):
 
 
 def chunks_per_epoch(cfg: "Config") -> int:
-    """Model trainings per epoch: epoch_length / E for model-based algorithms, else one chunk."""
-    return cfg.loop.epoch_length // cfg.mbpo.model_train_freq if get(cfg.algo).model_based else 1
+    """Model trainings per epoch: epoch_length / E for model-based algorithms, else (and for SLBO's
+    stages, which train after collecting) one chunk."""
+    row = get(cfg.algo)
+    return cfg.loop.epoch_length // cfg.mbpo.model_train_freq if row.model_based and not row.stages else 1
 
 
 def replay_capacity(cfg: "Config") -> int:

@@ -12,7 +12,7 @@ import dataclasses
 import difflib
 from typing import Any, Mapping, Sequence
 
-from ampo_jax import adaptation, algorithms, dynamics, planner, sac
+from ampo_jax import adaptation, algorithms, dynamics, planner, sac, slbo, trpo
 from ampo_jax.envs import ENV_NAMES
 
 ALGOS = algorithms.NAMES
@@ -67,6 +67,8 @@ class Config:
     mbpo: MBPOConfig = MBPOConfig()
     adapt: adaptation.AdaptConfig = adaptation.AdaptConfig()
     planner: planner.PlannerConfig = planner.PlannerConfig()
+    slbo: slbo.SLBOConfig = slbo.SLBOConfig()
+    trpo: trpo.TRPOConfig = trpo.TRPOConfig()
 
     @property
     def model_based(self) -> bool:
@@ -152,6 +154,26 @@ SMOKE_PETS = dict(
     mbpo=dict(model_train_freq=25),
     model=dict(hidden_sizes=(32, 32, 32, 32), batch_size=32, max_passes=10),
     planner=dict(horizon=5, population=16, num_elites=4, iterations=2, particles=5),
+)
+# SLBO (docs/design.md, "SLBO: stages of TRPO in the model"): the ensemble trained on the multi-step
+# loss (H 2, windows of 128), no warm-up (stage 0 collects with the initial policy). paper: the official
+# code's stages of 10,000 real steps, 100 stages; cpu: 20 stages of 2,000 steps, 5 rounds of 100 model
+# steps and 10 TRPO updates on 4 x 500 virtual steps (100k rollout steps a stage, 1/32 of paper).
+PAPER_SLBO = dict(
+    epochs=100,
+    loop=dict(epoch_length=10_000, init_steps=0),
+    model=dict(loss="multistep", multistep_h=2, batch_size=128),
+)
+CPU_SLBO = dict(
+    epochs=20,
+    loop=dict(epoch_length=2_000),
+    slbo=dict(iterations=5, policy_updates=10, virtual_envs=4),
+)
+SMOKE_SLBO = dict(
+    loop=dict(init_steps=0),
+    model=dict(hidden_sizes=(32, 32, 32, 32), batch_size=32),
+    slbo=dict(iterations=2, model_steps=5, policy_updates=2, virtual_envs=2, rollout_steps=20, start_states=16),
+    trpo=dict(value_batch=16),
 )
 # Tiny sizes that finish in seconds on 2 CPU cores (the CLI smoke tests and CI).
 SMOKE = dict(
@@ -266,6 +288,11 @@ def validate(cfg: Config) -> None:
         _validate_model_based(cfg)
     if algorithms.get(cfg.algo).planner:
         _validate_planner(cfg)
+    if algorithms.get(cfg.algo).stages:
+        batch = cfg.slbo.virtual_envs * cfg.slbo.rollout_steps
+        if batch < cfg.trpo.value_batch:
+            raise ConfigError(f"a TRPO batch of slbo.virtual_envs x slbo.rollout_steps = {batch} samples is smaller "
+                              f"than one value minibatch (trpo.value_batch = {cfg.trpo.value_batch})")
 
 
 def _validate_planner(cfg: Config) -> None:
@@ -291,7 +318,8 @@ def _validate_model_based(cfg: Config) -> None:
                  "model.max_passes"):
         if get_field(cfg, name) < 1:
             raise ConfigError(f"{name} must be a positive integer, got {get_field(cfg, name)}")
-    if cfg.loop.epoch_length % m.model_train_freq:
+    stages = algorithms.get(cfg.algo).stages  # slbo trains after collecting: no E, no warm-up needed
+    if not stages and cfg.loop.epoch_length % m.model_train_freq:
         raise ConfigError(f"loop.epoch_length ({cfg.loop.epoch_length}) must be a multiple of "
                           f"mbpo.model_train_freq ({m.model_train_freq})")
     schedule = m.rollout_schedule
@@ -300,7 +328,7 @@ def _validate_model_based(cfg: Config) -> None:
                           f"{','.join(map(str, schedule))}")
     if not 0 <= m.real_ratio <= 1:
         raise ConfigError(f"mbpo.real_ratio must be in [0, 1], got {m.real_ratio}")
-    if cfg.loop.init_steps < 1:
+    if not stages and cfg.loop.init_steps < 1:
         raise ConfigError(f"{cfg.algo} needs real data before its first model training: loop.init_steps "
                           f"must be >= 1, got {cfg.loop.init_steps}")
     if not cfg.model.hidden_sizes or min(cfg.model.hidden_sizes) < 1:
@@ -328,6 +356,10 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         cfg = _apply_dict(cfg, PAPER_PETS[env])
         if preset == "cpu":
             cfg = _apply_dict(cfg, dict(CPU_PETS, epochs=max(1, facts["epochs"] * facts["epoch_length"] // 1000)))
+    elif row.stages:
+        cfg = _apply_dict(cfg, PAPER_SLBO)
+        if preset == "cpu":
+            cfg = _apply_dict(cfg, CPU_SLBO)
     elif row.model_based:
         cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
         cfg = _apply_dict(cfg, {"adapt": PAPER_ADAPT[env]})
@@ -341,6 +373,8 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         cfg = _apply_dict(cfg, SMOKE)
         if row.planner:
             cfg = _apply_dict(cfg, SMOKE_PETS)
+        elif row.stages:
+            cfg = _apply_dict(cfg, SMOKE_SLBO)
         elif row.model_based:
             cfg = _apply_dict(cfg, SMOKE_MODEL_BASED)
     cfg = _apply_dict(cfg, {k: v for k, v in top.items() if v is not None})

@@ -671,10 +671,16 @@ def train_steps(state: ModelState, data, size, n_steps, key: jax.Array, config: 
     pass's steps; multistep_loss averaged over members, NaN for loss "nll"), holdout_mse [E],
     elites [K], elite_holdout_mse: the keys of ``train``'s metrics.
     """
-    E = config.ensemble_size
     _check_state(state, config)
     prepare_keys, k_loop = training_keys(key)
-    d = prepare(data, size, prepare_keys, config)
+    return steps_on(state, prepare(data, size, prepare_keys, config), n_steps, k_loop, config)
+
+
+def steps_on(state: ModelState, d: TrainingData, n_steps, key: jax.Array, config: DynamicsConfig):
+    """``train_steps`` on data already prepared (``prepare``), ``key`` the passes' key: SLBO prepares
+    a stage's data once and runs several rounds of steps on it. Same returns as ``train_steps``."""
+    E = config.ensemble_size
+    k_loop = key
     per_pass = num_minibatches(d, config)
     n_steps = jnp.maximum(jnp.asarray(n_steps, jnp.int32), 0)
 

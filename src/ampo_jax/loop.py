@@ -40,19 +40,19 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac
+from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac, slbo
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
 from ampo_jax.model_phase import finite
-from ampo_jax.rundir import ADAPT_METRICS, PHASES, PLAN_METRICS, SAC_METRICS
+from ampo_jax.rundir import ADAPT_METRICS, PHASES, PLAN_METRICS, SAC_METRICS, TRPO_METRICS
 
 
 class TrainState(struct.PyTreeNode):
     """Everything one seed's training carries between epochs (a pytree; vmapped over seeds)."""
 
     env_state: EnvState
-    agent: Optional[sac.SACState]  # None for a planner (pets)
+    agent: Optional[sac.SACState]  # None for a planner (pets) and for slbo
     buffer: buffers.BufferState  # real transitions
     key: jax.Array
     episode_return: jax.Array  # [] running return of the current training episode
@@ -61,6 +61,7 @@ class TrainState(struct.PyTreeNode):
     model_buffer: Optional[buffers.BufferState] = None  # model rollouts (model-based only)
     adapt: Optional[adaptation.AdaptState] = None  # critic and optimizer states (an adaptation phase only)
     plan: Optional[jax.Array] = None  # [H, act_dim] the planner's warm start for the next real step (pets)
+    slbo: Optional[slbo.SLBOState] = None  # policy, value, OU noise (slbo)
 
 
 def real_rows(config: Config, epoch_index, steps_done) -> jax.Array:
@@ -127,13 +128,16 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
     lc = config.loop
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
     row = algorithms.get(config.algo)
-    agent = None if row.planner else sac.make_agent(config.sac, obs_dim, act_dim)
+    agent = sac.make_agent(config.sac, obs_dim, act_dim) if row.learner == "sac" else None
     model = model_phase.make_model_phase(config, env, agent) if row.model_based else None
     plan = planner.make_plan(config.planner, env.termination_fn, config.model.num_elites) if row.planner else None
     variant = algorithms.adaptation_variant(config)
     adapter = (adaptation.make_adaptation(config.adapt, variant, config.model.weight_decays)
                if variant is not None else None)
-    if plan is None:
+    if row.stages:
+        evaluate = evaluation.make_evaluate(env, slbo.act_deterministic, lc.eval_episodes, lc.eval_max_steps)
+        policy_state = lambda ts: ts.slbo  # noqa: E731
+    elif plan is None:
         evaluate = evaluation.make_evaluate(env, agent.act_deterministic, lc.eval_episodes, lc.eval_max_steps)
         policy_state = lambda ts: ts.agent  # noqa: E731
     else:  # the planner, each episode with its own warm start
@@ -153,6 +157,8 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
             ts = ts.replace(model_buffer=buffers.init(algorithms.model_buffer_capacity(config), example))
         if plan is not None:
             ts = ts.replace(plan=planner.initial_plan(config.planner, act_dim))
+        if row.stages:
+            ts = ts.replace(slbo=slbo.init(agent_key, obs_dim, act_dim, config.trpo))
         if adapter is not None:
             ts = ts.replace(adapt=adapter.init(jax.random.fold_in(model_key, 1), ts.model.params))
         return ts
@@ -192,7 +198,10 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
 
     steps = Steps(env_step=env_step, sac_batch=sac_batch, sac_updates=sac_updates, adapt=adapt,
                   plan_step=planned_env_step if plan else None)
-    epoch = _make_epoch(config, model, adapt, plan_step if plan else real_step, progress, seed_axis)
+    if row.stages:
+        epoch = _make_stage(config, env, model, env_step, progress, seed_axis)
+    else:
+        epoch = _make_epoch(config, model, adapt, plan_step if plan else real_step, progress, seed_axis)
     return Program(init=init, explore=explore, epoch=epoch,
                    evaluate_metrics=lambda state, key: eval_metrics(evaluate(state, key)),
                    steps=steps, agent=agent, model=model, adaptation=adapter, evaluate=evaluate,
@@ -280,6 +289,25 @@ def _adaptation_switch(adapt: Callable, ts: TrainState, active, steps, window, k
     return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
 
 
+def _reporter(model, progress, seed_axis) -> Callable:
+    """``report(epoch_index, steps_done, phase)``: live progress from inside the epoch (unbatched
+    arguments: once for all seeds; sharded, by the first shard only); nothing without a model."""
+
+    def first_shard(shard, *args):
+        if shard == 0:
+            progress(*args)
+
+    def report(epoch_index, steps_done, phase):
+        if model is None or progress is None:
+            return
+        if seed_axis is None:
+            jax.debug.callback(progress, epoch_index, steps_done, phase)
+        else:
+            jax.debug.callback(first_shard, jax.lax.axis_index(seed_axis), epoch_index, steps_done, phase)
+
+    return report
+
+
 def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
     """The epoch program: chunks of (model phase, adaptation phase, E real steps); it returns the key
     of the evaluation that follows (``evaluate_metrics``)."""
@@ -287,19 +315,7 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
     chunk_len = config.loop.epoch_length // n_chunks
     row = algorithms.get(config.algo)
     rollouts = row.rollouts
-
-    def first_shard(shard, *args):
-        if shard == 0:
-            progress(*args)
-
-    def report(epoch_index, steps_done, phase):
-        """Live progress (unbatched arguments: once for all seeds; sharded, by the first shard only)."""
-        if model is None or progress is None:
-            return
-        if seed_axis is None:
-            jax.debug.callback(progress, epoch_index, steps_done, phase)
-        else:
-            jax.debug.callback(first_shard, jax.lax.axis_index(seed_axis), epoch_index, steps_done, phase)
+    report = _reporter(model, progress, seed_axis)
 
     def epoch(ts: TrainState, epoch_index: jax.Array):
         k = algorithms.rollout_length(config, epoch_index)
@@ -353,6 +369,69 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
             # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
             metrics.update({name: chunk_stats[f"adapt_{name}"][-1] for name in ADAPT_METRICS})
             metrics["adapt_steps"] = jnp.sum(chunk_stats["adapt_adapt_steps"])
+        return ts.replace(key=key), metrics, eval_key
+
+    return epoch
+
+
+def _make_stage(config: Config, env: MjxEnv, model: model_phase.ModelPhase, env_step: Callable, progress,
+                seed_axis):
+    """SLBO's stage as the epoch program (``slbo``): ``epoch_length`` real steps with the policy and
+    OU noise; then ``slbo.iterations`` rounds of ``slbo.model_steps`` multi-step-loss Adam steps on all
+    real data and ``slbo.policy_updates`` TRPO updates on virtual rollouts from fresh start states.
+    Progress points: the collection's start (PHASE_SAC) and the rounds' (PHASE_MODEL)."""
+    sc, tc, lc = config.slbo, config.trpo, config.loop
+    report = _reporter(model, progress, seed_axis)
+
+    def collect(carry, _):
+        ts, sums = carry
+        key, k_act = jax.random.split(ts.key)
+        action, ou = slbo.explore_action(ts.slbo, ts.env_state.obs, k_act, sc)
+        ts, done, ret, env_ok = env_step(ts.replace(key=key, slbo=ts.slbo.replace(ou=ou)), action)
+        sums = dict(sums, episodes=sums["episodes"] + done, train_return=sums["train_return"] + jnp.where(done, ret, 0.0),
+                    env_ok=sums["env_ok"] & env_ok)
+        return (ts, sums), None
+
+    def epoch(ts: TrainState, epoch_index: jax.Array):
+        zero, yes = jnp.zeros(()), jnp.asarray(True)
+        sums = dict(episodes=zero, train_return=zero, env_ok=yes)
+        report(epoch_index, 0, PHASE_SAC)
+        (ts, sums), _ = jax.lax.scan(collect, (ts, sums), None, lc.epoch_length)
+        report(epoch_index, lc.epoch_length, PHASE_MODEL)
+        rows = real_rows(config, epoch_index, lc.epoch_length)
+        key, k_starts, k_prepare, k_rounds = jax.random.split(ts.key, 4)
+        starts = jax.vmap(env.reset)(jax.random.split(k_starts, sc.start_states)).obs  # [S, obs_dim]
+        data = dynamics.prepare(ts.buffer.data, rows, dynamics.training_keys(k_prepare)[0], config.model)
+        entropy_coef = slbo.entropy_coefficient(epoch_index, sc, tc)
+
+        def update(carry, k):
+            state, model_state = carry
+            state, stats, ok = slbo.policy_update(model_state, state, starts, env.termination_fn, entropy_coef, k, sc, tc)
+            return (state, model_state), (jnp.stack([stats[name] for name in TRPO_METRICS]), ok)
+
+        def round_(carry, k):
+            model_state, state = carry
+            k_model, k_policy = jax.random.split(k)
+            model_state, model_stats = dynamics.steps_on(model_state, data, sc.model_steps, k_model, config.model)
+            state = slbo.with_model_statistics(state, model_state)
+            (state, _), (stats, ok) = jax.lax.scan(update, (state, model_state), jax.random.split(k_policy, sc.policy_updates))
+            return (model_state, state), (model_stats, stats.mean(axis=0), jnp.all(ok))
+
+        (model_state, state), (model_stats, stats, rollout_ok) = jax.lax.scan(
+            round_, (ts.model, ts.slbo), jax.random.split(k_rounds, sc.iterations))
+        ts = ts.replace(key=key, model=model_state, slbo=state)
+        trpo_means = stats.mean(axis=0)
+        ok = dict(env=sums["env_ok"], model=finite((model_state.params, model_stats["elite_holdout_mse"][-1])),
+                  rollout=jnp.all(rollout_ok), trpo=finite((state.trpo, trpo_means)))
+        metrics = dict(
+            train_return=jnp.where(sums["episodes"] > 0, sums["train_return"] / sums["episodes"], jnp.nan),
+            train_episodes=sums["episodes"], env_steps_total=ts.env_steps,
+            model_train_loss=model_stats["multistep_loss"][-1], model_val_loss=model_stats["elite_holdout_mse"][-1],
+            compounding_error=model.compounding_error(model_state, ts.buffer),
+            **{f"trpo_{name}": trpo_means[i] for i, name in enumerate(TRPO_METRICS)})
+        metrics.update({f"nonfinite_{phase}": 1.0 - jnp.asarray(ok.get(phase, True)).astype(jnp.float32)
+                        for phase in PHASES if phase != "eval"})
+        key, eval_key = jax.random.split(ts.key)
         return ts.replace(key=key), metrics, eval_key
 
     return epoch

@@ -203,9 +203,13 @@ class _Progress:
         epoch, steps_done = int(epoch), int(steps_done)
         length, epochs = self.cfg.loop.epoch_length, self.cfg.epochs
         critic = ", adaptation" if self.cfg.adapts else ", W1 critic" if self.cfg.adaptation_phase else ""
-        planning = algorithms.get(self.cfg.algo).planner
-        what = "model training" + ("" if planning else ", rollouts") + critic
-        what = what if int(phase) == loop.PHASE_MODEL else "env steps, planning" if planning else "env steps, SAC updates"
+        learner = algorithms.get(self.cfg.algo).learner
+        if learner == "trpo":
+            what = "model steps, TRPO on model rollouts" if int(phase) == loop.PHASE_MODEL else "env steps, policy + OU noise"
+        else:
+            planning = learner == "planner"
+            what = "model training" + ("" if planning else ", rollouts") + critic
+            what = what if int(phase) == loop.PHASE_MODEL else "env steps, planning" if planning else "env steps, SAC updates"
         done = steps_done / length
         epoch_eta = (now - self.epoch_start) * (1 - done) / done if done > 0 else math.nan
         later = self.epoch_s * (epochs - epoch - 1)
@@ -372,7 +376,7 @@ def _run_epochs(s: _Session, checkpoint_every: int, resume: bool) -> Optional[st
     from tensorboardX import SummaryWriter
 
     cfg, lc = s.cfg, s.cfg.loop
-    columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase, algorithms.get(cfg.algo).planner)
+    columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase, algorithms.get(cfg.algo).learner)
     series = [c for c in columns if c not in rundir.HOST_COLUMNS]
     metrics_path, times_path = os.path.join(s.out_dir, rundir.METRICS), os.path.join(s.out_dir, rundir.TIMES)
     rundir.write_csv(metrics_path, columns, s.rows)

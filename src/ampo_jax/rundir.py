@@ -58,9 +58,14 @@ SAC_METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean
 MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length",
                  "model_buffer_size", "rollout_terminal_frac", "compounding_error")
 ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
-PHASES = ("env", "model", "rollout", "adapt", "sac", "plan", "eval")  # the NaN guard names the phase that went bad
+PHASES = ("env", "model", "rollout", "adapt", "sac", "plan", "trpo", "eval")  # the NaN guard names the phase that went bad
 
 PLAN_METRICS = ("plan_return", "plan_iterations", "plan_elite_spread")  # a planner's (pets), per-step means
+# slbo's, means over a stage's TRPO updates (columns trpo_<name>): KL(old || new), the surrogate's
+# gain, the policy's entropy, the accepted share of the full step, the value loss, the virtual
+# episodes' return
+TRPO_METRICS = ("kl", "surrogate_gain", "entropy", "step_fraction", "value_loss", "virtual_return")
+STAGE_MODEL_METRICS = ("model_train_loss", "model_val_loss", "compounding_error")  # of MODEL_METRICS (slbo)
 ROLLOUT_METRICS = ("rollout_length", "model_buffer_size", "rollout_terminal_frac")  # of MODEL_METRICS
 BASE_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
                 "train_episodes")
@@ -71,14 +76,17 @@ HOST_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total")
 TIME_COLUMNS = ("epoch", "env_steps", "epoch_time_s", "wall_time_s")
 
 
-def metric_columns(model_based: bool, adaptation_phase: bool, planner: bool = False) -> tuple:
-    """The columns of ``metrics.csv``: the SAC ones (a planner's instead for ``planner``), then the
-    model's for a model-based algorithm (without the rollout ones for a planner), then the adaptation
-    phase's for an epoch that has one. A value that does not exist in an epoch (no training episode
-    ended, no h-step window of real data within one episode) is an empty cell."""
-    if planner:
+def metric_columns(model_based: bool, adaptation_phase: bool, learner: str = "sac") -> tuple:
+    """The columns of ``metrics.csv``: the SAC ones (a planner's for ``learner="planner"``, TRPO's for
+    ``"trpo"``), then the model's for a model-based algorithm (without the rollout ones for a planner;
+    the losses and the compounding error for slbo), then the adaptation phase's for an epoch that has
+    one. A value that does not exist in an epoch (no training episode ended, no h-step window of real
+    data within one episode) is an empty cell."""
+    if learner == "planner":
         model = tuple(m for m in MODEL_METRICS if m not in ROLLOUT_METRICS)
         return BASE_COLUMNS + PLAN_METRICS + model
+    if learner == "trpo":
+        return BASE_COLUMNS + tuple(f"trpo_{m}" for m in TRPO_METRICS) + STAGE_MODEL_METRICS
     return METRIC_COLUMNS + (MODEL_METRICS if model_based else ()) + (ADAPT_METRICS if adaptation_phase else ())
 
 
