@@ -36,16 +36,19 @@ def test_adaptation_runs_while_epoch_le_stop_except_for_nostop_and_never_without
 def test_the_table_decides_what_the_config_says_an_algorithm_is():
     expected = {"sac": (False, False), "mbpo": (True, False), "ampo": (True, True), "ampo-mmd": (True, True),
                 "ampo-sw": (True, True), "ampo-adda": (True, True), "ampo-nostop": (True, True),
-                "pets": (True, False)}
+                "pets": (True, False), "slbo": (True, False)}
     assert set(expected) == set(algorithms.NAMES) == set(C.ALGOS)
     for name, (model_based, adapts) in expected.items():
         cfg = C.resolve("hopper", name, "smoke")
         assert (cfg.model_based, cfg.adapts) == (model_based, adapts), name
         assert algorithms.get(name).monitored == (name == "mbpo")
-        assert algorithms.get(name).rollouts == (model_based and name != "pets")
-    assert algorithms.rollout_length(C.resolve("hopper", "pets", "paper"), 10) == 0
-    with pytest.raises(KeyError, match="unknown algo 'slbo'; valid: sac, mbpo"):
-        algorithms.get("slbo")
+        assert algorithms.get(name).rollouts == (model_based and name not in ("pets", "slbo"))
+        assert algorithms.get(name).learner == {"pets": "planner", "slbo": "trpo"}.get(name, "sac")
+    for name in ("pets", "slbo"):
+        assert algorithms.rollout_length(C.resolve("hopper", name, "paper"), 10) == 0
+    assert algorithms.chunks_per_epoch(C.resolve("hopper", "slbo", "paper")) == 1  # a stage trains once, after collecting
+    with pytest.raises(KeyError, match="unknown algo 'trpo'; valid: sac, mbpo"):
+        algorithms.get("trpo")
 
 
 def test_sizes_follow_the_schedules_largest_and_current_k():

@@ -176,7 +176,7 @@ def test_metric_names_are_the_epoch_programs_of_before():
     takes them from here)."""
     assert rundir.SAC_METRICS == ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
     assert rundir.MODEL_METRICS == MODEL and rundir.ADAPT_METRICS == ADAPT
-    assert rundir.PHASES == ("env", "model", "rollout", "adapt", "sac", "plan", "eval")  # plan: pets, later
+    assert rundir.PHASES == ("env", "model", "rollout", "adapt", "sac", "plan", "trpo", "eval")  # plan: pets; trpo: slbo
     assert rundir.HOST_COLUMNS == BASE[:4] and rundir.METRIC_COLUMNS == BASE
     assert rundir.TIME_COLUMNS == ("epoch", "env_steps", "epoch_time_s", "wall_time_s")
 

@@ -147,3 +147,14 @@ def test_bad_slbo_input_is_one_line_exit_2(args, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_slbo_reaches_500_on_the_pendulum_within_the_cpu_budget(tmp_path):
+    """experiments/slbo.toml: the cpu preset, 3 seeds, 20 stages of 2,000 real steps; the mean eval
+    return over the seeds reaches 500 (of 1,000) within them (docs/results.md has the curve and the
+    time: about 25 min on 2 cores)."""
+    cfg = config.resolve("inverted_pendulum", "slbo", "cpu", seeds=3)
+    rows = run.train(cfg, str(tmp_path / "run"), log=print)
+    means = [np.mean([r["eval_return"] for r in rows if r["epoch"] == e]) for e in range(cfg.epochs)]
+    assert max(means) >= 500, means

@@ -13,7 +13,7 @@ import threading
 import numpy as np
 import pytest
 
-from ampo_jax import cli, planner, run, rundir, stats, sweep
+from ampo_jax import cli, planner, run, rundir, slbo, stats, sweep
 from ampo_jax.bench import reference
 
 SWEEP = """
@@ -77,7 +77,7 @@ preset = "smoke"
 
 def test_every_experiment_file_loads_at_both_sizes():
     files = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "*.toml")))
-    assert len(files) == 9
+    assert len(files) == 11
     for path in files:
         for size in sweep.SIZES:
             _, cells = sweep.load(path, size)
@@ -135,6 +135,13 @@ def test_estimate_scales_with_seeds_and_epochs():
     # an epoch plans 1,000 real steps and 10 x 1,000 evaluation steps at 1.5M member passes each
     per_plan = planner.flops_per_step(pets.planner, pets.model, 11, 3) / (reference.section("sweep_estimate")["planner_gflops"] * 1e9)
     assert 11_000 * per_plan < pets_s < 11_000 * per_plan * 1.2
+    slbo_cell = next(c.config for c in cells if c.name == "hopper-slbo")
+    slbo_s = sweep.estimate_seconds(dataclasses.replace(slbo_cell, seeds=1), 11, 3, 1) - compile_s
+    # a stage: 10,000 real steps, then its model steps, virtual rollouts and TRPO updates by their FLOPs
+    rates = reference.section("sweep_estimate")
+    f = slbo.flops_per_stage(slbo_cell.slbo, slbo_cell.trpo, slbo_cell.model, 11, 3)
+    learning_s = (f["model"] + f["rollouts"]) / (rates["model_gflops"] * 1e9) + f["trpo"] / (rates["sac_gflops"] * 1e9)
+    assert learning_s + 10_000 / rates["env_steps_per_s"]["hopper"] < slbo_s < learning_s * 1.05
 
 
 def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):

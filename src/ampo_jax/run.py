@@ -36,7 +36,7 @@ import numpy as np
 from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax import algorithms, loop, memory, planner, rundir
+from ampo_jax import algorithms, loop, memory, planner, rundir, slbo
 from ampo_jax.loop import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
 
@@ -115,6 +115,28 @@ def planner_cost(cfg: config_lib.Config, env) -> str:
             f"{cfg.loop.epoch_length} real steps and {cfg.loop.eval_episodes} eval episodes of up to "
             f"{cfg.loop.eval_max_steps} steps per epoch: about {rundir.format_duration(epoch_s)} per epoch for "
             f"{cfg.seeds} seed(s) on 2 CPU cores (a rough estimate)")
+
+
+def _gflop(flops: float) -> str:
+    g = flops / 1e9
+    return f"{g:,.0f}" if g >= 100 else f"{g:.3g}"
+
+
+def stage_cost(cfg: config_lib.Config, env) -> str:
+    """SLBO's cost line: a stage's real steps, model steps, virtual rollout steps and TRPO updates,
+    their FLOPs, and a rough time per stage on 2 CPU cores."""
+    from ampo_jax import sweep  # sweep imports run
+
+    s, m = cfg.slbo, cfg.model
+    f = slbo.flops_per_stage(s, cfg.trpo, m, env.spec.obs_dim, env.spec.act_dim)
+    stage_s = sweep.estimate_seconds(cfg, env.spec.obs_dim, env.spec.act_dim, 1) - \
+        sweep.reference.section("sweep_estimate")["compile_s"]
+    return (f"slbo: a stage is {cfg.loop.epoch_length:,} real steps, then {s.iterations} rounds of {s.model_steps} model "
+            f"steps ({m.batch_size} windows of {m.multistep_h}) and {s.policy_updates} TRPO updates on "
+            f"{s.virtual_envs} x {s.rollout_steps} virtual steps: {slbo.rollout_passes(s):,} virtual steps and "
+            f"{' + '.join(_gflop(f[part]) for part in ('model', 'rollouts', 'trpo'))} GFLOP (model training, "
+            f"rollouts, TRPO) per stage; about {rundir.format_duration(stage_s)} per stage for {cfg.seeds} seed(s) "
+            f"on 2 CPU cores (a rough estimate)")
 
 
 def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optional[str]:
@@ -280,6 +302,8 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     mem = check_memory(cfg, env, log, len(seed_devices))
     if algorithms.get(cfg.algo).planner:
         log(planner_cost(cfg, env))
+    if algorithms.get(cfg.algo).stages:
+        log(stage_cost(cfg, env))
     if not resume:
         _start_run_dir(cfg, out_dir, overwrite, command, sweep, progress, len(seed_devices))
     session = _Session(cfg, env, out_dir, _Progress(cfg, log, progress_every_s), progress, seed_devices, log)

@@ -176,3 +176,30 @@ def entropy_coefficient(epoch_index, config: SLBOConfig, trpo_config: trpo.TRPOC
 def rollout_passes(config: SLBOConfig) -> int:
     """Model steps of virtual rollouts per stage (each one a pass of every elite on ``virtual_envs`` rows)."""
     return config.iterations * config.policy_updates * config.virtual_envs * config.rollout_steps
+
+
+def _matmul_flops(sizes) -> int:
+    """FLOPs (2 per multiply-add) of one forward pass of an MLP with these layer widths."""
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def flops_per_stage(config: SLBOConfig, trpo_config: trpo.TRPOConfig, model: dynamics.DynamicsConfig,
+                    obs_dim: int, act_dim: int) -> dict:
+    """Matmul FLOPs of one stage's learning (real steps and evaluation apart), by part:
+    ``model``: the Adam steps, each member on ``model.batch_size`` windows of H steps plus the
+    one-step NLL pass, a backward pass at twice a forward's; ``rollouts``: every virtual step, the
+    elites' mean prediction and a policy sample; ``trpo``: per update about 3 + 3 x cg_iters +
+    line_search_steps policy passes over the batch (gradient, Fisher-vector products, line search)
+    and the value fit's value_epochs passes, forward and backward."""
+    model_pass = _matmul_flops((obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),))
+    policy_pass = _matmul_flops((obs_dim,) + tuple(trpo_config.policy_hidden) + (act_dim,))
+    value_pass = _matmul_flops((obs_dim,) + tuple(trpo_config.value_hidden) + (1,))
+    steps = model.multistep_h + 1 if model.multistep else 1
+    updates = config.iterations * config.policy_updates
+    batch = config.virtual_envs * config.rollout_steps
+    policy_passes = 3 + 3 * trpo_config.cg_iters + trpo_config.line_search_steps
+    return dict(
+        model=config.iterations * config.model_steps * model.ensemble_size * model.batch_size * steps * 3 * model_pass,
+        rollouts=rollout_passes(config) * (model.num_elites * model_pass + policy_pass),
+        trpo=updates * batch * (policy_passes * policy_pass + 3 * trpo_config.value_epochs * value_pass),
+    )

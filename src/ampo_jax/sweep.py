@@ -61,7 +61,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ampo_jax import config as config_lib
-from ampo_jax import algorithms, envs, executors, memory, planner, run, rundir, sac, stats
+from ampo_jax import algorithms, envs, executors, memory, planner, run, rundir, sac, slbo, stats
 from ampo_jax.bench import reference
 from ampo_jax.cli import EXIT_INTERRUPTED, EXIT_NONFINITE
 
@@ -191,7 +191,12 @@ def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs:
     env_rate = rates["env_steps_per_s"][cfg.env]
     epochs = cfg.epochs if epochs is None else epochs
     lc, seeds = cfg.loop, cfg.seeds
-    if algorithms.get(cfg.algo).planner:  # a plan per real step, and per step of every eval episode
+    row = algorithms.get(cfg.algo)
+    if row.stages:  # real steps, then the stage's model steps, virtual rollouts and TRPO updates
+        f = slbo.flops_per_stage(cfg.slbo, cfg.trpo, cfg.model, obs_dim, act_dim)
+        per_epoch = (lc.epoch_length / env_rate + (f["model"] + f["rollouts"]) / (rates["model_gflops"] * 1e9)
+                     + f["trpo"] / (rates["sac_gflops"] * 1e9))
+    elif row.planner:  # a plan per real step, and per step of every eval episode
         plan_s = planner.flops_per_step(cfg.planner, cfg.model, obs_dim, act_dim) / (rates["planner_gflops"] * 1e9)
         per_epoch = lc.epoch_length * (1.0 / env_rate + plan_s) + lc.eval_max_steps * lc.eval_episodes * plan_s
     else:
@@ -199,7 +204,7 @@ def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs:
             obs_dim, act_dim, cfg.sac) / (rates["sac_gflops"] * 1e9))
     per_epoch += lc.eval_max_steps * lc.eval_episodes ** 0.5 / env_rate
     total = per_epoch * epochs
-    if algorithms.get(cfg.algo).model_based:
+    if row.model_based and not row.stages:
         d_in, d_out = obs_dim + act_dim, 2 * (obs_dim + 1)
         model = _mlp_params((d_in, *cfg.model.hidden_sizes, d_out))
         policy = _mlp_params((obs_dim, *cfg.sac.hidden_sizes, 2 * act_dim)) if algorithms.get(cfg.algo).rollouts else 0
