@@ -166,6 +166,8 @@ def test_multistep_only_trains_the_means_by_the_multistep_loss_and_the_variance_
     base, base_nll = dyn.model_loss(state.params, d.x[rows], d.y[rows], mask, TINY)
     np.testing.assert_allclose(total, base + jnp.sum(ms), rtol=1e-6)
     np.testing.assert_array_equal(nll, base_nll)
+    # the training loss reuses its one-step pass as the windows' step 0: the same loss as recomputing it
+    np.testing.assert_array_equal(ms, dyn.multistep_loss(state.params, d.normalizer, *win, d.target_std))
 
 
 # ----------------------------------------------------------------------------------------------

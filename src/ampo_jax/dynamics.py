@@ -23,7 +23,7 @@ level ``size`` is a traced int, so the buffer filling up never recompiles.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -224,7 +224,8 @@ def _safe_sqrt(u: jax.Array) -> jax.Array:
 
 
 def multistep_loss(params: ModelParams, normalizer: Normalizer, obs_w: jax.Array, act_w: jax.Array,
-                   y_w: jax.Array, cont_w: jax.Array, valid_w: jax.Array, target_std: jax.Array) -> jax.Array:
+                   y_w: jax.Array, cont_w: jax.Array, valid_w: jax.Array, target_std: jax.Array,
+                   mean0: Optional[jax.Array] = None) -> jax.Array:
     """SLBO's multi-step loss (Luo et al. 2019; facebookresearch/slbo, slbo/loss/multi_step_loss.py) per
     member: [E]. Each member unrolls its mean prediction over its own windows of H real transitions.
 
@@ -239,12 +240,17 @@ def multistep_loss(params: ModelParams, normalizer: Normalizer, obs_w: jax.Array
     includes the reward dim: our model predicts the reward too. The loss of a window is the mean of
     l_j over its valid steps, a member's loss the mean over its valid windows. Gradients flow
     through the unrolled predictions. H is static and small: the unroll is a Python loop.
+    ``mean0`` [E, B, D], if given, is step 0's mean prediction, already computed from the same inputs
+    (the training loss's one-step pass), so that step is not run twice.
     """
     H = obs_w.shape[2]
     s_hat = obs_w[:, :, 0]  # [E, B, obs_dim]
     step_losses = []
     for j in range(H):
-        mean, _ = apply(params, normalize(normalizer, model_inputs(s_hat, act_w[:, :, j])))  # [E, B, D]
+        if j == 0 and mean0 is not None:
+            mean = mean0
+        else:
+            mean, _ = apply(params, normalize(normalizer, model_inputs(s_hat, act_w[:, :, j])))  # [E, B, D]
         e = (mean - y_w[:, :, j]) / target_std
         step_losses.append(_safe_sqrt(jnp.mean(jnp.square(e), axis=-1)))  # l_j = ||e_j||_rms: [E, B]
         if j + 1 < H:
@@ -266,12 +272,11 @@ def multistep_training_loss(params: ModelParams, x: jax.Array, y: jax.Array, mas
     the NLL sees the mean stop-gradiented: the means learn from the multi-step loss alone, the
     log-variance head (and through it the shared features) from the NLL's spread term.
     """
-    mean, logvar = apply(params, x)
-    if config.loss == "multistep":
-        mean = jax.lax.stop_gradient(mean)
-    per_row = jnp.mean(gaussian_nll(mean, logvar, y), axis=-1)  # [E, B]
+    mean, logvar = apply(params, x)  # step 0 of the windows too: they start at these rows
+    nll_mean = jax.lax.stop_gradient(mean) if config.loss == "multistep" else mean
+    per_row = jnp.mean(gaussian_nll(nll_mean, logvar, y), axis=-1)  # [E, B]
     nll = jnp.sum(jnp.where(mask, per_row, 0.0), axis=-1) / jnp.maximum(jnp.sum(mask), 1)
-    ms = multistep_loss(params, normalizer, *windows, target_std)
+    ms = multistep_loss(params, normalizer, *windows, target_std, mean0=mean)
     total = jnp.sum(nll) + jnp.sum(ms) + weight_decay_loss(params, config) + logvar_bound_penalty(params, config)
     return total, (nll, ms)
 
