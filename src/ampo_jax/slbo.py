@@ -186,15 +186,15 @@ def _matmul_flops(sizes) -> int:
 def flops_per_stage(config: SLBOConfig, trpo_config: trpo.TRPOConfig, model: dynamics.DynamicsConfig,
                     obs_dim: int, act_dim: int) -> dict:
     """Matmul FLOPs of one stage's learning (real steps and evaluation apart), by part:
-    ``model``: the Adam steps, each member on ``model.batch_size`` windows of H steps plus the
-    one-step NLL pass, a backward pass at twice a forward's; ``rollouts``: every virtual step, the
+    ``model``: the Adam steps, each member on ``model.batch_size`` windows of H steps (step 0 is
+    the one-step NLL's pass), a backward pass at twice a forward's; ``rollouts``: every virtual step, the
     elites' mean prediction and a policy sample; ``trpo``: per update about 3 + 3 x cg_iters +
     line_search_steps policy passes over the batch (gradient, Fisher-vector products, line search)
     and the value fit's value_epochs passes, forward and backward."""
     model_pass = _matmul_flops((obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),))
     policy_pass = _matmul_flops((obs_dim,) + tuple(trpo_config.policy_hidden) + (act_dim,))
     value_pass = _matmul_flops((obs_dim,) + tuple(trpo_config.value_hidden) + (1,))
-    steps = model.multistep_h + 1 if model.multistep else 1
+    steps = model.multistep_h if model.multistep else 1  # step 0 is the one-step NLL pass
     updates = config.iterations * config.policy_updates
     batch = config.virtual_envs * config.rollout_steps
     policy_passes = 3 + 3 * trpo_config.cg_iters + trpo_config.line_search_steps
