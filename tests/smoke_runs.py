@@ -10,10 +10,12 @@ for every algorithm. The replay capacity is clipped to the run's length, so the 
 part of the programs' shapes: a test that needs fewer epochs runs fewer of the same 4-epoch config.
 """
 
+import os
+
 import jax
 import numpy as np
 
-from ampo_jax import config, envs, loop
+from ampo_jax import config, envs, loop, run, rundir
 
 ENV, PRESET, SEEDS, EPOCHS = "inverted_pendulum", "smoke", 2, 4
 # the same, as `ampo train` arguments (add --algo and --out)
@@ -39,6 +41,19 @@ def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
         metrics.append(jax.tree.map(lambda x: float(x[0]), m))
     states.append(jax.tree.map(np.asarray, ts))
     return cfg, trainer, states, metrics
+
+
+def whole_run(cfg: config.Config, folder) -> str:
+    """``cfg`` trained by ``run.train`` into ``folder/whole``, uninterrupted (a resume test's reference)."""
+    out = str(folder / "whole")
+    run.train(cfg, out, log=lambda line: None)
+    return out
+
+
+def text(run_dir: str, name: str = rundir.METRICS) -> str:
+    """A run folder's file, as text."""
+    with open(os.path.join(run_dir, name)) as f:
+        return f.read()
 
 
 class Crash(Exception):

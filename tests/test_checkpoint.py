@@ -22,16 +22,12 @@ ARGS = [*smoke_runs.ARGS, "--algo", "ampo"]
 CFG = smoke_runs.smoke_config("ampo")
 
 
-def text(run_dir, name="metrics.csv"):
-    with open(os.path.join(run_dir, name)) as f:
-        return f.read()
+text = smoke_runs.text
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("ckpt") / "whole")
-    run.train(CFG, out, log=lambda line: None)
-    return out
+    return smoke_runs.whole_run(CFG, tmp_path_factory.mktemp("ckpt"))
 
 
 def test_uninterrupted_run_leaves_one_checkpoint_of_the_last_epoch(uninterrupted):

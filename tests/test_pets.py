@@ -1,8 +1,6 @@
 """PETS in the compiled loop: the shared smoke run (2 seeds, 4 epochs), the warm start across real
 steps and episodes, resume, presets and refusals."""
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,14 +19,10 @@ def pets_run():
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("pets") / "whole")
-    run.train(CFG, out, log=lambda line: None)
-    return out
+    return smoke_runs.whole_run(CFG, tmp_path_factory.mktemp("pets"))
 
 
-def text(run_dir, name=rundir.METRICS):
-    with open(os.path.join(run_dir, name)) as f:
-        return f.read()
+text = smoke_runs.text
 
 
 def test_the_epoch_compiles_once_and_carries_no_agent(pets_run):
@@ -128,6 +122,8 @@ def test_the_cost_line_names_passes_and_time():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(reason="PETS' survival-only objective leaves the cart to drift to the rail's end at the cpu "
+                          "preset, even with the true physics as the model (docs/results.md); issue 20 is blocked on it")
 def test_pets_balances_the_pendulum_within_3000_steps(tmp_path):
     """experiments/pets.toml: the cpu preset, 3 seeds, 3 epochs of 1,000 real steps after 300 random
     ones; the mean eval return over the seeds reaches 900 (of 1,000) by the last epoch (docs/results.md

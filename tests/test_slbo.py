@@ -1,8 +1,6 @@
 """SLBO in the compiled loop: the shared smoke run (2 seeds, 4 stages), the OU noise, the virtual
 rollouts, the entropy schedule, resume, presets and refusals."""
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,14 +20,10 @@ def slbo_run():
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("slbo") / "whole")
-    run.train(CFG, out, log=lambda line: None)
-    return out
+    return smoke_runs.whole_run(CFG, tmp_path_factory.mktemp("slbo"))
 
 
-def text(run_dir, name=rundir.METRICS):
-    with open(os.path.join(run_dir, name)) as f:
-        return f.read()
+text = smoke_runs.text
 
 
 def test_a_stage_compiles_once_collects_then_trains(slbo_run):
@@ -133,6 +127,17 @@ def test_presets():
     assert slbo.rollout_passes(s) == 100_000
     # the loss form, TRPO's settings, gamma, lambda and the entropy schedule are the paper's
     assert cpu.trpo == paper.trpo and cpu.model.loss == "multistep" and s.entropy_stop_stage == 50
+
+
+def test_the_cost_line_names_the_stage_and_its_time():
+    cfg = config.resolve("inverted_pendulum", "slbo", "cpu", seeds=3)
+    line = run.stage_cost(cfg, envs.make(cfg.env))
+    assert "100,000 virtual steps" in line and "per stage for 3 seed(s)" in line
+    flops = slbo.flops_per_stage(cfg.slbo, cfg.trpo, cfg.model, 4, 1)
+    # 500 Adam steps x 7 members x 128 windows x 2 steps x (forward + backward) of a 4 x 200 member
+    member = 2 * (5 * 200 + 3 * 200 * 200 + 200 * 10)
+    assert flops["model"] == 500 * 7 * 128 * 2 * 3 * member
+    assert flops["rollouts"] > 100_000 * 5 * member  # every virtual step runs the 5 elites
 
 
 @pytest.mark.parametrize("args, message", [

@@ -15,7 +15,9 @@ adaptation phase if it has one) and returns a ``Program`` of pure functions of o
   ``algorithms.adapt_steps`` a traced loop count); each real step is followed by G3 =
   ``loop.updates_per_step`` SAC updates on batches of ``real_ratio`` real and the rest model data
   (all real for SAC). For pets a chunk trains the model and each real step executes the planner's
-  action (``planner.plan``), with no rollouts and no SAC;
+  action (``planner.plan``), with no rollouts and no SAC. For slbo the epoch is one SLBO stage
+  (``_make_stage``): real steps with the policy and OU noise, then rounds of multi-step model steps
+  and TRPO updates on virtual rollouts from the env's start states;
 - ``evaluate_metrics(agent_state, eval_key) -> metrics``: then ``loop.eval_episodes`` deterministic
   episodes, in a program of their own (``Trainer``): the epoch program then holds one copy of the
   env's step rather than two (compiling MuJoCo's step is most of an epoch's compile time), and the
@@ -423,14 +425,13 @@ def _make_stage(config: Config, env: MjxEnv, model: model_phase.ModelPhase, env_
         trpo_means = stats.mean(axis=0)
         ok = dict(env=sums["env_ok"], model=finite((model_state.params, model_stats["elite_holdout_mse"][-1])),
                   rollout=jnp.all(rollout_ok), trpo=finite((state.trpo, trpo_means)))
+        train_loss = (model_stats["multistep_loss"][-1] if config.model.multistep
+                      else jnp.mean(model_stats["train_nll"][-1][model_state.elites]))
         metrics = dict(
-            train_return=jnp.where(sums["episodes"] > 0, sums["train_return"] / sums["episodes"], jnp.nan),
-            train_episodes=sums["episodes"], env_steps_total=ts.env_steps,
-            model_train_loss=model_stats["multistep_loss"][-1], model_val_loss=model_stats["elite_holdout_mse"][-1],
+            _return_metrics(ts, sums), **_guard_flags(ok),
+            model_train_loss=train_loss, model_val_loss=model_stats["elite_holdout_mse"][-1],
             compounding_error=model.compounding_error(model_state, ts.buffer),
             **{f"trpo_{name}": trpo_means[i] for i, name in enumerate(TRPO_METRICS)})
-        metrics.update({f"nonfinite_{phase}": 1.0 - jnp.asarray(ok.get(phase, True)).astype(jnp.float32)
-                        for phase in PHASES if phase != "eval"})
         key, eval_key = jax.random.split(ts.key)
         return ts.replace(key=key), metrics, eval_key
 
@@ -447,11 +448,7 @@ def _epoch_metrics(config: Config, ts: TrainState, sums: dict) -> dict:
     """Every algorithm's per-epoch metrics but the evaluation's: training returns, the SAC means (or
     the planner's), NaN-guard flags."""
     ok = dict(env=sums["env_ok"], model=sums["model_ok"], rollout=sums["rollout_ok"], adapt=sums["adapt_ok"])
-    metrics = dict(
-        train_return=jnp.where(sums["episodes"] > 0, sums["train_return"] / sums["episodes"], jnp.nan),
-        train_episodes=sums["episodes"],
-        env_steps_total=ts.env_steps,
-    )
+    metrics = _return_metrics(ts, sums)
     if "sac" in sums:
         sac_means = sums["sac"] / config.loop.epoch_length
         ok["sac"] = sums["sac_ok"] & finite((ts.agent.actor, ts.agent.critic, ts.agent.log_alpha))
@@ -460,10 +457,20 @@ def _epoch_metrics(config: Config, ts: TrainState, sums: dict) -> dict:
         plan_means = sums["plan"] / config.loop.epoch_length
         ok["plan"] = sums["plan_ok"]
         metrics.update({name: plan_means[i] for i, name in enumerate(PLAN_METRICS)})
-    # a phase the algorithm lacks is never bad (the evaluation's flag comes with its metrics)
-    metrics.update({f"nonfinite_{phase}": 1.0 - jnp.asarray(ok.get(phase, True)).astype(jnp.float32)
-                    for phase in PHASES if phase != "eval"})
-    return metrics
+    return dict(metrics, **_guard_flags(ok))
+
+
+def _return_metrics(ts: TrainState, sums: dict) -> dict:
+    """The training episodes' mean return and count, and the env steps so far."""
+    return dict(train_return=jnp.where(sums["episodes"] > 0, sums["train_return"] / sums["episodes"], jnp.nan),
+                train_episodes=sums["episodes"], env_steps_total=ts.env_steps)
+
+
+def _guard_flags(ok: dict) -> dict:
+    """The NaN guard's ``nonfinite_<phase>`` flags from ``ok`` (phase -> all finite); a phase the
+    algorithm lacks is never bad (the evaluation's flag comes with its metrics)."""
+    return {f"nonfinite_{phase}": 1.0 - jnp.asarray(ok.get(phase, True)).astype(jnp.float32)
+            for phase in PHASES if phase != "eval"}
 
 
 def _model_metrics(chunk_stats: dict, k, model_buffer: buffers.BufferState, window, rollouts: bool) -> dict:

@@ -101,15 +101,20 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
     return dict(est, seeds_total=total, limit=limit)
 
 
+def _epoch_estimate_s(cfg: config_lib.Config, env) -> float:
+    """``sweep.estimate_seconds`` of one epoch of ``cfg``, without its compile."""
+    from ampo_jax import sweep  # sweep imports run
+
+    return (sweep.estimate_seconds(cfg, env.spec.obs_dim, env.spec.act_dim, 1)
+            - sweep.reference.section("sweep_estimate")["compile_s"])
+
+
 def planner_cost(cfg: config_lib.Config, env) -> str:
     """The planner's cost line: member forward passes and FLOPs per real step, and a rough time per
     epoch (its real steps and its evaluation episodes each plan at every step) on 2 CPU cores."""
-    from ampo_jax import sweep  # sweep imports run
-
     p = cfg.planner
     flops = planner.flops_per_step(p, cfg.model, env.spec.obs_dim, env.spec.act_dim)
-    epoch_s = sweep.estimate_seconds(cfg, env.spec.obs_dim, env.spec.act_dim, 1) - \
-        sweep.reference.section("sweep_estimate")["compile_s"]
+    epoch_s = _epoch_estimate_s(cfg, env)
     return (f"planner: ({p.iterations} x {p.population} + 1) sequences x {p.particles} particles x {p.horizon} "
             f"steps = {planner.forward_passes(p):,} member forward passes ({flops / 1e9:.2g} GFLOP) per real step; "
             f"{cfg.loop.epoch_length} real steps and {cfg.loop.eval_episodes} eval episodes of up to "
@@ -125,12 +130,9 @@ def _gflop(flops: float) -> str:
 def stage_cost(cfg: config_lib.Config, env) -> str:
     """SLBO's cost line: a stage's real steps, model steps, virtual rollout steps and TRPO updates,
     their FLOPs, and a rough time per stage on 2 CPU cores."""
-    from ampo_jax import sweep  # sweep imports run
-
     s, m = cfg.slbo, cfg.model
     f = slbo.flops_per_stage(s, cfg.trpo, m, env.spec.obs_dim, env.spec.act_dim)
-    stage_s = sweep.estimate_seconds(cfg, env.spec.obs_dim, env.spec.act_dim, 1) - \
-        sweep.reference.section("sweep_estimate")["compile_s"]
+    stage_s = _epoch_estimate_s(cfg, env)
     return (f"slbo: a stage is {cfg.loop.epoch_length:,} real steps, then {s.iterations} rounds of {s.model_steps} model "
             f"steps ({m.batch_size} windows of {m.multistep_h}) and {s.policy_updates} TRPO updates on "
             f"{s.virtual_envs} x {s.rollout_steps} virtual steps: {slbo.rollout_passes(s):,} virtual steps and "
