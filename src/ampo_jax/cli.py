@@ -72,8 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs", type=int, default=None,
                        help="epochs to train (default: the preset's: paper table, or 2 for smoke)")
     train.add_argument("--preset", default="paper", choices=config_lib.PRESETS,
-                       help="paper: the AMPO paper's settings (pets: the PETS code's planner); mbpo: the MBPO "
-                       "paper's own G3 and rollout schedule; cpu (pets only): a planner 2 CPU cores can carry; "
+                       help="paper: the AMPO paper's settings (pets: the PETS code's planner; slbo: the SLBO "
+                       "code's stages); mbpo: the MBPO paper's own G3 and rollout schedule; cpu (pets and slbo "
+                       "only): sizes 2 CPU cores can carry; "
                        "smoke: tiny sizes for CI (default: paper)")
     train.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

@@ -17,8 +17,9 @@ from ampo_jax.envs import ENV_NAMES
 
 ALGOS = algorithms.NAMES
 # paper: the AMPO paper's settings (for mbpo too: the paper compares both under them; for pets the
-# PETS code's planner); mbpo: the MBPO paper's own settings (G3 and rollout schedule); cpu (pets): a
-# planner 2 CPU cores can carry; smoke: tiny sizes for CI. Each algorithm has some of them
+# PETS code's planner, for slbo the SLBO code's stages); mbpo: the MBPO paper's own settings (G3 and
+# rollout schedule); cpu (pets, slbo): sizes 2 CPU cores can carry; smoke: tiny sizes for CI. Each
+# algorithm has some of them
 # (``algorithms.Algorithm.presets``).
 PRESETS = ("paper", "mbpo", "cpu", "smoke")
 
