@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from ampo_jax import cli, config, dynamics, envs, rundir, run, slbo, trpo
+from ampo_jax import cli, config, dynamics, envs, loop, rundir, run, slbo, trpo
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("slbo")
@@ -138,6 +138,24 @@ def test_the_cost_line_names_the_stage_and_its_time():
     member = 2 * (5 * 200 + 3 * 200 * 200 + 200 * 10)
     assert flops["model"] == 500 * 7 * 128 * 2 * 3 * member
     assert flops["rollouts"] > 100_000 * 5 * member  # every virtual step runs the 5 elites
+
+
+def test_nan_guard_names_the_seed_and_the_trpo_phase(tmp_path, monkeypatch, capsys):
+    start = loop.Trainer.start
+
+    def poisoned_start(self):  # seed 1's value function becomes NaN before the first stage
+        ts = start(self)
+        value = ts.slbo.trpo.value
+        value = (dict(value[0], w=value[0]["w"].at[1].set(jnp.nan)),) + tuple(value[1:])
+        return ts.replace(slbo=ts.slbo.replace(trpo=ts.slbo.trpo.replace(value=value)))
+
+    monkeypatch.setattr(loop.Trainer, "start", poisoned_start)
+    out = tmp_path / "nan"
+    assert cli.main(["train", *smoke_runs.ARGS, "--algo", "slbo", "--out", str(out)]) == cli.EXIT_NONFINITE
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "seed 1," in err and "phase trpo" in err and "epoch 0" in err and "seed 0" not in err
+    assert text(str(out)).strip() == ",".join(rundir.metric_columns(True, False, learner="trpo"))  # no rows
 
 
 @pytest.mark.parametrize("args, message", [
