@@ -496,9 +496,7 @@ def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
     x_raw = jnp.where(valid[:, None], model_inputs(obs, act), 0.0)
     y_all = jnp.where(valid[:, None], model_targets(obs, reward, next_obs), 0.0)
     w = is_train[:, None].astype(x_raw.dtype)
-    mean = jnp.sum(x_raw * w, axis=0) / n_train
-    std = jnp.sqrt(jnp.sum(jnp.square(x_raw - mean) * w, axis=0) / n_train)
-    std = jnp.where(std < config.input_std_floor, 1.0, std)
+    mean, std = masked_moments(x_raw, w, n_train, config.input_std_floor)
     normalizer = Normalizer(mean=mean, std=std)
     x_all = jnp.where(valid[:, None], normalize(normalizer, x_raw), 0.0)
     hold_rows = perm[:H]
@@ -508,17 +506,17 @@ def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
     extra = {}
     if config.multistep:  # 4. what the windows of the multi-step loss read
         extra = dict(x_raw=x_raw, cont=continues(data, size), size=size,
-                     target_std=masked_std(y_all, w, n_train, config.target_std_floor))
+                     target_std=masked_moments(y_all, w, n_train, config.target_std_floor)[1])
     return TrainingData(x=x_all, y=y_all, train_rows=train_rows, xh=x_all[hold_rows], yh=y_all[hold_rows],
                         normalizer=normalizer, n_train=n_train, n_hold=n_hold, **extra)
 
 
-def masked_std(v: jax.Array, w: jax.Array, n, floor: float) -> jax.Array:
-    """Per-dim std of the rows of v [N, D] with weight w [N, 1] in {0, 1} summing to n: [D]; a dim
-    with std < floor gets std 1."""
+def masked_moments(v: jax.Array, w: jax.Array, n, floor: float) -> tuple[jax.Array, jax.Array]:
+    """Per-dim (mean, std) of the rows of v [N, D] with weight w [N, 1] in {0, 1} summing to n: [D]
+    each; a dim with std < floor gets std 1 (the reference code's rule)."""
     mean = jnp.sum(v * w, axis=0) / n
     std = jnp.sqrt(jnp.sum(jnp.square(v - mean) * w, axis=0) / n)
-    return jnp.where(std < floor, 1.0, std)
+    return mean, jnp.where(std < floor, 1.0, std)
 
 
 def windows(d: TrainingData, rows_b: jax.Array, valid: jax.Array, config: DynamicsConfig) -> tuple:
@@ -685,7 +683,6 @@ def steps_on(state: ModelState, d: TrainingData, n_steps, key: jax.Array, config
     """``train_steps`` on data already prepared (``prepare``), ``key`` the passes' key: SLBO prepares
     a stage's data once and runs several rounds of steps on it. Same returns as ``train_steps``."""
     E = config.ensemble_size
-    k_loop = key
     per_pass = num_minibatches(d, config)
     n_steps = jnp.maximum(jnp.asarray(n_steps, jnp.int32), 0)
 
@@ -698,7 +695,7 @@ def steps_on(state: ModelState, d: TrainingData, n_steps, key: jax.Array, config
 
     zero = jnp.zeros((), jnp.int32)
     c = jax.lax.while_loop(lambda c: c["done"] < n_steps, one_pass, dict(
-        key=k_loop, params=state.params, opt_state=state.opt_state, done=zero, passes=zero,
+        key=key, params=state.params, opt_state=state.opt_state, done=zero, passes=zero,
         train_nll=jnp.full((E,), jnp.nan), train_multistep=jnp.full((E,), jnp.nan)))
     new_state, mse = trained_state(c["params"], c["opt_state"], d, config)
     elites = new_state.elites

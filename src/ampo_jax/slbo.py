@@ -7,7 +7,7 @@ model") is:
 1. ``loop.epoch_length`` real steps with the stochastic policy plus Ornstein-Uhlenbeck noise
    (``ou_step``; the noise's state carries over between stages and is never reset);
 2. ``iterations`` rounds, each ``model_steps`` Adam steps of the ensemble on the multi-step loss
-   (``dynamics.train_steps``, ``model.loss = multistep``), then ``policy_updates`` TRPO updates
+   (``dynamics.steps_on`` on the stage's data, prepared once; ``model.loss = multistep``), then ``policy_updates`` TRPO updates
    (``trpo.update``), each on a fresh batch of ``virtual_envs`` model rollouts of ``rollout_steps``
    steps from start states of the real env's reset distribution (``virtual_rollout``).
 
@@ -26,8 +26,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from ampo_jax import dynamics, trpo
+from ampo_jax.planner import ACTION_HIGH, ACTION_LOW  # every env's actions are scaled to [-1, 1]
 
-ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every env's actions are scaled to [-1, 1]
 STATE_CLIP = 100.0  # a predicted state is clipped to +-100 standard deviations (SLBO's model does this)
 
 
