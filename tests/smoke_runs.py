@@ -56,6 +56,30 @@ def text(run_dir: str, name: str = rundir.METRICS) -> str:
         return f.read()
 
 
+def crash_and_resume(cfg: config.Config, out: str) -> str:
+    """``cfg`` trained into ``out``, killed right after epoch 2 of 4 is logged, then resumed to the end."""
+    import pytest
+
+    with pytest.raises(Crash):
+        run.train(cfg, out, log=crash_after("epoch 2/4"))
+    run.train(cfg, out, resume=True, log=lambda line: None)
+    return out
+
+
+def refusal(algo: str, args: list, out, capsys) -> str:
+    """``ampo train`` of ``algo``'s smoke preset on inverted_pendulum with ``args``, which must exit
+    with code 2 and write nothing at ``out``; returns what it printed on stderr."""
+    import pytest
+
+    from ampo_jax import cli
+
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["train", "--env", ENV, "--algo", algo, "--preset", PRESET, "--out", str(out)] + list(args))
+    assert exit_.value.code == 2
+    assert not out.exists()
+    return capsys.readouterr().err
+
+
 class Crash(Exception):
     pass
 

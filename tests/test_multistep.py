@@ -19,6 +19,7 @@ from ampo_jax.buffers import Transition
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "golden"))
 import record  # noqa: E402
+import smoke_runs  # noqa: E402
 
 OBS, ACT, H = 3, 1, 3
 TINY = dyn.DynamicsConfig(ensemble_size=2, num_elites=1, hidden_sizes=(8, 8), weight_decays=(1e-4,) * 3,
@@ -289,21 +290,14 @@ def test_default_nll_loss_trains_bit_for_bit_as_before_the_option():
 ])
 def test_bad_model_loss_is_refused_by_ampo_train_in_one_line_and_nothing_written(override, message, tmp_path,
                                                                                  capsys):
-    out = tmp_path / "run"
-    with pytest.raises(SystemExit) as exit_:
-        cli.main(["train", "--env", "inverted_pendulum", "--algo", "mbpo", "--preset", "smoke", "--set", override,
-                  "--out", str(out)])
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and message in err and err.count("\n") == 1 and "Traceback" not in err
-    assert not out.exists()
+    err = smoke_runs.refusal("mbpo", ["--set", override], tmp_path / "run", capsys)
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
 
 
 @pytest.mark.slow  # compiles MBPO's epoch with the multi-step loss: about a minute on 2 CPU cores
 def test_smoke_mbpo_run_with_nll_plus_multistep_completes(tmp_path):
-    from smoke_runs import ARGS
-
     out = tmp_path / "run"
-    assert cli.main(["train", "--algo", "mbpo", "--set", "model.loss=nll+multistep", "--out", str(out)] + ARGS
+    assert cli.main(["train", "--algo", "mbpo", "--set", "model.loss=nll+multistep", "--out", str(out)] + smoke_runs.ARGS
                     + ["--progress", "off"]) == 0
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import cli, config, envs, loop, planner, rundir, run
+from ampo_jax import config, envs, loop, planner, rundir, run
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("pets")
@@ -70,10 +70,7 @@ def test_run_writes_the_planner_columns(uninterrupted):
 
 
 def test_resume_after_a_crash_equals_the_uninterrupted_run(uninterrupted, tmp_path):
-    out = str(tmp_path / "crashed")
-    with pytest.raises(smoke_runs.Crash):
-        run.train(CFG, out, log=smoke_runs.crash_after("epoch 2/4"))
-    run.train(CFG, out, resume=True, log=lambda line: None)
+    out = smoke_runs.crash_and_resume(CFG, str(tmp_path / "crashed"))
     assert text(out) == text(uninterrupted)
     assert rundir.read_summary(out)["sessions"] == 2
 
@@ -97,13 +94,8 @@ def test_presets():
     (["--set", "planner.propagation=ts9"], "unknown planner.propagation 'ts9'; valid: ts-inf, ts-1"),
 ])
 def test_bad_planner_input_is_one_line_exit_2(args, message, tmp_path, capsys):
-    out = tmp_path / "run"
-    with pytest.raises(SystemExit) as exit_:
-        cli.main(["train", "--env", "inverted_pendulum", "--algo", "pets", "--preset", "smoke",
-                  "--out", str(out)] + args)
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
-    assert not out.exists()
+    err = smoke_runs.refusal("pets", args, tmp_path / "run", capsys)
+    assert message in err and len(err.strip().splitlines()) == 1
 
 
 def test_planner_buffers_that_do_not_fit_are_refused(monkeypatch):

@@ -108,10 +108,7 @@ def test_run_writes_the_stage_columns(uninterrupted):
 
 
 def test_resume_after_a_crash_equals_the_uninterrupted_run(uninterrupted, tmp_path):
-    out = str(tmp_path / "crashed")
-    with pytest.raises(smoke_runs.Crash):
-        run.train(CFG, out, log=smoke_runs.crash_after("epoch 2/4"))
-    run.train(CFG, out, resume=True, log=lambda line: None)
+    out = smoke_runs.crash_and_resume(CFG, str(tmp_path / "crashed"))
     assert text(out) == text(uninterrupted)
 
 
@@ -163,13 +160,8 @@ def test_nan_guard_names_the_seed_and_the_trpo_phase(tmp_path, monkeypatch, caps
     (["--set", "slbo.virtual_envs=0"], "slbo.virtual_envs must be a positive integer, got 0"),
 ])
 def test_bad_slbo_input_is_one_line_exit_2(args, message, tmp_path, capsys):
-    out = tmp_path / "run"
-    with pytest.raises(SystemExit) as exit_:
-        cli.main(["train", "--env", "inverted_pendulum", "--algo", "slbo", "--preset", "smoke",
-                  "--out", str(out)] + args)
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
-    assert not out.exists()
+    err = smoke_runs.refusal("slbo", args, tmp_path / "run", capsys)
+    assert message in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
