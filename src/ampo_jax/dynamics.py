@@ -569,26 +569,21 @@ def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, 
         minibatch = lambda b: jnp.take_along_axis(
             d.train_rows, _affine_order(a, c, n, jnp.minimum(b * bs + jnp.arange(bs), N - 1)[None, :]), axis=-1)
 
-    if not config.multistep:
-        def step(b, carry):
-            params, opt_state, nll_sum = carry
-            valid = b * bs + jnp.arange(bs) < d.n_train
-            params, opt_state, nll = _rows_step(params, opt_state, d.x, d.y, minibatch(b), valid, config)
-            return params, opt_state, nll_sum + nll
-
-        params, opt_state, nll_sum = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, jnp.zeros((E,))))
-        return params, opt_state, nll_sum / num_batches, jnp.full((E,), jnp.nan)
-
-    def ms_step(b, carry):
+    def step(b, carry):
         params, opt_state, nll_sum, ms_sum = carry
         valid = b * bs + jnp.arange(bs) < d.n_train
-        params, opt_state, nll, ms = _windows_step(params, opt_state, d, minibatch(b), valid, config)
+        if config.multistep:
+            params, opt_state, nll, ms = _windows_step(params, opt_state, d, minibatch(b), valid, config)
+        else:
+            params, opt_state, nll = _rows_step(params, opt_state, d.x, d.y, minibatch(b), valid, config)
+            ms = 0.0
         return params, opt_state, nll_sum + nll, ms_sum + ms
 
     zero = jnp.zeros((E,))
-    params, opt_state, nll_sum, ms_sum = jax.lax.fori_loop(0, num_batches, ms_step, (params, opt_state, zero, zero))
+    params, opt_state, nll_sum, ms_sum = jax.lax.fori_loop(0, num_batches, step, (params, opt_state, zero, zero))
     count = jnp.maximum(num_batches, 1)
-    return params, opt_state, nll_sum / count, ms_sum / count
+    ms_mean = ms_sum / count if config.multistep else jnp.full((E,), jnp.nan)
+    return params, opt_state, nll_sum / count, ms_mean
 
 
 def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig):
@@ -735,6 +730,12 @@ def trained_state(params: ModelParams, opt_state, d: TrainingData, config: Dynam
 # ----------------------------------------------------------------------------------------------
 # Prediction and model rollouts
 # ----------------------------------------------------------------------------------------------
+
+
+def member_flops(config: DynamicsConfig, obs_dim: int, act_dim: int) -> int:
+    """Matmul FLOPs of one member's forward pass on one row: [s, a] -> mean and log-variance of
+    [r, s' - s] (``nets.mlp_flops``)."""
+    return nets.mlp_flops((obs_dim + act_dim, *config.hidden_sizes, 2 * (1 + obs_dim)))
 
 
 def predict_all(state: ModelState, obs: jax.Array, act: jax.Array) -> tuple[jax.Array, jax.Array]:

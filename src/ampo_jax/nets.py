@@ -52,6 +52,12 @@ def dense(layer: dict, h: jax.Array) -> jax.Array:
     return jnp.einsum(spec, h, w) + b[:, None, :]
 
 
+def mlp_flops(sizes) -> int:
+    """Matmul FLOPs (2 per multiply-add) of one row's forward pass through an MLP with these layer
+    widths (``sizes``: input, hidden..., output); elementwise work not counted."""
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
 def mlp_apply(layers, x: jax.Array, activation: Callable, final_activation: Optional[Callable] = None) -> jax.Array:
     """The MLP: ``activation`` after every layer but the last, ``final_activation`` (if any) after it.
     Shapes as in ``dense``."""

@@ -262,6 +262,4 @@ def flops_per_step(config: PlannerConfig, model: dynamics.DynamicsConfig, obs_di
                    iterations: Optional[int] = None) -> int:
     """Multiply-add FLOPs (2 per MAC) of the member forward passes of one real step's plan
     (``forward_passes``, at ``iterations``)."""
-    sizes = (obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),)
-    per_pass = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-    return forward_passes(config, iterations) * per_pass
+    return forward_passes(config, iterations) * dynamics.member_flops(model, obs_dim, act_dim)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import dynamics, trpo
+from ampo_jax import dynamics, nets, trpo
 from ampo_jax.planner import ACTION_HIGH, ACTION_LOW  # every env's actions are scaled to [-1, 1]
 
 STATE_CLIP = 100.0  # a predicted state is clipped to +-100 standard deviations (SLBO's model does this)
@@ -178,11 +178,6 @@ def rollout_passes(config: SLBOConfig) -> int:
     return config.iterations * config.policy_updates * config.virtual_envs * config.rollout_steps
 
 
-def _matmul_flops(sizes) -> int:
-    """FLOPs (2 per multiply-add) of one forward pass of an MLP with these layer widths."""
-    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-
-
 def flops_per_stage(config: SLBOConfig, trpo_config: trpo.TRPOConfig, model: dynamics.DynamicsConfig,
                     obs_dim: int, act_dim: int) -> dict:
     """Matmul FLOPs of one stage's learning (real steps and evaluation apart), by part:
@@ -191,9 +186,9 @@ def flops_per_stage(config: SLBOConfig, trpo_config: trpo.TRPOConfig, model: dyn
     elites' mean prediction and a policy sample; ``trpo``: per update about 3 + 3 x cg_iters +
     line_search_steps policy passes over the batch (gradient, Fisher-vector products, line search)
     and the value fit's value_epochs passes, forward and backward."""
-    model_pass = _matmul_flops((obs_dim + act_dim,) + tuple(model.hidden_sizes) + (2 * (1 + obs_dim),))
-    policy_pass = _matmul_flops((obs_dim,) + tuple(trpo_config.policy_hidden) + (act_dim,))
-    value_pass = _matmul_flops((obs_dim,) + tuple(trpo_config.value_hidden) + (1,))
+    model_pass = dynamics.member_flops(model, obs_dim, act_dim)
+    policy_pass = nets.mlp_flops((obs_dim, *trpo_config.policy_hidden, act_dim))
+    value_pass = nets.mlp_flops((obs_dim, *trpo_config.value_hidden, 1))
     steps = model.multistep_h if model.multistep else 1  # step 0 is the one-step NLL pass
     updates = config.iterations * config.policy_updates
     batch = config.virtual_envs * config.rollout_steps

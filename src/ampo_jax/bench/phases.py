@@ -315,8 +315,7 @@ def rollout_members(model: dynamics.ModelState, env, cfg: config_lib.Config) -> 
     obs = jnp.zeros((F, env.spec.obs_dim))
     act = jnp.zeros((F, env.spec.act_dim))
     key = jax.random.PRNGKey(0)
-    sizes = [env.spec.obs_dim + env.spec.act_dim, *dc.hidden_sizes, 2 * (1 + env.spec.obs_dim)]
-    one = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+    one = dynamics.member_flops(dc, env.spec.obs_dim, env.spec.act_dim)
     with harness.unblocked():  # XLA counts a loop body once: count the step unblocked
         step = harness.xla_flops(harness.compile_timed(dynamics.step, model, obs, act, key)[0])
         every = harness.xla_flops(harness.compile_timed(dynamics.step_all_members, model, obs, act, key)[0])
