@@ -79,6 +79,7 @@ class AdaptConfig:
     mmd_learning_rate: float = 1e-4  # Adam with beta1 = mmd_beta1 (MMD)
     mmd_beta1: float = 0.5
     mmd_sigmas: tuple[float, ...] = MMD_SIGMAS
+    mmd_sigma_scale: float = 1.0  # every bandwidth is multiplied by it (a vmappable scalar)
     mmd_floor: float = 1e-6  # the MMD objective is sqrt(max(sum MMD^2, floor))
     # ampo-mmd: add the model's weight decay over the simulated copy's layers, decoder included, and
     # write the copy's decoder back (the reference code's objective; docs/design.md, "The MMD
@@ -107,6 +108,13 @@ class AdaptConfig:
             raise ValueError("adapt.gp_weight and adapt.critic_weight_decay must be >= 0")
         if not self.mmd_sigmas or min(self.mmd_sigmas) <= 0:
             raise ValueError(f"adapt.mmd_sigmas must be positive bandwidths, got {self.mmd_sigmas}")
+        if not self.mmd_sigma_scale > 0:
+            raise ValueError(f"adapt.mmd_sigma_scale must be > 0, got {self.mmd_sigma_scale}")
+
+    @property
+    def bandwidths(self) -> tuple:
+        """The MMD's RBF bandwidths: ``mmd_sigmas`` times ``mmd_sigma_scale``."""
+        return tuple(s * self.mmd_sigma_scale for s in self.mmd_sigmas)
 
     @property
     def schedule(self) -> tuple[int, int, int, int]:
@@ -242,7 +250,7 @@ def mmd_members(h_real: jax.Array, h_sim: jax.Array, sigmas) -> jax.Array:
 
 def mmd_objective(h_real: jax.Array, h_sim: jax.Array, config: AdaptConfig) -> jax.Array:
     """The MMD variant's distance term: sqrt(max(sum_e MMD^2_e, floor))."""
-    return jnp.sqrt(jnp.maximum(jnp.sum(mmd_members(h_real, h_sim, config.mmd_sigmas)), config.mmd_floor))
+    return jnp.sqrt(jnp.maximum(jnp.sum(mmd_members(h_real, h_sim, config.bandwidths)), config.mmd_floor))
 
 
 def copy_decay(features: tuple, decoder_w: jax.Array, decays: tuple[float, ...]) -> jax.Array:
@@ -390,7 +398,7 @@ def feature_mmd(real: tuple, sim: tuple, sample_real: Callable, sample_sim: Call
     fresh batch per domain, the mean over members."""
     k_r, k_s = jax.random.split(key)
     h_r, h_s = dynamics.features(real, sample_real(k_r)), dynamics.features(sim, sample_sim(k_s))
-    return jnp.mean(mmd_members(h_r, h_s, config.mmd_sigmas))
+    return jnp.mean(mmd_members(h_r, h_s, config.bandwidths))
 
 
 class Adaptation(NamedTuple):

@@ -122,12 +122,17 @@ def schedule_value(schedule, epoch):
     """A schedule ``(a, b, x, y)`` at ``epoch``: x up to epoch a, rising linearly to y at epoch b, y
     after, truncated to an int: ``int(x + min(1, max(0, (e - a) / (b - a))) * (y - x))``, computed
     exactly in integers as ``x + floor(t (y - x) / (b - a))`` with ``t = clip(e - a, 0, b - a)`` (equal
-    to the truncation for values >= 0). A Python int epoch gives an int; a jax scalar an int32 array."""
-    a, b, x, y = (int(v) for v in schedule)
-    if isinstance(epoch, int):
+    to the truncation for values >= 0). A Python int epoch gives an int; a jax scalar (or a traced
+    schedule: a vmapped study's G2) an int32 array."""
+    import jax
+
+    if isinstance(epoch, int) and not any(isinstance(v, jax.Array) for v in schedule):
+        a, b, x, y = (int(v) for v in schedule)
         t = min(max(epoch - a, 0), b - a)
         return x + (t * (y - x)) // (b - a)
     import jax.numpy as jnp
+
+    a, b, x, y = (v if isinstance(v, jax.Array) else int(v) for v in schedule)
 
     t = jnp.clip(jnp.asarray(epoch, jnp.int32) - a, 0, b - a)
     return (x + (t * (y - x)) // (b - a)).astype(jnp.int32)

@@ -79,6 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config field by dotted name, e.g. sac.lr=1e-4 (repeatable)")
+    train.add_argument("--vmap", action="append", default=[], metavar="KEY=V1,V2,...",
+                       help="a vmapped study: train these values of a scalar setting (e.g. sac.lr=1e-4,3e-4) "
+                       "in one program beside the seeds, one run folder per value in DIR; a schedule value "
+                       "(adapt.steps) is a:b:x:y (repeatable; see --vmap-mode)")
+    train.add_argument("--vmap-mode", default=None, choices=("zip", "cross"),
+                       help="how two or more --vmap keys combine: zip, the i-th values together; cross, "
+                       "every combination (required with two or more keys)")
     train.add_argument("--overwrite", action="store_true",
                        help="replace DIR if it holds an earlier run (default: refuse a non-empty DIR)")
     train.add_argument("--resume", action="store_true",
@@ -172,7 +179,7 @@ def _carry_out(parser, action, usage_errors: tuple, interrupted: str = "ampo: {}
 
 
 def _train(parser, args, argv) -> int:
-    from ampo_jax import checkpoint, run
+    from ampo_jax import checkpoint, run, rundir, study
 
     def action():
         if args.seeds is not None and args.seeds < 1:
@@ -183,14 +190,28 @@ def _train(parser, args, argv) -> int:
             raise config_lib.ConfigError("--resume continues DIR and --overwrite replaces it: pass one of them")
         if args.env is None and not args.resume:
             raise config_lib.ConfigError("the following arguments are required: --env")
-        if args.env is None:
-            cfg = run.load_run_config(args.out)
+        st = study.parse_cli(args.vmap, args.vmap_mode)
+        if args.env is None and rundir.is_study_dir(args.out):
+            st, configs = run.load_study(args.out)
+        elif args.env is None:
+            st, configs = None, [run.load_run_config(args.out)]
         else:
-            cfg = config_lib.resolve(args.env, args.algo, args.preset, config_lib.parse_overrides(args.overrides),
-                                     seeds=args.seeds, seed=args.seed, epochs=args.epochs)
-        run.train(cfg, args.out, overwrite=args.overwrite, resume=args.resume,
-                  checkpoint_every=args.checkpoint_every, progress=run.wants_progress(args.progress, cfg),
-                  devices=args.devices, command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
+            overrides = config_lib.parse_overrides(args.overrides)
+
+            def resolve(more):
+                return config_lib.resolve(args.env, args.algo, args.preset, dict(overrides, **more),
+                                          seeds=args.seeds, seed=args.seed, epochs=args.epochs)
+
+            if st is not None:
+                study.check_overrides(st, overrides)
+            configs = study.resolve(st, resolve) if st is not None else [resolve({})]
+        options = dict(overwrite=args.overwrite, resume=args.resume, checkpoint_every=args.checkpoint_every,
+                       progress=run.wants_progress(args.progress, configs[0]), devices=args.devices,
+                       command=["ampo"] + list(sys.argv[1:] if argv is None else argv))
+        if st is None:
+            run.train(configs[0], args.out, **options)
+        else:
+            run.train_study(st, configs, args.out, **options)
 
     # train raises these before it writes anything: a folder it may not use, a resume it refuses, a
     # run that cannot fit in memory

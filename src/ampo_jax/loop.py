@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac, slbo
+from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac, slbo, study
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
@@ -280,15 +280,22 @@ def _make_adapt_step(config: Config, model: model_phase.ModelPhase, adapter: ada
     return adapt
 
 
-def _adaptation_switch(adapt: Callable, ts: TrainState, active, steps, window, key):
+def _adaptation_switch(adapt: Callable, ts: TrainState, active, steps, window, key, per_member: bool = False):
     """The adaptation phase if ``active`` (unbatched: a real branch under the seed vmap), else
-    nothing, with NaN metrics and zero steps."""
+    nothing, with NaN metrics and zero steps. ``per_member`` (a vmapped study of adapt.stop_epoch:
+    ``active`` differs between members): the adaptation with its loop count zeroed where inactive
+    and its results kept only where active; under the vmap its loop runs while any member adapts."""
 
     def off(ts):
         stats = {name: jnp.full((), jnp.nan) for name in ADAPT_METRICS}
         return ts, dict(stats, adapt_steps=jnp.zeros(())), jnp.asarray(True)
 
-    return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
+    if not per_member:
+        return jax.lax.cond(active, lambda ts: adapt(ts, steps, window, key), off, ts)
+    on_ts, on_stats, ok = adapt(ts, jnp.where(active, steps, 0), window, key)
+    off_ts, off_stats, _ = off(ts)
+    pick = functools.partial(jax.tree.map, lambda on, off: jnp.where(active, on, off))
+    return pick(on_ts, off_ts), pick(on_stats, off_stats), ok | ~active
 
 
 def _reporter(model, progress, seed_axis) -> Callable:
@@ -323,6 +330,7 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
         k = algorithms.rollout_length(config, epoch_index)
         window = algorithms.model_window(config, k)
         active, g2 = algorithms.adapting(config, epoch_index), algorithms.adapt_steps(config, epoch_index)
+        per_member = not isinstance(config.adapt.stop_epoch, int)  # a vmapped study's traced stop epoch
 
         def chunk(carry, c):
             ts, sums, trained = carry
@@ -344,7 +352,7 @@ def _make_epoch(config: Config, model, adapt, real_step, progress, seed_axis):
                 trained = ts.model.params  # the model the rollouts used
                 # its own key stream: mbpo's monitoring critic leaves the training trajectory unchanged
                 ts, adapt_stats, adapt_ok = _adaptation_switch(adapt, ts, active, g2, window,
-                                                               jax.random.fold_in(k_roll, 1))
+                                                               jax.random.fold_in(k_roll, 1), per_member)
                 stats.update({f"adapt_{n}": v for n, v in adapt_stats.items()})
                 sums = dict(sums, adapt_ok=sums["adapt_ok"] & adapt_ok)
             report(epoch_index, c * chunk_len, PHASE_SAC)
@@ -518,9 +526,10 @@ class CompiledEpoch(NamedTuple):
     compile_s: float
     evaluate_compile_s: float
     policy_state: Callable  # Program.policy_state
+    study_values: tuple = ()  # (Trainer.study_values,) of a vmapped study: the epoch's last argument
 
     def __call__(self, ts, epoch_index):
-        ts, metrics, eval_keys = self.epoch(ts, epoch_index)
+        ts, metrics, eval_keys = self.epoch(ts, epoch_index, *self.study_values)
         return ts, {**metrics, **self.evaluate(self.policy_state(ts), eval_keys)}
 
 
@@ -533,26 +542,43 @@ class Trainer:
     ``devices`` (default: the first local device): with more than one, the seed axis of every state
     leaf is split into equal blocks over a 1-D mesh of them (``NamedSharding(mesh, P("seed"))``), and
     each program is the same vmapped function inside ``jax.shard_map``: a device runs its block of
-    seeds on its own, with no communication (seeds never interact)."""
+    seeds on its own, with no communication (seeds never interact).
+
+    ``study_values`` (a vmapped study, ``study.member_values``): {field: [points x seeds, ...]}. The
+    axis then holds every point's ``config.seeds`` seeds, point-major, with the same seed keys for
+    each point; ``init`` and ``epoch`` take the values as their last argument and read them in place
+    of the config's fields (``study.traced``). The exploration and the evaluation read none of them."""
 
     def __init__(self, config: Config, env: MjxEnv, progress: Optional[Callable] = None,
-                 devices: Optional[Sequence] = None):
+                 devices: Optional[Sequence] = None, study_values: Optional[dict] = None):
         self.config = config
+        self.points = len(next(iter(study_values.values()))) // config.seeds if study_values else 1
+        self.members = self.points * config.seeds
         self.devices = list(devices) if devices else jax.local_devices()[:1]
-        if config.seeds % len(self.devices):
-            raise ValueError(f"{config.seeds} seeds do not split evenly over {len(self.devices)} devices")
+        if self.members % len(self.devices):
+            raise ValueError(f"{self.members} seeds do not split evenly over {len(self.devices)} devices")
         sharded = len(self.devices) > 1
         if sharded:
             self.mesh = compat.make_mesh((len(self.devices),), (SEED_AXIS,), devices=self.devices)
             self.sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(SEED_AXIS))
         else:
             self.mesh, self.sharding = None, compat.single_device_sharding(self.devices[0])
-        program = make_train(config, env, progress, SEED_AXIS if sharded else None)
+        axis = SEED_AXIS if sharded else None
+        program = make_train(config, env, progress, axis)
         self.policy_state = program.policy_state
-        self.init = self._over_seeds(program.init, (0,))
         self.explore = self._over_seeds(program.explore, (0,), donate=True)  # on explored_part(ts)
-        self.epoch = self._over_seeds(program.epoch, (0, None), donate=True)
         self.evaluate = self._over_seeds(program.evaluate_metrics, (0, 0))
+        if not study_values:
+            self.study_values = ()
+            self.init = self._over_seeds(program.init, (0,))
+            self.epoch = self._over_seeds(program.epoch, (0, None), donate=True)
+            return
+        def member(values):
+            return make_train(study.traced(config, values), env, progress, axis)
+
+        self.study_values = (jax.device_put({k: jnp.asarray(v) for k, v in study_values.items()}, self.sharding),)
+        self.init = self._over_seeds(lambda key, values: member(values).init(key), (0, 0))
+        self.epoch = self._over_seeds(lambda ts, e, values: member(values).epoch(ts, e), (0, None, 0), donate=True)
 
     def _over_seeds(self, fn: Callable, in_axes: tuple, donate: bool = False):
         """``fn`` of one seed, vmapped over the seed axis (``in_axes``, one per argument: 0, or None
@@ -567,18 +593,18 @@ class Trainer:
     def compile(self, ts) -> CompiledEpoch:
         """The epoch and evaluation programs for states shaped like ``ts``, compiled and timed."""
         t = time.perf_counter()
-        lowered = self.epoch.lower(ts, jnp.int32(0))
+        lowered = self.epoch.lower(ts, jnp.int32(0), *self.study_values)
         t_lowered = time.perf_counter()
         epoch = lowered.compile()
         t_epoch = time.perf_counter()
         # eval keys: shaped like the state's
         evaluate = self.evaluate.lower(self.policy_state(ts), ts.key).compile()
         return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch,
-                             self.policy_state)
+                             self.policy_state, self.study_values)
 
     def start(self) -> Any:
-        keys = jax.device_put(seed_keys(self.config.seed, self.config.seeds), self.sharding)
-        ts = self.init(keys)
+        keys = jnp.tile(seed_keys(self.config.seed, self.config.seeds), (self.points, 1))
+        ts = self.init(jax.device_put(keys, self.sharding), *self.study_values)
         explored = self.explore(explored_part(ts))
         return ts.replace(**{name: getattr(explored, name) for name in EXPLORED})
 
@@ -589,5 +615,5 @@ class Trainer:
 
     def run_epoch(self, ts, epoch_index: int):
         """One epoch and its evaluation -> (ts, metrics)."""
-        ts, metrics, eval_keys = self.epoch(ts, jnp.asarray(epoch_index, jnp.int32))
+        ts, metrics, eval_keys = self.epoch(ts, jnp.asarray(epoch_index, jnp.int32), *self.study_values)
         return ts, {**metrics, **self.evaluate(self.policy_state(ts), eval_keys)}

@@ -19,16 +19,19 @@ A SIGINT stops the run after the epoch in progress, checkpointed; ``train(resume
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import math
 import os
 import platform
+import re
 import shutil
 import signal
 import sys
 import threading
 import time
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import jax
 import numpy as np
@@ -37,6 +40,7 @@ from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
 from ampo_jax import algorithms, loop, memory, planner, rundir, slbo
+from ampo_jax import study as study_lib
 from ampo_jax.loop import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
 
@@ -73,29 +77,34 @@ def select_devices(choice, seeds: int, log: Callable[[str], None] = print) -> li
     return local[:n]
 
 
-def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print, devices: int = 1) -> dict:
-    """Print what the buffers and state take per seed and for all seeds; refuse a run that cannot fit
-    (over 90% of a device's memory, with the seeds split over ``devices`` of them, or of the host's
-    available memory on CPU, where all devices share it)."""
+def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print, devices: int = 1,
+                 points: int = 1) -> dict:
+    """Print what the buffers and state take per seed and for all seeds (of all ``points`` of a
+    vmapped study); refuse a run that cannot fit (over 90% of a device's memory, with the seeds split
+    over ``devices`` of them, or of the host's available memory on CPU, where all devices share it),
+    naming how many seeds (or a study's values) would."""
     est = memory.estimate(cfg, env)
-    total = est["total"] * cfg.seeds
+    members = cfg.seeds * points
+    total = est["total"] * members
     limit, what = memory.available()
     per_device = jax.devices()[0].platform != "cpu"
-    seeds_here = cfg.seeds // devices if per_device else cfg.seeds
+    seeds_here = members // devices if per_device else members
     need = est["total"] * seeds_here
+    runs = f"{points} values x {cfg.seeds} seed(s)" if points > 1 else f"{cfg.seeds} seed(s)"
     mib = rundir.format_bytes
     row = algorithms.get(cfg.algo)
     model = f", model buffer {mib(est['model_buffer'])}" if row.rollouts else ""
     model += f", planner buffers {mib(est['planner_buffers'])}" if row.planner else ""
     where = f" over {devices} devices: {mib(need)} per device" if devices > 1 else f": {mib(total)}"
     log(f"memory per seed: real buffer {mib(est['real_buffer'])}{model}, all state {mib(est['state'])} + "
-        f"working {mib(est['working'])}; {cfg.seeds} seed(s){where} of {mib(limit)} {what}")
+        f"working {mib(est['working'])}; {runs}{where} of {mib(limit)} {what}")
     if need > 0.9 * limit:
         per_seed = est["total"]
         fits = max(0, int(0.9 * limit // per_seed)) * (devices if per_device else 1)
+        fit = f"{fits // cfg.seeds} value(s) of {cfg.seeds} seed(s)" if points > 1 else f"{fits} seed(s)"
         raise MemoryLimitError(
-            f"{cfg.seeds} seed(s) of {cfg.algo} on {cfg.env} need {mib(need)}{' per device' if per_device else ''} "
-            f"({mib(per_seed)} per seed) but only {mib(limit)} of {what} is there; at most {fits} seed(s) fit "
+            f"{runs} of {cfg.algo} on {cfg.env} need {mib(need)}{' per device' if per_device else ''} "
+            f"({mib(per_seed)} per seed) but only {mib(limit)} of {what} is there; at most {fit} fit "
             f"(smaller buffers: --set {'planner.population=..., loop.eval_episodes' if row.planner else 'mbpo.rollout_batch_size'}"
             f"=..., loop.replay_capacity=...)")
     return dict(est, seeds_total=total, limit=limit)
@@ -141,16 +150,22 @@ def stage_cost(cfg: config_lib.Config, env) -> str:
             f"on 2 CPU cores (a rough estimate)")
 
 
-def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int) -> Optional[str]:
-    """None if every seed's epoch is finite, else one line naming the first bad seed and its phases."""
-    bad = {cfg.seed + i: [p for p in rundir.PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0] for i in range(cfg.seeds)}
+def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int, labels: Sequence[str] = ("",)) -> Optional[str]:
+    """None if every seed's epoch is finite, else one line naming the first bad seed (and a vmapped
+    study's value, ``labels``: one per point, point-major) and its phases."""
+    def name(i):
+        seed = f"seed {cfg.seed + i % cfg.seeds}"
+        return f"{seed} of {labels[i // cfg.seeds]}" if labels[i // cfg.seeds] else seed
+
+    members = cfg.seeds * len(labels)
+    bad = {name(i): [p for p in rundir.PHASES if float(metrics[f"nonfinite_{p}"][i]) > 0] for i in range(members)}
     bad = {seed: phases for seed, phases in bad.items() if phases}
     if not bad:
         return None
     (seed, phases), *others = bad.items()
-    also = f" (also seed(s) {', '.join(str(s) for s, _ in others)})" if others else ""
+    also = f" (also {', '.join(s for s, _ in others)})" if others else ""
     kept = f"epochs 0-{epoch - 1}" if epoch else "no epochs"
-    return (f"non-finite values in seed {seed}{also}, phase {'/'.join(phases)}, epoch {epoch}: stopped; "
+    return (f"non-finite values in {seed}{also}, phase {'/'.join(phases)}, epoch {epoch}: stopped; "
             f"that epoch is not written, metrics.csv holds {kept}")
 
 
@@ -259,6 +274,20 @@ def load_run_config(out_dir: str) -> config_lib.Config:
         raise RunDirError(f"{out_dir}/config.json: not a config this version of ampo_jax can resume ({err})") from None
 
 
+def load_study(out_dir: str) -> tuple[study_lib.Study, list[config_lib.Config]]:
+    """The study a vmapped study's folder was started with (``study.json``) and its points' configs
+    (their folders' config.json)."""
+    try:
+        saved = rundir.read_json(os.path.join(out_dir, rundir.STUDY))
+        st = study_lib.Study.from_dict(saved["study"])
+        folders = saved["points"]
+    except (ValueError, KeyError, TypeError) as err:
+        if isinstance(err, RunDirError):
+            raise
+        raise RunDirError(f"{out_dir}/{rundir.STUDY}: not a study this version of ampo_jax can resume ({err})") from None
+    return st, [load_run_config(os.path.join(out_dir, folder)) for folder in folders]
+
+
 def check_resumable(cfg: config_lib.Config, out_dir: str) -> None:
     """Refuse to resume ``out_dir`` with a config other than the one it was started with."""
     stored = load_run_config(out_dir)
@@ -268,6 +297,22 @@ def check_resumable(cfg: config_lib.Config, out_dir: str) -> None:
         raise checkpoint.CheckpointError(
             f"--resume: {out_dir!r} was started with another config ({'; '.join(diff)}); resume it alone "
             "(ampo train --resume --out DIR) or with its original arguments")
+
+
+@dataclasses.dataclass(frozen=True)
+class Part:
+    """A run folder one training program writes: a plain run's, or a vmapped study's point's (its
+    ``label``, e.g. ``sac.lr=1e-4``; "" for a plain run). ``sweep``: the cell's name and label."""
+
+    cfg: config_lib.Config
+    out_dir: str
+    label: str = ""
+    sweep: Optional[dict] = None
+
+
+def point_folder(label: str) -> str:
+    """A study point's folder name inside the study's folder (its label, made a safe name)."""
+    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", label).strip("_")
 
 
 def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resume: bool = False,
@@ -288,27 +333,67 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     evenly over that many devices (``loop.Trainer``); a run may resume on another count than it started on. Its metrics
     then agree with an uninterrupted run's to float rounding only: a device's block of seeds is
     compiled as a program of its own, and XLA fuses it differently."""
+    return _train([Part(cfg, out_dir, sweep=sweep)], None, overwrite=overwrite, resume=resume,
+                  checkpoint_every=checkpoint_every, command=command, progress=progress,
+                  progress_every_s=progress_every_s, devices=devices, log=log)[0]
+
+
+def train_study(st: study_lib.Study, configs: Sequence[config_lib.Config], out_dir: str, *,
+                sweeps: Optional[Sequence[dict]] = None, **kwargs) -> list[list[dict]]:
+    """Train a vmapped study's points (``configs``, one per point of ``st``, from
+    ``study.resolve``) x their seeds in one program; returns each point's metric rows.
+
+    ``out_dir`` is the study's folder: ``study.json`` (the study and its points' folders),
+    ``summary.json`` (the program's: complete, epochs done, compile times), ``checkpoints/`` (every
+    member's state), and one ordinary run folder per point, ``OUT/<label>/``, as a separate run of that
+    point's config would write it (its times.csv holds the whole program's epoch times). ``sweeps``:
+    each point's sweep cell. The other arguments are ``train``'s; a resume needs the same study."""
+    labels = st.labels()
+    parts = [Part(cfg, os.path.join(out_dir, point_folder(label)), label, sweeps[i] if sweeps else None)
+             for i, (cfg, label) in enumerate(zip(configs, labels))]
+    return _train(parts, st, out_dir=out_dir, **kwargs)
+
+
+def _train(parts: list[Part], st: Optional[study_lib.Study], *, out_dir: Optional[str] = None,
+           overwrite: bool = False, resume: bool = False, checkpoint_every: int = 1,
+           command: Optional[list] = None, progress: bool = False, progress_every_s: float = 10.0,
+           devices="all", log: Callable[[str], None] = print) -> list[list[dict]]:
+    """``train`` of one part, or ``train_study`` of its points (``st``) into ``out_dir``."""
     if checkpoint_every < 0:
         raise config_lib.ConfigError(f"--checkpoint-every must be >= 0, got {checkpoint_every}")
-    seed_devices = select_devices(devices, cfg.seeds, log)
+    cfg = parts[0].cfg
+    home = out_dir or parts[0].out_dir  # the checkpoint's and, for a study, study.json's and summary.json's folder
+    seed_devices = select_devices(devices, cfg.seeds * len(parts), log)
     if resume:
-        check_resumable(cfg, out_dir)
-        progress = bool(rundir.read_config(out_dir).get("progress", progress))
-        summary = rundir.read_summary(out_dir)
+        if st is not None:
+            _check_study_resumable(st, parts, home)
+        for part in parts:
+            check_resumable(part.cfg, part.out_dir)
+        progress = bool(rundir.read_config(parts[0].out_dir).get("progress", progress))
+        summary = rundir.read_summary(home)
         if summary and summary.get("complete"):
-            log(f"{out_dir}: the run is already complete ({cfg.epochs} epochs); nothing to resume")
-            return []
+            log(f"{home}: the run is already complete ({cfg.epochs} epochs); nothing to resume")
+            return [[] for _ in parts]
     else:
-        rundir.check_out_dir(out_dir, overwrite)
+        rundir.check_out_dir(home, overwrite)
     env = envs.make(cfg.env)
-    mem = check_memory(cfg, env, log, len(seed_devices))
+    mem = check_memory(cfg, env, log, len(seed_devices), len(parts))
     if algorithms.get(cfg.algo).planner:
         log(planner_cost(cfg, env))
     if algorithms.get(cfg.algo).stages:
         log(stage_cost(cfg, env))
     if not resume:
-        _start_run_dir(cfg, out_dir, overwrite, command, sweep, progress, len(seed_devices))
-    session = _Session(cfg, env, out_dir, _Progress(cfg, log, progress_every_s), progress, seed_devices, log)
+        if os.path.isdir(home) and overwrite:
+            shutil.rmtree(home)
+        meta = _run_meta(command, progress, len(seed_devices))
+        if st is not None:
+            os.makedirs(home, exist_ok=True)
+            rundir.write_json(os.path.join(home, rundir.STUDY), dict(
+                meta, study=st.to_dict(), labels=[p.label for p in parts],
+                points=[os.path.relpath(p.out_dir, home) for p in parts]))
+        for part in parts:
+            _start_run_dir(part, meta, home if st is not None else None, len(parts))
+    session = _Session(parts, st, home, env, _Progress(cfg, log, progress_every_s), progress, seed_devices, log)
     session.begin(resume)
     if not session.restored and checkpoint_every:
         session.save(0)
@@ -317,29 +402,44 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     return _finish(session, mem, stopped)
 
 
-def _start_run_dir(cfg: config_lib.Config, out_dir: str, overwrite: bool, command: Optional[list],
-                   sweep: Optional[dict], progress: bool, seed_devices: int) -> None:
-    """A fresh run folder (the old one removed with ``overwrite``) holding its config.json."""
-    if os.path.isdir(out_dir) and overwrite:
-        shutil.rmtree(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    meta = {"config": config_lib.to_dict(cfg), "versions": versions(), "device": device_info(seed_devices),
-            "command": command or sys.argv, "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-            "progress": progress}
-    rundir.write_json(os.path.join(out_dir, rundir.CONFIG), dict(meta, sweep=sweep) if sweep else meta)
+def _check_study_resumable(st: study_lib.Study, parts: list[Part], out_dir: str) -> None:
+    stored, _ = load_study(out_dir)
+    if stored != st:
+        raise checkpoint.CheckpointError(
+            f"--resume: {out_dir!r} was started with another study ({stored.to_dict()}); resume it alone "
+            "(ampo train --resume --out DIR) or with its original arguments")
+
+
+def _run_meta(command: Optional[list], progress: bool, seed_devices: int) -> dict:
+    """config.json's (and study.json's) fields but the config: versions, device, command, start."""
+    return {"versions": versions(), "device": device_info(seed_devices), "command": command or sys.argv,
+            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "progress": progress}
+
+
+def _start_run_dir(part: Part, meta: dict, study_dir: Optional[str], points: int) -> None:
+    """A fresh run folder holding its config.json (a study's point's: with the study's folder, its
+    label and its values)."""
+    os.makedirs(part.out_dir, exist_ok=True)
+    meta = dict(config=config_lib.to_dict(part.cfg), **meta)
+    if study_dir is not None:
+        meta["study"] = {"dir": os.path.relpath(study_dir, part.out_dir), "label": part.label, "points": points}
+    rundir.write_json(os.path.join(part.out_dir, rundir.CONFIG), dict(meta, sweep=part.sweep) if part.sweep else meta)
 
 
 class _Session:
     """One session of a run (its start, or a resume): the compiled epoch program, the checkpointer,
-    the training state of all seeds, the rows and times so far, and the clocks carried over from
-    the sessions before it (in the checkpoint)."""
+    the training state of all seeds (of every point of a study), the rows (per part) and times so
+    far, and the clocks carried over from the sessions before it (in the checkpoint)."""
 
-    def __init__(self, cfg: config_lib.Config, env, out_dir: str, live: _Progress, progress: bool,
-                 devices: list, log: Callable[[str], None]):
-        self.cfg, self.out_dir, self.live, self.log = cfg, out_dir, live, log
-        self.trainer = Trainer(cfg, env, live if progress else None, devices)
-        self.ckpt = checkpoint.Checkpointer(out_dir)
-        self.ident = checkpoint.identity(config_lib.to_dict(cfg))
+    def __init__(self, parts: list[Part], st: Optional[study_lib.Study], home: str, env, live: _Progress,
+                 progress: bool, devices: list, log: Callable[[str], None]):
+        self.parts, self.study, self.home, self.live, self.log = parts, st, home, live, log
+        self.cfg = cfg = parts[0].cfg
+        values = study_lib.member_values([p.cfg for p in parts], st.fields, cfg.seeds) if st else None
+        self.trainer = Trainer(cfg, env, live if progress else None, devices, values)
+        self.ckpt = checkpoint.Checkpointer(home)
+        configs = [config_lib.to_dict(p.cfg) for p in parts]
+        self.ident = checkpoint.identity(configs[0] if st is None else {"study": st.to_dict(), "configs": configs})
         self.t_start = time.perf_counter()
         self.restored = False
 
@@ -349,14 +449,15 @@ class _Session:
         cfg, lc = self.cfg, self.cfg.loop
         n = len(self.trainer.devices)
         where = f", sharded over {n} {self.trainer.devices[0].platform} devices" if n > 1 else ""
-        self.log(f"{cfg.algo} on {cfg.env}: {cfg.seeds} seed(s) from seed {cfg.seed}{where}, {cfg.epochs} epochs x "
-                 f"{lc.epoch_length} steps after {lc.init_steps} exploration steps ({cfg.preset} preset)")
+        values = f" x {len(self.parts)} values of {', '.join(self.study.keys)} ({self.study.mode})" if self.study else ""
+        self.log(f"{cfg.algo} on {cfg.env}: {cfg.seeds} seed(s) from seed {cfg.seed}{values}{where}, {cfg.epochs} "
+                 f"epochs x {lc.epoch_length} steps after {lc.init_steps} exploration steps ({cfg.preset} preset)")
         latest = self.ckpt.latest() if resume else None
         if latest is not None:
             self._restore(latest)
         else:
             if resume:
-                self.log(f"{self.out_dir} has no checkpoint yet: starting the run from the beginning")
+                self.log(f"{self.home} has no checkpoint yet: starting the run from the beginning")
             self._start()
         t_compile = time.perf_counter()
         self.epoch_program = self.trainer.compile(self.ts)
@@ -382,7 +483,7 @@ class _Session:
     def _start(self) -> None:
         self.ts = self.trainer.start()
         jax.block_until_ready(self.ts)
-        self.rows, self.times, self.done, self.clock, self.sessions = [], [], 0, 0.0, 1
+        self.rows, self.times, self.done, self.clock, self.sessions = [[] for _ in self.parts], [], 0, 0.0, 1
         self.exploration_s = time.perf_counter() - self.t_start
 
     def wall_time(self) -> float:
@@ -395,53 +496,66 @@ class _Session:
             "wall_time_s": self.wall_time(), "exploration_s": self.exploration_s, "sessions": self.sessions})
 
 
+def _part_metrics(metrics: dict, i: int, seeds: int) -> dict:
+    """The metrics of part ``i``'s seeds (its block of the member axis)."""
+    return {name: values[i * seeds:(i + 1) * seeds] for name, values in metrics.items()}
+
+
 def _run_epochs(s: _Session, checkpoint_every: int, resume: bool) -> Optional[str]:
-    """The epochs from ``s.done`` on, each appended to metrics.csv, times.csv and TensorBoard and
-    checkpointed when due; stops early at a non-finite epoch (returns the NaN guard's line) or
-    after the epoch a SIGINT interrupted."""
+    """The epochs from ``s.done`` on, each appended to every part's metrics.csv, times.csv and
+    TensorBoard and checkpointed when due; stops early at a non-finite epoch (returns the NaN
+    guard's line) or after the epoch a SIGINT interrupted."""
     from tensorboardX import SummaryWriter
 
     cfg, lc = s.cfg, s.cfg.loop
     columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase, algorithms.get(cfg.algo).learner)
     series = [c for c in columns if c not in rundir.HOST_COLUMNS]
-    metrics_path, times_path = os.path.join(s.out_dir, rundir.METRICS), os.path.join(s.out_dir, rundir.TIMES)
-    rundir.write_csv(metrics_path, columns, s.rows)
-    rundir.write_csv(times_path, rundir.TIME_COLUMNS, s.times)
-    # a resumed run writes a new event file; TensorBoard hides the old file's points from the first
-    # replayed epoch on (epochs after the checkpoint that an interrupted session had logged)
-    writer = SummaryWriter(os.path.join(s.out_dir, rundir.TB_DIR),
-                           purge_step=(s.done + 1) * lc.epoch_length if resume else None)
+    labels = [p.label for p in s.parts]
     stopped = None
     epoch_times = [t["epoch_time_s"] for t in s.times]
-    with _StopOnInterrupt(s.log) as interrupt, rundir.CsvAppender(metrics_path, columns) as out, \
-            rundir.CsvAppender(times_path, rundir.TIME_COLUMNS) as out_times:
+    with contextlib.ExitStack() as stack:
+        interrupt = stack.enter_context(_StopOnInterrupt(s.log))
+        outs, out_times, writers = [], [], []
+        for part, rows in zip(s.parts, s.rows):
+            metrics_path = os.path.join(part.out_dir, rundir.METRICS)
+            times_path = os.path.join(part.out_dir, rundir.TIMES)
+            rundir.write_csv(metrics_path, columns, rows)
+            rundir.write_csv(times_path, rundir.TIME_COLUMNS, s.times)
+            outs.append(stack.enter_context(rundir.CsvAppender(metrics_path, columns)))
+            out_times.append(stack.enter_context(rundir.CsvAppender(times_path, rundir.TIME_COLUMNS)))
+            # a resumed run writes a new event file; TensorBoard hides the old file's points from the
+            # first replayed epoch on (epochs after the checkpoint that an interrupted session had logged)
+            writers.append(SummaryWriter(os.path.join(part.out_dir, rundir.TB_DIR),
+                                         purge_step=(s.done + 1) * lc.epoch_length if resume else None))
+            stack.callback(writers[-1].close)
         for e in range(s.done, cfg.epochs):
             s.live.start_epoch(float(np.mean(epoch_times[-5:])) if epoch_times else math.nan)
             t0 = time.perf_counter()
             s.ts, metrics = s.epoch_program(s.ts, np.int32(e))
             metrics = jax.device_get(metrics)
             epoch_s = time.perf_counter() - t0
-            stopped = nonfinite_report(metrics, cfg, e)
+            stopped = nonfinite_report(metrics, cfg, e, labels)
             if stopped:
                 break
             epoch_times.append(round(epoch_s, 3))
             wall = s.wall_time()
             env_steps = (e + 1) * lc.epoch_length
-            epoch_rows = _epoch_rows(cfg, metrics, e, env_steps, series)
-            out.write(epoch_rows)
-            s.rows += epoch_rows
             timing = {"epoch": e, "env_steps": env_steps, "epoch_time_s": round(epoch_s, 3),
                       "wall_time_s": round(wall, 3)}
-            out_times.write([timing])
+            for i, (out, out_t, writer) in enumerate(zip(outs, out_times, writers)):
+                part_metrics = _part_metrics(metrics, i, cfg.seeds)
+                epoch_rows = _epoch_rows(cfg, part_metrics, e, env_steps, series)
+                out.write(epoch_rows)
+                s.rows[i] += epoch_rows
+                out_t.write([timing])
+                _log_tensorboard(writer, cfg, part_metrics, series, env_steps)
             s.times.append(timing)
-            _log_tensorboard(writer, cfg, metrics, series, env_steps)
-            s.log(_epoch_line(cfg, metrics, e, env_steps, epoch_s, epoch_times))
+            s.log(_epoch_line(cfg, metrics, e, env_steps, epoch_s, epoch_times, labels))
             s.done = e + 1
             if interrupt.requested or s.done == cfg.epochs or (checkpoint_every and s.done % checkpoint_every == 0):
                 s.save(s.done)
             if interrupt.requested:
                 break
-    writer.close()
     return stopped
 
 
@@ -470,11 +584,16 @@ def _log_tensorboard(writer, cfg: config_lib.Config, metrics: dict, series: list
 
 
 def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, env_steps: int, epoch_s: float,
-                epoch_times: list) -> str:
+                epoch_times: list, labels: Sequence[str] = ("",)) -> str:
     """The log line of epoch ``e``: eval return over the seeds, the model's and the critic's numbers
-    for the algorithms that have them, and the ETA from the recent epochs."""
+    for the algorithms that have them, and the ETA from the recent epochs; for a vmapped study
+    (``labels``) each point's eval return instead."""
     ret = np.asarray(metrics["eval_return"])
     eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
+    if len(labels) > 1 or labels[0]:
+        points = "; ".join(f"{label} {r.mean():.1f} +- {r.std():.1f}" for label, r in zip(labels, ret.reshape(len(labels), -1)))
+        return (f"epoch {e + 1}/{cfg.epochs} | env steps {env_steps} | eval return over {cfg.seeds} seed(s): {points} | "
+                f"{epoch_s:.1f} s/epoch | ETA {rundir.format_duration(eta)}")
     model = f" | model holdout mse {np.mean(metrics['model_val_loss']):.4g}" if cfg.model_based else ""
     if "rollout_length" in metrics:
         model = f" | k {int(metrics['rollout_length'][0])}" + model
@@ -488,24 +607,32 @@ def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, env_steps: int, e
             f"ETA {rundir.format_duration(eta)}")
 
 
-def _finish(s: _Session, mem: dict, stopped: Optional[str]) -> list[dict]:
-    """Write summary.json; raise ``NonFiniteError`` or ``Interrupted`` for a run that stopped early."""
+def _finish(s: _Session, mem: dict, stopped: Optional[str]) -> list[list[dict]]:
+    """Write each part's summary.json (and a study's own, in its folder); raise ``NonFiniteError``
+    or ``Interrupted`` for a run that stopped early."""
     cfg, done = s.cfg, s.done
     complete = done == cfg.epochs
     interrupted = None if complete or stopped else (
-        f"interrupted after epoch {done} of {cfg.epochs}; continue it with: ampo train --resume --out {s.out_dir}")
-    last = {} if not s.rows else {str(r["seed"]): float(r["eval_return"]) for r in s.rows[-cfg.seeds:]}
+        f"interrupted after epoch {done} of {cfg.epochs}; continue it with: ampo train --resume --out {s.home}")
     run_epochs = [t["epoch_time_s"] for t in s.times]
-    rundir.write_json(os.path.join(s.out_dir, rundir.SUMMARY), {
+    program = {
         "complete": complete, "epochs_done": done, "sessions": s.sessions,
         "seed_devices": len(s.trainer.devices),  # this session's
         "epoch_compile_s": round(s.compile_s, 2), "exploration_s": round(s.exploration_s, 2),
         "wall_time_s": round(s.wall_time(), 2),
-        "mean_epoch_s_after_first": round(float(np.mean(run_epochs[1:])), 3) if len(run_epochs) > 1 else None,
-        "memory_bytes_per_seed": mem["total"], "memory_bytes_total": mem["seeds_total"],
-        "final_eval_return": last,
-        "final_eval_return_mean": float(np.mean(list(last.values()))) if last else None,
-        "stopped": stopped or interrupted})
+        "mean_epoch_s_after_first": round(float(np.mean(run_epochs[1:])), 3) if len(run_epochs) > 1 else None}
+    finals = []
+    for part, rows in zip(s.parts, s.rows):
+        last = {} if not rows else {str(r["seed"]): float(r["eval_return"]) for r in rows[-cfg.seeds:]}
+        finals.append(float(np.mean(list(last.values()))) if last else None)
+        rundir.write_json(os.path.join(part.out_dir, rundir.SUMMARY), dict(
+            program, memory_bytes_per_seed=mem["total"], memory_bytes_total=mem["seeds_total"],
+            final_eval_return=last, final_eval_return_mean=finals[-1], stopped=stopped or interrupted,
+            **({"study_points": len(s.parts)} if s.study else {})))
+    if s.study is not None:
+        rundir.write_json(os.path.join(s.home, rundir.SUMMARY), dict(
+            program, points=len(s.parts), memory_bytes_total=mem["seeds_total"],
+            final_eval_return_mean={p.label: f for p, f in zip(s.parts, finals)}, stopped=stopped or interrupted))
     if stopped:
         raise NonFiniteError(stopped)
     if interrupted:

@@ -12,8 +12,13 @@ docs/usage.md, "The run folder". A run folder (``ampo train --out DIR``, or one 
   checkpoints/  the newest checkpoint (``checkpoint.Checkpointer``)
   summary.json  whether the run is complete, epochs done, clocks, the final eval returns
 
-A sweep folder holds one run folder per cell and ``plan.json``, ``summary.csv`` and ``summary.md``;
-``ampo plot`` writes ``figures/`` by default.
+A vmapped study's folder (``ampo train --vmap``, ``run.train_study``) holds ``study.json`` (the study,
+its points' labels and folders), ``summary.json`` (its program's), ``checkpoints/`` (every point's
+state), and one run folder per point, named by its label (``sac.lr=1e-4``), whose config.json names
+the study's folder and the point's label (``study``).
+
+A sweep folder holds one run folder (or a vmapped study's folder) per cell and ``plan.json``,
+``summary.csv`` and ``summary.md``; ``ampo plot`` writes ``figures/`` by default.
 
 Every file written whole goes through ``atomic_path``: it is written to ``<path>.tmp`` beside the
 target and renamed over it only once complete, so a reader (or a crash) never sees half a file and a
@@ -38,6 +43,7 @@ import numpy as np
 # ----------------------------------------------------------------------------------------------
 
 CONFIG = "config.json"
+STUDY = "study.json"  # a vmapped study's folder (``run.train_study``): its points are run folders inside it
 METRICS = "metrics.csv"
 TIMES = "times.csv"
 SUMMARY = "summary.json"
@@ -109,6 +115,16 @@ def is_run_dir(path: str) -> bool:
     return os.path.isfile(os.path.join(path, CONFIG))
 
 
+def is_study_dir(path: str) -> bool:
+    """A vmapped study's folder is one with a study.json."""
+    return os.path.isfile(os.path.join(path, STUDY))
+
+
+def study_points(path: str) -> list[str]:
+    """The run folders of a vmapped study's points, in the study's order."""
+    return [os.path.join(path, folder) for folder in read_json(os.path.join(path, STUDY))["points"]]
+
+
 def check_out_dir(path: str, overwrite: bool) -> None:
     """Refuse a non-empty folder unless ``overwrite``; never delete a folder that is not a run."""
     if os.path.exists(path) and not os.path.isdir(path):
@@ -116,8 +132,8 @@ def check_out_dir(path: str, overwrite: bool) -> None:
     if os.path.isdir(path) and os.listdir(path):
         if not overwrite:
             raise RunDirError(f"--out {path!r} exists and is not empty; pass --overwrite to replace it")
-        if not is_run_dir(path):
-            raise RunDirError(f"--out {path!r} is not empty and holds no {CONFIG}: not replacing a "
+        if not (is_run_dir(path) or is_study_dir(path)):
+            raise RunDirError(f"--out {path!r} is not empty and holds no {CONFIG} or {STUDY}: not replacing a "
                               "folder that is not an ampo run")
 
 
