@@ -59,6 +59,7 @@ class Run:
     metrics: dict
     times: Optional[dict]
     monitor: bool = False  # an mbpo run that trained its monitoring critic (it costs epoch time)
+    points: int = 1  # a vmapped study's point: the study's values, which share its epoch times
 
     @property
     def model_based(self) -> bool:
@@ -66,7 +67,8 @@ class Run:
 
 
 def load_run(run_dir: str) -> Run:
-    """Read a run folder; its label is the sweep's label for its cell, else its algorithm."""
+    """Read a run folder; its label is the sweep's label for its cell, else its algorithm (and a
+    vmapped study's point's label, ``sac.lr=1e-4``)."""
     path = os.path.join(run_dir, rundir.CONFIG)
     try:
         saved = rundir.read_json(path)
@@ -74,32 +76,44 @@ def load_run(run_dir: str) -> Run:
         env, algo = cfg["env"], cfg["algo"]
     except (ValueError, KeyError, TypeError) as e:
         raise PlotError(f"{path}: expected JSON with config.env and config.algo ({e!r})") from None
-    label = (saved.get("sweep") or {}).get("label") or algo
+    point = saved.get("study") or {}
+    label = (saved.get("sweep") or {}).get("label") or f"{algo} {point.get('label', '')}".strip()
     monitor = algo == "mbpo" and bool((cfg.get("adapt") or {}).get("monitor", False))
     try:
         metrics, times = rundir.read_metrics(run_dir), rundir.read_times(run_dir)
     except rundir.RunDirError as e:
         raise PlotError(str(e)) from None
-    return Run(run_dir, env, algo, label, metrics, times, monitor)
+    return Run(run_dir, env, algo, label, metrics, times, monitor, int(point.get("points", 1)))
 
 
 def run_dirs(path: str, log: Callable[[str], None] = print) -> list[str]:
-    """The run folders a path names: itself if it is a run folder, else its subfolders that are (a
-    sweep folder; the other subfolders are skipped with a log line)."""
+    """The run folders a path names: itself if it is a run folder, a vmapped study's points if it is
+    a study's folder, else its subfolders that are either (a sweep folder; the other subfolders are
+    skipped with a log line)."""
     if not os.path.isdir(path):
         raise PlotError(f"{path}: no such folder (expected a run folder or a sweep folder of run folders)")
     if rundir.is_run_dir(path):
         return [path]
+    if rundir.is_study_dir(path):
+        return _study_points(path)
     subdirs = sorted(os.path.join(path, d) for d in os.listdir(path) if os.path.isdir(os.path.join(path, d)))
-    found = [d for d in subdirs if rundir.is_run_dir(d)]
+    found = [p for d in subdirs for p in ([d] if rundir.is_run_dir(d) else
+                                          _study_points(d) if rundir.is_study_dir(d) else [])]
     if not found:
         what = "an empty sweep folder" if os.path.isfile(os.path.join(path, rundir.PLAN)) else "no config.json"
         raise PlotError(f"{path}: {what}; expected a run folder (config.json, metrics.csv) or a sweep folder "
                         "of run folders")
     for d in subdirs:
-        if d not in found:
+        if not (rundir.is_run_dir(d) or rundir.is_study_dir(d)):
             log(f"skipped {d}: no config.json")
     return found
+
+
+def _study_points(path: str) -> list[str]:
+    try:
+        return [d for d in rundir.study_points(path) if rundir.is_run_dir(d)]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise PlotError(f"{os.path.join(path, rundir.STUDY)}: not a study this version can read ({e!r})") from None
 
 
 def load_runs(paths: Iterable[str], log: Callable[[str], None] = print) -> list[Run]:
@@ -192,10 +206,11 @@ def final_value(runs: Iterable[Run], column: str = "eval_return") -> float:
 
 def mean_epoch_time(runs: Iterable[Run]) -> float:
     """Mean epoch_time_s over the pooled epochs of runs, each run's epoch 0 left out (it can include
-    warm-up) when that run has more than one epoch."""
+    warm-up) when that run has more than one epoch; a vmapped study's point gets an equal share of
+    its program's time."""
     times = []
     for r in runs:
-        t, epoch = r.times["epoch_time_s"], r.times["epoch"]
+        t, epoch = r.times["epoch_time_s"] / r.points, r.times["epoch"]
         times.append(t[epoch != 0] if len(t) > 1 else t)
     times = np.concatenate(times)
     times = times[np.isfinite(times)]

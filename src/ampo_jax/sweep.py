@@ -17,13 +17,20 @@ A sweep file (``experiments/*.toml``)::
     set = {"adapt.steps" = 200}
     algos = ["ampo"]            # optional: the variant applies to these algos only
 
+    [vmap]                      # optional: a vmapped study in each cell (``ampo_jax.study``)
+    "sac.lr" = [1e-4, 3e-4, 1e-3]  # scalar settings and their values, trained in one program
+    mode = "zip"                # with two or more keys: "zip" (i-th values together) or "cross"
+    algos = ["ampo"]            # optional: the cells it applies to (also envs)
+
     [smoke]                     # the `--size smoke` version: replaces any of the keys above
     envs = ["inverted_pendulum"]
     seeds = 2
     preset = "smoke"
 
 ``run_sweep`` trains the cells one after another into ``OUT/<cell>/`` (ordinary run folders, with the
-cell's name and label in config.json). A complete cell is skipped, a started one resumes from its
+cell's name and label in config.json). A cell the ``[vmap]`` table applies to is a vmapped study:
+its values x seeds train as one program into ``OUT/<cell>/`` (a study's folder), and each value is a
+cell of its own in the summary and the figures, ``OUT/<cell>/<key=value>/`` (``Cell.points``). A complete cell is skipped, a started one resumes from its
 checkpoint (and is refused if the file now gives it another config). ``OUT/summary.csv`` and
 ``OUT/summary.md`` hold the final and best eval return per cell (mean +- std over seeds), rewritten
 after every cell; ``OUT/plan.json`` the plan. A SIGINT stops the cell in progress after its epoch,
@@ -62,13 +69,15 @@ import numpy as np
 
 from ampo_jax import config as config_lib
 from ampo_jax import algorithms, envs, executors, memory, planner, run, rundir, sac, slbo, stats
+from ampo_jax import study as study_lib
 from ampo_jax.bench import reference
 from ampo_jax.cli import EXIT_INTERRUPTED, EXIT_NONFINITE
 
 SIZES = ("full", "smoke")
 _KEYS = {"description", "envs", "algos", "seeds", "seed", "preset", "epochs", "set", "env_set", "variants",
-         "cluster", "smoke"}
+         "vmap", "cluster", "smoke"}
 _VARIANT_KEYS = {"name", "set", "algos", "envs"}
+_VMAP_KEYS = {"mode", "algos", "envs"}  # the [vmap] table's keys besides the vmapped ones
 
 
 class SweepError(ValueError):
@@ -80,7 +89,14 @@ class Cell:
     name: str  # its folder in the sweep's output
     label: str  # its curve in the figures: the algo, and the variant if there is one
     variant: str
-    config: config_lib.Config
+    config: config_lib.Config  # a study's: its first point's
+    study: Optional[study_lib.Study] = None  # a vmapped study: its points train in one program
+    points: tuple["Cell", ...] = ()  # a study's points, each a cell of the summary (OUT/<cell>/<label>/)
+
+
+def result_cells(cells: list[Cell]) -> list[Cell]:
+    """The cells with results of their own: each cell, or a study's points in its place."""
+    return [point for cell in cells for point in (cell.points or (cell,))]
 
 
 def _override_text(value: Any) -> str:
@@ -153,6 +169,7 @@ def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
         if bad or "name" not in v:
             raise SweepError(f"{path}: a [[variants]] entry needs a name and may hold only "
                              f"{', '.join(sorted(_VARIANT_KEYS))}; got {sorted(v)}")
+    vmap, vmap_algos, vmap_envs = _vmap_table(path, spec.get("vmap"), algos, env_names)
     cells, names = [], set()
     for env in env_names:
         for algo in algos:
@@ -172,21 +189,61 @@ def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
                 if name in names:
                     raise SweepError(f"{path}: two cells are both named {name!r}; give the variants distinct names")
                 names.add(name)
-                cells.append(Cell(name=name, label=label, variant=v["name"], config=cfg))
+                cell = Cell(name=name, label=label, variant=v["name"], config=cfg)
+                if vmap is not None and algo in vmap_algos and env in vmap_envs:
+                    cell = _study_cell(path, cell, vmap, overrides, spec)
+                cells.append(cell)
     if not cells:
         raise SweepError(f"{path}: no cells (every variant's algos/envs exclude every env x algo)")
     return dict(spec, size=size), cells
+
+
+def _vmap_table(path: str, table: Any, algos: list, env_names: list):
+    """The [vmap] table's study (None without one) and the algos and envs it applies to."""
+    if table is None:
+        return None, algos, env_names
+    if not isinstance(table, dict):
+        raise SweepError(f"{path}: [vmap] must be a table of config keys and their values, got {table!r}")
+    values = {k: v for k, v in table.items() if k not in _VMAP_KEYS}
+    try:
+        st = study_lib.make(values, table.get("mode"), f"{path}: [vmap]")
+    except config_lib.ConfigError as err:
+        raise SweepError(str(err)) from None
+    try:
+        study_lib.check_keys(st)
+    except config_lib.ConfigError as err:
+        raise SweepError(f"{path}: [vmap]: {str(err).removeprefix('--vmap ')}") from None
+    return (st, _name_list(path, "vmap.algos", table.get("algos", algos), algos),
+            _name_list(path, "vmap.envs", table.get("envs", env_names), env_names))
+
+
+def _study_cell(path: str, cell: Cell, st: study_lib.Study, overrides: dict, spec: dict) -> Cell:
+    """``cell`` as a vmapped study of ``st``: each point a cell in the study's folder."""
+    cfg = cell.config
+    try:
+        study_lib.check_overrides(st, overrides, f"cell {cell.name}: set")
+        configs = study_lib.resolve(st, lambda more: config_lib.resolve(
+            cfg.env, cfg.algo, cfg.preset, dict(overrides, **more), seeds=cfg.seeds, seed=cfg.seed,
+            epochs=spec.get("epochs")))
+    except config_lib.ConfigError as err:
+        raise SweepError(f"{path}: cell {cell.name}: [vmap]: {str(err).removeprefix('--vmap ')}") from None
+    points = tuple(Cell(name=f"{cell.name}/{run.point_folder(label)}", label=f"{cell.label} {label}",
+                        variant=f"{cell.variant} {label}".strip(), config=point_cfg)
+                   for label, point_cfg in zip(st.labels(), configs))
+    return dataclasses.replace(cell, config=configs[0], study=st, points=points)
 
 
 def _mlp_params(sizes) -> int:
     return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs: Optional[int] = None) -> float:
+def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs: Optional[int] = None,
+                     points: int = 1) -> float:
     """A rough (about 2x either way) wall-clock estimate of ``epochs`` epochs of ``cfg`` on a
     2-core CPU, from FLOP counts at the rates measured on one (``[sweep_estimate]`` of
     ``bench/reference.toml``, with its date and machine), plus a compile. Model training is counted
-    at 30 passes (hopper's measured 16-92, capped by model.max_passes)."""
+    at 30 passes (hopper's measured 16-92, capped by model.max_passes). ``points``: a vmapped study's
+    values, each costing as much as a cell of its own but for the one compile they share."""
     rates = reference.section("sweep_estimate")
     env_rate = rates["env_steps_per_s"][cfg.env]
     epochs = cfg.epochs if epochs is None else epochs
@@ -220,7 +277,7 @@ def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs:
             scale = (cfg.adapt.batch_size / measured["batch"]) * (cfg.model.ensemble_size / measured["members"]) * (
                 _mlp_params((d_in, *cfg.model.hidden_sizes)) / _mlp_params((measured["in_dim"], *measured["hidden"])))
             total += steps * chunks * rates["adapt_iter_s_hopper"] * scale
-    return rates["compile_s"] + total * seeds
+    return rates["compile_s"] + total * seeds * points
 
 
 def status(cell_dir: str) -> tuple[str, int]:
@@ -230,7 +287,7 @@ def status(cell_dir: str) -> tuple[str, int]:
         return "done", summary["epochs_done"]
     if summary and summary.get("stopped") and "non-finite" in summary["stopped"]:
         return "stopped", summary["epochs_done"]
-    if rundir.is_run_dir(cell_dir):
+    if rundir.is_run_dir(cell_dir) or rundir.is_study_dir(cell_dir):
         return "resume", summary["epochs_done"] if summary else 0
     return "new", 0
 
@@ -242,10 +299,13 @@ def plan(cells: list[Cell], out_dir: str) -> list[dict]:
         cfg = cell.config
         env = envs.make(cfg.env)
         state, done = status(os.path.join(out_dir, cell.name))
-        mem = memory.estimate(cfg, env)["total"] * cfg.seeds
+        points = max(1, len(cell.points))
+        mem = memory.estimate(cfg, env)["total"] * cfg.seeds * points
         left = 0.0 if state in ("done", "stopped") else estimate_seconds(
-            cfg, env.spec.obs_dim, env.spec.act_dim, cfg.epochs - done)
-        rows.append(dict(cell=cell.name, env=cfg.env, algo=cfg.algo, variant=cell.variant, seeds=cfg.seeds,
+            cfg, env.spec.obs_dim, env.spec.act_dim, cfg.epochs - done, points)
+        variant = cell.variant if cell.study is None else \
+            f"{cell.variant} vmap {' x '.join(cell.study.keys)} ({points} values)".strip()
+        rows.append(dict(cell=cell.name, env=cfg.env, algo=cfg.algo, variant=variant, seeds=cfg.seeds,
                          epochs=cfg.epochs, status=state if state != "resume" else f"resume after epoch {done}",
                          memory_bytes=mem, estimated_s=round(left, 1)))
     return rows
@@ -295,7 +355,7 @@ def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
     the learning curve (``stats.auc``) as IQM with a 95% bootstrap interval over seeds; summary.md
     adds each cell's probability of improvement over its env's MBPO cell (``improvement_lines``)."""
     rows, values_by_cell = [], {}
-    for cell in cells:
+    for cell in result_cells(cells):
         got = cell_returns(os.path.join(out_dir, cell.name))
         state, _ = status(os.path.join(out_dir, cell.name))
         nan2 = (math.nan, math.nan)
@@ -326,7 +386,7 @@ def write_summary(cells: list[Cell], out_dir: str) -> list[dict]:
     lines += [f"| {r['cell']} | {r['env']} | {r['algo']} | {r['variant'] or '-'} | {r['seeds']} | "
               f"{r['epochs_done']}/{r['epochs']} | {pm(r['final_mean'], r['final_std'])} | "
               f"{pm(r['best_mean'], r['best_std'])} | {ci(r, 'final')} | {ci(r, 'auc')} |" for r in rows]
-    lines += improvement_lines(cells, values_by_cell)
+    lines += improvement_lines(result_cells(cells), values_by_cell)
     rundir.write_text(os.path.join(out_dir, rundir.SWEEP_SUMMARY_MD), "\n".join(lines) + "\n")
     return rows
 
@@ -457,11 +517,18 @@ def _train_cell(cell: Cell, path: str, out_dir: str, size: str, progress: str, c
             log(f"{label} {cell.name}: {state}, skipped")
             return
         log(f"{label} {cell.name}: {'resuming' if state == 'resume' else 'starting'}")
-        run.train(cell.config, cell_dir, resume=state == "resume", checkpoint_every=checkpoint_every,
-                  progress=run.wants_progress(progress, cell.config), log=log,
-                  command=["ampo", "sweep", path, "--out", out_dir, "--size", size],
-                  sweep={"file": os.path.abspath(path), "cell": cell.name, "label": cell.label,
-                         "variant": cell.variant})
+        options = dict(resume=state == "resume", checkpoint_every=checkpoint_every, log=log,
+                       progress=run.wants_progress(progress, cell.config),
+                       command=["ampo", "sweep", path, "--out", out_dir, "--size", size])
+
+        def about(c: Cell) -> dict:
+            return {"file": os.path.abspath(path), "cell": c.name, "label": c.label, "variant": c.variant}
+
+        if cell.study is None:
+            run.train(cell.config, cell_dir, sweep=about(cell), **options)
+        else:
+            run.train_study(cell.study, [p.config for p in cell.points], cell_dir,
+                            sweeps=[about(p) for p in cell.points], **options)
     finally:
         release_lock(lock)
 
