@@ -77,7 +77,7 @@ preset = "smoke"
 
 def test_every_experiment_file_loads_at_both_sizes():
     files = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "*.toml")))
-    assert len(files) == 11
+    assert len(files) == 12
     for path in files:
         for size in sweep.SIZES:
             _, cells = sweep.load(path, size)
@@ -291,3 +291,69 @@ seeds = 3
     assert table[0] == f"| inverted_pendulum | inverted_pendulum-ampo | {p:.2f} [{lo:.2f}, {hi:.2f}] | 3 vs 3 |"
     assert table[1].startswith("| inverted_pendulum | inverted_pendulum-sac | 0.00 ")
     assert not any(line.startswith("| hopper") for line in lines)  # hopper's mbpo cell has no data
+
+
+STUDY_SWEEP = """
+description = "a vmapped SAC study beside a plain cell"
+envs = ["inverted_pendulum"]
+algos = ["sac", "mbpo"]
+seeds = 2
+preset = "smoke"
+epochs = 4
+
+[vmap]
+"sac.tau" = [0.005, 0.02]
+algos = ["sac"]
+"""
+
+
+def test_a_vmap_table_makes_a_cell_one_study_whose_points_are_cells(tmp_path):
+    _, cells = sweep.load(write(tmp_path, STUDY_SWEEP))
+    study_cell, plain = cells
+    assert study_cell.name == "inverted_pendulum-sac" and study_cell.study.keys == ("sac.tau",)
+    assert [p.name for p in study_cell.points] == ["inverted_pendulum-sac/sac.tau=0.005", "inverted_pendulum-sac/sac.tau=0.02"]
+    assert [p.label for p in study_cell.points] == ["sac sac.tau=0.005", "sac sac.tau=0.02"]
+    assert [p.config.sac.tau for p in study_cell.points] == [0.005, 0.02]
+    assert plain.study is None and not plain.points  # [vmap] algos: the mbpo cell stays plain
+    assert [c.name for c in sweep.result_cells(cells)] == [p.name for p in study_cell.points] + [plain.name]
+    # a point's config is the config a plain cell with that --set override resolves to
+    alone = sweep.load(write(tmp_path, STUDY_SWEEP.split("[vmap]")[0] + 'set = {"sac.tau" = 0.02}\n', "one.toml"))[1]
+    assert study_cell.points[1].config == alone[0].config
+
+
+@pytest.mark.parametrize("table, message", [
+    ('[vmap]\n"loop.updates_per_step" = [1, 2]', "[vmap]: loop.updates_per_step: cannot be vmapped: G3 is the length"),
+    ('[vmap]\n"sac.tau" = [0.1, 0.2]\n"sac.gamma" = [0.9, 0.99]', "need a mode: zip"),
+    ('[vmap]\n"sac.tau" = [0.1, 0.2]\n"sac.gamma" = [0.9]\nmode = "zip"', "zip needs as many values for every key"),
+    ('[vmap]\n"adapt.steps" = [1, 2]', "sac does not use adapt.steps"),
+    ('set = {"sac.tau" = 0.1}\n[vmap]\n"sac.tau" = [0.1, 0.2]', "and --vmap both set sac.tau"),
+])
+def test_bad_vmap_tables_are_one_line_errors(tmp_path, capsys, table, message):
+    path = write(tmp_path, 'envs = ["hopper"]\nalgos = ["sac"]\n' + table)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["sweep", path, "--out", str(tmp_path / "out"), "--dry-run"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not os.path.exists(tmp_path / "out")
+
+
+def test_a_study_cell_trains_in_one_program_and_its_points_are_summary_rows_and_curves(tmp_path, capsys):
+    path, out = write(tmp_path, STUDY_SWEEP.replace('algos = ["sac", "mbpo"]', 'algos = ["sac"]')), str(tmp_path / "out")
+    assert cli.main(["sweep", path, "--out", out]) == 0
+    text = capsys.readouterr().out
+    assert text.count("epoch program compiled") == 1  # both points, one program
+    assert rundir.is_study_dir(os.path.join(out, "inverted_pendulum-sac"))
+    points = ["inverted_pendulum-sac/sac.tau=0.005", "inverted_pendulum-sac/sac.tau=0.02"]
+    summary = read_rows(os.path.join(out, "summary.csv"))
+    assert [(r["cell"], r["variant"], r["status"], r["epochs_done"]) for r in summary] == \
+           [(p, p.split("/")[1], "done", "4") for p in points]
+    for r, p in zip(summary, points):
+        last = [float(x["eval_return"]) for x in read_rows(os.path.join(out, p, "metrics.csv")) if x["epoch"] == "3"]
+        assert float(r["final_mean"]) == pytest.approx(np.mean(last), abs=0.01)
+        assert rundir.read_config(os.path.join(out, p))["sweep"]["cell"] == p
+    from ampo_jax import plot
+
+    assert [r.label for r in plot.load_runs([out], log=lambda line: None)] == ["sac sac.tau=0.005", "sac sac.tau=0.02"]
+    capsys.readouterr()
+    assert cli.main(["sweep", path, "--out", out]) == 0  # done: skipped as one cell
+    assert capsys.readouterr().out.count("done, skipped") == 1

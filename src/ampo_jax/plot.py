@@ -270,8 +270,10 @@ def shared_legend(fig, axes, colors) -> None:
         for h, text in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(text, h)
     texts = sorted(handles, key=order.index)
-    fig.legend([handles[t] for t in texts], texts, loc="outside upper center", ncols=min(len(texts), 6),
-               frameon=False)
+    # as many columns as fit the figure's width (about 11 characters of legend text per inch)
+    fit = int(fig.get_figwidth() * 11 // (max(map(len, texts), default=1) + 4))
+    fig.legend([handles[t] for t in texts], texts, loc="outside upper center",
+               ncols=max(1, min(len(texts), 6, fit)), frameon=False)
 
 
 def line_figure(groups, colors, rows: list[tuple[str, str]], sac_final: bool = False, ci: str = "std"):
