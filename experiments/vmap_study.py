@@ -42,7 +42,8 @@ Prints a markdown table and writes JSON with ``--out`` (the config of the first 
 every run's times, the machine, ``uptime`` load before and after).
 
 At the defaults the script trains 12 runs (4 studies, 8 separate runs), mostly compiling: 18 min on 2
-CPU cores with other work running (load 4 falling to 2). ``--quick`` trains 4 small ones.
+CPU cores, alone (load 0.3 before, 1.7 after: its own) as beside other work (load 4 falling to 2);
+``--values 1,2,4`` trains 7 (about 9 min). ``--quick`` trains 4 small ones.
 
 Usage: python experiments/vmap_study.py [--env hopper] [--algo mbpo] [--preset smoke] [--set KEY=VALUE ...]
        [--key sac.lr] [--low 1e-4] [--high 1e-3] [--values 1,2,4,8] [--seeds 1] [--epochs 3] [--quick] [--out FILE]
