@@ -5,6 +5,8 @@ import json
 import math
 import os
 
+import pytest
+
 _PATH = os.path.join(os.path.dirname(__file__), os.pardir, "experiments", "vmap_study.py")
 
 
@@ -28,6 +30,7 @@ def test_study_of_n_values_takes_n_distinct_grid_values_with_both_ends(monkeypat
         assert len(picked) == n and picked[0] == 0 and picked[-1] == 7
 
 
+@pytest.mark.slow  # 75-160 s on 2 cores: it compiles 4 programs with the compilation cache off
 def test_quick_study_reports_positive_compiles_and_finite_per_value_costs(monkeypatch, tmp_path):
     script = load_script(monkeypatch)
     out = tmp_path / "vmap.json"

@@ -15,6 +15,11 @@ Before anything is written the run's memory is estimated (per seed and in all) a
 fit is refused. After every epoch the NaN guard checks each seed's ``nonfinite_<phase>`` flags; a bad
 epoch is not written as a result, the run stops with one message naming the seed, phase and epoch.
 A SIGINT stops the run after the epoch in progress, checkpointed; ``train(resume=True)`` continues it.
+
+A vmapped study (``train_study``, ``ampo_jax.study``) trains its points x seeds in one program and
+writes one such run folder per point inside the study's folder, which holds the checkpoint, its own
+summary.json and study.json (``rundir``); everything above holds per point, the NaN guard naming the
+point and the seed.
 """
 
 from __future__ import annotations
