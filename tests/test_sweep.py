@@ -311,7 +311,8 @@ def test_a_vmap_table_makes_a_cell_one_study_whose_points_are_cells(tmp_path):
     _, cells = sweep.load(write(tmp_path, STUDY_SWEEP))
     study_cell, plain = cells
     assert study_cell.name == "inverted_pendulum-sac" and study_cell.study.keys == ("sac.tau",)
-    assert [p.name for p in study_cell.points] == ["inverted_pendulum-sac/sac.tau=0.005", "inverted_pendulum-sac/sac.tau=0.02"]
+    assert [p.name for p in study_cell.points] == ["inverted_pendulum-sac/sac.tau=0.005",
+                                                   "inverted_pendulum-sac/sac.tau=0.02"]
     assert [p.label for p in study_cell.points] == ["sac sac.tau=0.005", "sac sac.tau=0.02"]
     assert [p.config.sac.tau for p in study_cell.points] == [0.005, 0.02]
     assert plain.study is None and not plain.points  # [vmap] algos: the mbpo cell stays plain

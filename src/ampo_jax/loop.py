@@ -573,6 +573,7 @@ class Trainer:
             self.init = self._over_seeds(program.init, (0,))
             self.epoch = self._over_seeds(program.epoch, (0, None), donate=True)
             return
+
         def member(values):
             return make_train(study.traced(config, values), env, progress, axis)
 

@@ -155,7 +155,8 @@ def stage_cost(cfg: config_lib.Config, env) -> str:
             f"on 2 CPU cores (a rough estimate)")
 
 
-def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int, labels: Sequence[str] = ("",)) -> Optional[str]:
+def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int,
+                     labels: Sequence[str] = ("",)) -> Optional[str]:
     """None if every seed's epoch is finite, else one line naming the first bad seed (and a vmapped
     study's value, ``labels``: one per point, point-major) and its phases."""
     def name(i):
@@ -596,7 +597,8 @@ def _epoch_line(cfg: config_lib.Config, metrics: dict, e: int, env_steps: int, e
     ret = np.asarray(metrics["eval_return"])
     eta = np.mean(epoch_times[-5:]) * (cfg.epochs - e - 1)
     if len(labels) > 1 or labels[0]:
-        points = "; ".join(f"{label} {r.mean():.1f} +- {r.std():.1f}" for label, r in zip(labels, ret.reshape(len(labels), -1)))
+        per_point = ret.reshape(len(labels), -1)
+        points = "; ".join(f"{label} {r.mean():.1f} +- {r.std():.1f}" for label, r in zip(labels, per_point))
         return (f"epoch {e + 1}/{cfg.epochs} | env steps {env_steps} | eval return over {cfg.seeds} seed(s): {points} | "
                 f"{epoch_s:.1f} s/epoch | ETA {rundir.format_duration(eta)}")
     model = f" | model holdout mse {np.mean(metrics['model_val_loss']):.4g}" if cfg.model_based else ""

@@ -30,8 +30,8 @@ A sweep file (``experiments/*.toml``)::
 ``run_sweep`` trains the cells one after another into ``OUT/<cell>/`` (ordinary run folders, with the
 cell's name and label in config.json). A cell the ``[vmap]`` table applies to is a vmapped study:
 its values x seeds train as one program into ``OUT/<cell>/`` (a study's folder), and each value is a
-cell of its own in the summary and the figures, ``OUT/<cell>/<key=value>/`` (``Cell.points``). A complete cell is skipped, a started one resumes from its
-checkpoint (and is refused if the file now gives it another config). ``OUT/summary.csv`` and
+cell of its own in the summary and the figures, ``OUT/<cell>/<key=value>/`` (``Cell.points``). A
+complete cell is skipped, a started one resumes from its checkpoint (and is refused if the file now gives it another config). ``OUT/summary.csv`` and
 ``OUT/summary.md`` hold the final and best eval return per cell (mean +- std over seeds), rewritten
 after every cell; ``OUT/plan.json`` the plan. A SIGINT stops the cell in progress after its epoch,
 checkpointed: the same command resumes the sweep.
