@@ -372,7 +372,7 @@ def _train(parts: list[Part], st: Optional[study_lib.Study], *, out_dir: Optiona
     seed_devices = select_devices(devices, cfg.seeds * len(parts), log)
     if resume:
         if st is not None:
-            _check_study_resumable(st, parts, home)
+            _check_study_resumable(st, home)
         for part in parts:
             check_resumable(part.cfg, part.out_dir)
         progress = bool(rundir.read_config(parts[0].out_dir).get("progress", progress))
@@ -408,7 +408,8 @@ def _train(parts: list[Part], st: Optional[study_lib.Study], *, out_dir: Optiona
     return _finish(session, mem, stopped)
 
 
-def _check_study_resumable(st: study_lib.Study, parts: list[Part], out_dir: str) -> None:
+def _check_study_resumable(st: study_lib.Study, out_dir: str) -> None:
+    """Refuse to resume a study's folder with another study."""
     stored, _ = load_study(out_dir)
     if stored != st:
         raise checkpoint.CheckpointError(
