@@ -69,7 +69,7 @@ def column(table, name, epoch=None):
 
 
 def point_dirs(out):
-    return [os.path.join(out, run.point_folder(label)) for label in LABELS]
+    return [os.path.join(out, rundir.folder_name(label)) for label in LABELS]
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,6 @@ import json
 import math
 import os
 import platform
-import re
 import shutil
 import signal
 import sys
@@ -316,11 +315,6 @@ class Part:
     sweep: Optional[dict] = None
 
 
-def point_folder(label: str) -> str:
-    """A study point's folder name inside the study's folder (its label, made a safe name)."""
-    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", label).strip("_")
-
-
 def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resume: bool = False,
           checkpoint_every: int = 1, command: Optional[list] = None, sweep: Optional[dict] = None,
           progress: bool = False, progress_every_s: float = 10.0, devices="all",
@@ -355,7 +349,7 @@ def train_study(st: study_lib.Study, configs: Sequence[config_lib.Config], out_d
     point's config would write it (its times.csv holds the whole program's epoch times). ``sweeps``:
     each point's sweep cell. The other arguments are ``train``'s; a resume needs the same study."""
     labels = st.labels()
-    parts = [Part(cfg, os.path.join(out_dir, point_folder(label)), label, sweeps[i] if sweeps else None)
+    parts = [Part(cfg, os.path.join(out_dir, rundir.folder_name(label)), label, sweeps[i] if sweeps else None)
              for i, (cfg, label) in enumerate(zip(configs, labels))]
     return _train(parts, st, out_dir=out_dir, **kwargs)
 

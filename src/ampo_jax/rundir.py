@@ -34,6 +34,7 @@ import csv
 import json
 import math
 import os
+import re
 from typing import Iterable, Iterator, Optional
 
 import numpy as np
@@ -113,6 +114,12 @@ class RunDirError(ValueError):
 def is_run_dir(path: str) -> bool:
     """A run folder is one with a config.json (its metrics.csv may not be there yet)."""
     return os.path.isfile(os.path.join(path, CONFIG))
+
+
+def folder_name(text: str) -> str:
+    """``text`` made a safe folder name: each run of other characters than letters, digits and
+    ``_.=+-`` becomes ``_`` (a sweep cell's name, a study point's folder)."""
+    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", text).strip("_")
 
 
 def is_study_dir(path: str) -> bool:

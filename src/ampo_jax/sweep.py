@@ -31,7 +31,8 @@ A sweep file (``experiments/*.toml``)::
 cell's name and label in config.json). A cell the ``[vmap]`` table applies to is a vmapped study:
 its values x seeds train as one program into ``OUT/<cell>/`` (a study's folder), and each value is a
 cell of its own in the summary and the figures, ``OUT/<cell>/<key=value>/`` (``Cell.points``). A
-complete cell is skipped, a started one resumes from its checkpoint (and is refused if the file now gives it another config). ``OUT/summary.csv`` and
+complete cell is skipped, a started one resumes from its checkpoint (and is refused if the file now
+gives it another config). ``OUT/summary.csv`` and
 ``OUT/summary.md`` hold the final and best eval return per cell (mean +- std over seeds), rewritten
 after every cell; ``OUT/plan.json`` the plan. A SIGINT stops the cell in progress after its epoch,
 checkpointed: the same command resumes the sweep.
@@ -55,7 +56,6 @@ import dataclasses
 import json
 import math
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -123,10 +123,6 @@ def _name_list(path: str, key: str, value: Any, allowed) -> list:
     return value
 
 
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.=+-]+", "_", text).strip("_")
-
-
 def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
     """The sweep file's settings at ``size`` and its cells, every config resolved and validated."""
     if size not in SIZES:
@@ -179,7 +175,7 @@ def load(path: str, size: str = "full") -> tuple[dict, list[Cell]]:
                 overrides = dict(common, **_overrides(path, f"env_set.{env}", env_set.get(env, {})),
                                  **_overrides(path, f"the set of variant {v['name']!r}", v.get("set", {})))
                 label = f"{algo} {v['name']}".strip()
-                name = _slug(f"{env}-{algo}" + (f"-{v['name']}" if v["name"] else ""))
+                name = rundir.folder_name(f"{env}-{algo}" + (f"-{v['name']}" if v["name"] else ""))
                 try:
                     cfg = config_lib.resolve(env, algo, spec.get("preset", "paper"), overrides,
                                              seeds=spec.get("seeds", 1), seed=spec.get("seed", 0),
@@ -227,7 +223,7 @@ def _study_cell(path: str, cell: Cell, st: study_lib.Study, overrides: dict, spe
             epochs=spec.get("epochs")))
     except config_lib.ConfigError as err:
         raise SweepError(f"{path}: cell {cell.name}: [vmap]: {str(err).removeprefix('--vmap ')}") from None
-    points = tuple(Cell(name=f"{cell.name}/{run.point_folder(label)}", label=f"{cell.label} {label}",
+    points = tuple(Cell(name=f"{cell.name}/{rundir.folder_name(label)}", label=f"{cell.label} {label}",
                         variant=f"{cell.variant} {label}".strip(), config=point_cfg)
                    for label, point_cfg in zip(st.labels(), configs))
     return dataclasses.replace(cell, config=configs[0], study=st, points=points)
@@ -587,7 +583,7 @@ def _run_engine(executor: str, cells: list[Cell], path: str, out_dir: str, size:
 
     try:
         if executor == "submitit":
-            name = "ampo-" + _slug(os.path.splitext(os.path.basename(path))[0])
+            name = "ampo-" + rundir.folder_name(os.path.splitext(os.path.basename(path))[0])
             interrupted = executors.run_submitit(todo, args_of, out_dir, cluster, name, log, on_done)
         else:
             interrupted = executors.run_ray(todo, args_of, cluster, ray_address, log, on_done,
