@@ -52,7 +52,6 @@ Usage: python experiments/vmap_study.py [--env hopper] [--algo mbpo] [--preset s
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -64,7 +63,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ampo_jax import config as config_lib  # noqa: E402
-from ampo_jax import envs, loop, memory, study  # noqa: E402
+from ampo_jax import envs, loop, memory, rundir, study  # noqa: E402
 from ampo_jax.bench.harness import load, machine_info, median, ready  # noqa: E402
 
 # On top of the smoke preset (50 real steps an epoch, 2 model trainings of at most 10 passes, 2
@@ -138,21 +137,25 @@ def resolver(args, sets: dict):
                                                 seeds=args.seeds, epochs=args.epochs)
 
 
+def times_line(what: str, out: dict) -> str:
+    """A run's log line: its exploration, compiles and epochs (``measure``)."""
+    return (f"{what}: explore {out['explore_s']:.1f} s, compile {out['compile_s']:.1f} + eval "
+            f"{out['evaluate_compile_s']:.1f} s, epochs {[round(s, 2) for s in out['epoch_s']]} s")
+
+
 def vmapped_run(args, sets, values: list[str], log) -> dict:
     st = study.make({args.key: values}, None, "vmap_study")
     configs = study.resolve(st, resolver(args, sets))
     trainer = loop.Trainer(configs[0], envs.make(args.env), study_values=study.member_values(configs, st.fields, args.seeds))
     out = measure(trainer, args.epochs)
-    log(f"vmapped {len(values)}: explore {out['explore_s']:.1f} s, compile {out['compile_s']:.1f} + eval "
-        f"{out['evaluate_compile_s']:.1f} s, epochs {[round(s, 2) for s in out['epoch_s']]} s")
+    log(times_line(f"vmapped {len(values)}", out))
     return dict(out, values=values)
 
 
 def separate_run(args, sets, value: str, log) -> dict:
     cfg = resolver(args, sets)({args.key: value})
     out = measure(loop.Trainer(cfg, envs.make(args.env)), args.epochs)
-    log(f"separate {args.key}={value}: explore {out['explore_s']:.1f} s, compile {out['compile_s']:.1f} + eval "
-        f"{out['evaluate_compile_s']:.1f} s, epochs {[round(s, 2) for s in out['epoch_s']]} s")
+    log(times_line(f"separate {args.key}={value}", out))
     return dict(out, value=value)
 
 
@@ -261,8 +264,7 @@ def main(argv=None, log=print) -> dict:
     log(f"script wall time {res['wall_s']:.0f} s")
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=1)
+        rundir.write_json(args.out, res)
     return res
 
 
