@@ -83,7 +83,7 @@ def load_seed(run_dir: str, seed: int):
     cfg = config_lib.from_dict(rundir.read_config(run_dir)["config"])
     if not 0 <= seed < cfg.seeds:
         raise SystemExit(f"critic_bias: --seed {seed} is not in this run's seeds 0..{cfg.seeds - 1}")
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     trainer = Trainer(cfg, env)
     ckpt = checkpoint.Checkpointer(run_dir)
     epochs = ckpt.latest()

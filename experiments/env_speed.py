@@ -1,17 +1,15 @@
-"""Measure every MJX env: compile time, steps/s at batch 1 and 128, tuned versus XML solver settings.
+"""Measure every MJX env under both models: compile time, steps/s at batch 1 and 128.
 
-    python experiments/env_speed.py --out runs/env_speed          # all envs (about 10 min on 2 cores)
+    python experiments/env_speed.py --out runs/env_speed          # all envs, both models
     python experiments/env_speed.py --envs hopper ant --out DIR   # a subset
 
-For each env and each solver setting (the model file's own, and the tuned one ``ampo_jax.envs``
-uses by default) it compiles one program that steps the env ``--steps`` times with uniform random
-actions (auto-reset on, so fallen robots restart instead of drifting into NaNs), reports cold compile
-time apart from steady-state throughput, and checks that tuning keeps the dynamics sane: the mean
-reward per step and the fraction of terminal steps of the random policy under both settings, and the
-one-step deviation: from the same 128 visited states and actions, the relative difference
-||d_tuned - d_xml|| / ||d_xml|| of the observation change d = s' - s (what a dynamics model fits). Writes
-``env_speed.json`` and ``env_speed.md`` to ``--out``. The persistent compilation cache is off here so
-that compile times are cold.
+For each env and each model ("gym": Gym's model files, the default; "fast": Brax's with the tuned
+solver) it compiles one program that steps the env ``--steps`` times with uniform random actions
+(auto-reset on, so fallen robots restart instead of drifting into NaNs) and reports cold compile
+time apart from steady-state throughput, with the random policy's mean reward per step and fraction
+of terminal steps. Writes ``env_speed.json`` and ``env_speed.md`` to ``--out``. The persistent
+compilation cache is off here so that compile times are cold. How far each model is from MuJoCo C
+is measured by ``experiments/env_fidelity.py``.
 """
 
 from __future__ import annotations
@@ -30,14 +28,6 @@ import jax.numpy as jnp  # noqa: E402
 
 from ampo_jax import envs  # noqa: E402
 from ampo_jax.bench.harness import call_timed, compile_timed, load  # noqa: E402
-
-SOLVERS = ("xml", "tuned")
-
-
-def solver(name, kind):
-    """The model file's own solver options, or the tuned ones ``envs.make`` uses for ``name``."""
-    return envs.XML_DEFAULTS if kind == "xml" else envs.ENVS[name][1]
-
 
 def make_rollout(env, batch, steps):
     """The program (``compile_timed`` jits it): ``steps`` random-action steps of ``batch`` env slots
@@ -65,8 +55,8 @@ def make_rollout(env, batch, steps):
     return rollout
 
 
-def measure(name, solver_name, batch, steps, repeats):
-    env = envs.make(name, solver=solver(name, solver_name))
+def measure(name, model, batch, steps, repeats):
+    env = envs.make(name, model=model)
     fn = make_rollout(env, batch, steps)
     key = jax.random.key(0)
     compiled, compile_s = compile_timed(fn, key)
@@ -76,57 +66,28 @@ def measure(name, solver_name, batch, steps, repeats):
     best = min(times)
     reward, terminal, finite = (float(x) for x in out)
     return {
-        "env": name, "solver": solver_name, "batch": batch, "steps": steps,
+        "env": name, "model": model, "batch": batch, "steps": steps,
         "compile_s": round(compile_s, 2), "steps_per_s": round(batch * steps / best, 1),
         "mean_reward": round(reward, 4), "terminal_fraction": round(terminal, 4), "finite": bool(finite),
     }
 
 
-def one_step_deviation(name, batch=128, warmup_steps=60):
-    """Relative difference of s' - s between the tuned and the XML solver from the same states."""
-    xml_env, tuned_env = (envs.make(name, solver=solver(name, k)) for k in SOLVERS)
-    act_dim = xml_env.spec.act_dim
-
-    @jax.jit
-    def deviation(key):
-        reset_key, walk_key, act_key = jax.random.split(key, 3)
-        states = jax.vmap(xml_env.reset)(jax.random.split(reset_key, batch))
-
-        def walk(states, k):  # visit varied states with the random policy (auto-reset keeps them sane)
-            a = jax.random.uniform(k, (batch, act_dim), minval=-1.0, maxval=1.0)
-            return jax.vmap(xml_env.step)(states, a), None
-
-        states, _ = jax.lax.scan(walk, states, jax.random.split(walk_key, warmup_steps))
-        actions = jax.random.uniform(act_key, (batch, act_dim), minval=-1.0, maxval=1.0)
-        d_xml = jax.vmap(xml_env.step)(states, actions).next_obs - states.obs
-        d_tuned = jax.vmap(tuned_env.step)(states, actions).next_obs - states.obs
-        rel = jnp.linalg.norm(d_tuned - d_xml, axis=-1) / jnp.maximum(jnp.linalg.norm(d_xml, axis=-1), 1e-8)
-        return jnp.median(rel), jnp.percentile(rel, 90)
-
-    median, p90 = deviation(jax.random.key(0))
-    return {"env": name, "median_rel_dev": round(float(median), 4), "p90_rel_dev": round(float(p90), 4)}
-
-
-def to_markdown(rows, meta, deviations=()):
+def to_markdown(rows, meta):
     lines = [
         f"Measured {meta['date']} on {meta['machine']} ({meta['device']}), jax {meta['jax']}, "
         f"mujoco {meta['mujoco']}; load average before the run: {meta['load_before']}, "
         f"after: {meta['load_after']}.",
         "",
-        "| env | solver | batch | compile s | steps/s | tuned / xml | mean reward/step (random) | terminal fraction |",
+        "| env | model | batch | compile s | steps/s | fast / gym | mean reward/step (random) | terminal fraction |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    by_key = {(r["env"], r["solver"], r["batch"]): r for r in rows}
+    by_key = {(r["env"], r["model"], r["batch"]): r for r in rows}
     for r in rows:
-        xml = by_key.get((r["env"], "xml", r["batch"]))
-        ratio = f"{r['steps_per_s'] / xml['steps_per_s']:.2f}x" if xml and r["solver"] == "tuned" else ""
+        gym = by_key.get((r["env"], "gym", r["batch"]))
+        ratio = f"{r['steps_per_s'] / gym['steps_per_s']:.1f}x" if gym and r["model"] == "fast" else ""
         lines.append(
-            f"| {r['env']} | {r['solver']} | {r['batch']} | {r['compile_s']} | {r['steps_per_s']:.0f} | "
+            f"| {r['env']} | {r['model']} | {r['batch']} | {r['compile_s']} | {r['steps_per_s']:.0f} | "
             f"{ratio} | {r['mean_reward']} | {r['terminal_fraction']} |")
-    if deviations:
-        lines += ["", "One-step deviation of the tuned solver from the XML solver, relative, on s' - s "
-                  "(128 random-policy states):", "", "| env | median | 90th percentile |", "|---|---|---|"]
-        lines += [f"| {d['env']} | {d['median_rel_dev']} | {d['p90_rel_dev']} |" for d in deviations]
     return "\n".join(lines) + "\n"
 
 
@@ -134,7 +95,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=list(envs.ENV_NAMES), metavar="ENV",
                         help=f"envs to measure (default: all of {', '.join(envs.ENV_NAMES)})")
-    parser.add_argument("--solvers", nargs="+", default=list(SOLVERS), choices=list(SOLVERS))
+    parser.add_argument("--models", nargs="+", default=list(envs.MODELS), choices=list(envs.MODELS))
     parser.add_argument("--steps", type=int, default=1000, help="steps per program at batch 1 (default 1000)")
     parser.add_argument("--batch-steps", type=int, default=100, help="steps per program at batch 128 (default 100)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per program, best kept (default 3)")
@@ -157,23 +118,18 @@ def main(argv=None):
     }
     rows = []
     for name in args.envs:
-        for solver_name in args.solvers:
+        for model in args.models:
             for batch, steps in ((1, args.steps), (128, args.batch_steps)):
-                row = measure(name, solver_name, batch, steps, args.repeats)
+                row = measure(name, model, batch, steps, args.repeats)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    deviations = []
-    if set(args.solvers) == set(SOLVERS):
-        for name in args.envs:
-            deviations.append(one_step_deviation(name))
-            print(json.dumps(deviations[-1]), flush=True)
     meta["load_after"] = load()
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "env_speed.json"), "w") as f:
-        json.dump({"meta": meta, "rows": rows, "one_step_deviation": deviations}, f, indent=1)
+        json.dump({"meta": meta, "rows": rows}, f, indent=1)
     with open(os.path.join(args.out, "env_speed.md"), "w") as f:
-        f.write(to_markdown(rows, meta, deviations))
-    print(to_markdown(rows, meta, deviations))
+        f.write(to_markdown(rows, meta))
+    print(to_markdown(rows, meta))
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ def epoch_seconds(algo, env_name, preset, overrides, epochs, repeats):
     """(compile s, {epoch index: best seconds}) of ``algo``'s epoch program, each call on the state the
     previous one left."""
     cfg = C.resolve(env_name, algo, preset, overrides)
-    trainer = loop.Trainer(cfg, envs.make(env_name))
+    trainer = loop.Trainer(cfg, envs.from_config(cfg))
     ts = ready(trainer.start())
     program, compile_s = call_timed(lambda: trainer.compile(ts))  # the epoch and its evaluation
     out = {}

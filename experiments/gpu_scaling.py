@@ -43,7 +43,7 @@ def child(spec: dict) -> dict:
     from ampo_jax.bench import harness
 
     cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], seeds=spec["seeds"])
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     trainer = loop.Trainer(cfg, env)
     t = time.perf_counter()
     ts = harness.ready(trainer.start())

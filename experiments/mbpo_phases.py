@@ -112,7 +112,7 @@ def real_rows(program, cfg, ts, window, args):
     updates = args.sac_steps * lc.updates_per_step
     rows.append((f"SAC, {updates} updates (G3 = {lc.updates_per_step})", c, s, lc.epoch_length / args.sac_steps,
                  f"{updates / s:.1f} updates/s"))
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
 
     def eval_full(agent_state, key):
         states = jax.vmap(env.reset)(jax.random.split(key, lc.eval_episodes))
@@ -163,7 +163,7 @@ def main():
     args = p.parse_args()
 
     cfg = C.resolve(args.env, args.algo, args.preset, {"model.max_passes": str(args.model_passes)})
-    program = loop.make_train(cfg, envs.make(cfg.env))
+    program = loop.make_train(cfg, envs.from_config(cfg))
     load_before = load()
     ts, explore_s = call_timed(lambda: jax.jit(lambda k: program.explore(program.init(k)))(jax.random.PRNGKey(0)))
     rows, per_step, ts = model_rows(program, cfg, ts, args)

@@ -146,7 +146,7 @@ def times_line(what: str, out: dict) -> str:
 def vmapped_run(args, sets, values: list[str], log) -> dict:
     st = study.make({args.key: values}, None, "vmap_study")
     configs = study.resolve(st, resolver(args, sets))
-    trainer = loop.Trainer(configs[0], envs.make(args.env), study_values=study.member_values(configs, st.fields, args.seeds))
+    trainer = loop.Trainer(configs[0], envs.from_config(configs[0]), study_values=study.member_values(configs, st.fields, args.seeds))
     out = measure(trainer, args.epochs)
     log(times_line(f"vmapped {len(values)}", out))
     return dict(out, values=values)
@@ -154,7 +154,7 @@ def vmapped_run(args, sets, values: list[str], log) -> dict:
 
 def separate_run(args, sets, value: str, log) -> dict:
     cfg = resolver(args, sets)({args.key: value})
-    out = measure(loop.Trainer(cfg, envs.make(args.env)), args.epochs)
+    out = measure(loop.Trainer(cfg, envs.from_config(cfg)), args.epochs)
     log(times_line(f"separate {args.key}={value}", out))
     return dict(out, value=value)
 
@@ -246,7 +246,7 @@ def main(argv=None, log=print) -> dict:
     res = dict(machine=machine_info(), device=str(jax.devices()[0]), jax=jax.__version__, load_before=load(),
                argv=sys.argv[1:] if argv is None else list(argv), key=args.key, grid=values, seeds=args.seeds,
                epochs=args.epochs, sets=sets, config=config_lib.to_dict(cfg),
-               memory_per_member=memory.estimate(cfg, envs.make(args.env)))
+               memory_per_member=memory.estimate(cfg, envs.from_config(cfg)))
     t0 = time.perf_counter()
     res["warm_up_s"] = warm_up(args.env)
     separate, vmapped = {}, {}

@@ -34,7 +34,7 @@ def main(out: str) -> None:
     t0 = time.perf_counter()
     cfg = smoke_runs.smoke_config("ampo")
     calls = []
-    trainer = loop.Trainer(cfg, envs.make(cfg.env), lambda *a: calls.append([int(x) for x in a]),
+    trainer = loop.Trainer(cfg, envs.from_config(cfg), lambda *a: calls.append([int(x) for x in a]),
                            devices=jax.devices())
     ts = trainer.start()
     before = leaf_shardings(ts)

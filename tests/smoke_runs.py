@@ -32,7 +32,7 @@ def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
     the trainer, the state (host copy) before each epoch and after the last, and each epoch's metrics
     of seed 0."""
     cfg = smoke_config(algo, overrides)
-    trainer = loop.Trainer(cfg, envs.make(cfg.env))
+    trainer = loop.Trainer(cfg, envs.from_config(cfg))
     ts = trainer.start()
     states, metrics = [], []
     for e in range(epochs):

@@ -42,7 +42,7 @@ def test_adaptation_never_stops_for_ampo_nostop():
 
 def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(ampo_run):
     cfg, _, states, _ = ampo_run
-    program = loop.make_train(cfg, envs.make(cfg.env))
+    program = loop.make_train(cfg, envs.from_config(cfg))
     ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])  # seed 0 after an epoch: both buffers filled
     window = algorithms.model_window(cfg, 1)
     adapted, stats, ok = jax.jit(program.steps.adapt)(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
@@ -67,7 +67,7 @@ def test_ampo_mmd_writes_the_decayed_decoder_back_only_with_mmd_decay():
     before = ts.model.params.decoder
     for decay in (True, False):
         c = dataclasses.replace(cfg, adapt=dataclasses.replace(cfg.adapt, mmd_decay=decay))
-        program = loop.make_train(c, envs.make(c.env))
+        program = loop.make_train(c, envs.from_config(c))
         adapted, stats, ok = jax.jit(program.steps.adapt)(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
         after = adapted.model.params.decoder
         assert bool(ok) and float(stats["adapt_steps"]) == 5

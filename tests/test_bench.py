@@ -62,7 +62,7 @@ def test_three_modes_compute_the_same_units():
 
 def _explored(algo):
     cfg = config_lib.resolve("inverted_pendulum", algo, "smoke", {})
-    program = loop.make_train(cfg, envs.make(cfg.env))
+    program = loop.make_train(cfg, envs.from_config(cfg))
     ts = jax.jit(lambda k: program.explore(program.init(k)))(jax.random.PRNGKey(0))
     return cfg, program, ts
 
@@ -123,7 +123,7 @@ def test_per_step_epoch_uses_the_algorithms_schedules():
     """The per-step epoch's k, G2 and chunks are ``algorithms``' at its epoch index (the smoke preset
     adapts in epoch 0 only, with k rising from 1)."""
     cfg = epochs.epoch_config("inverted_pendulum", 1)
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     for e in (0, 1, 5):
         p = epochs.PerStepEpoch(cfg, env, e)
         assert p.k == algorithms.rollout_length(cfg, e) and p.window == algorithms.model_window(cfg, p.k)
@@ -136,7 +136,7 @@ def test_per_step_epoch_uses_the_algorithms_schedules():
 @pytest.mark.slow
 def test_per_step_epoch_runs():
     cfg = epochs.epoch_config("inverted_pendulum", 1)
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     program = loop.make_train(cfg, env)
     ts = jax.jit(lambda k: program.explore(program.init(k)))(jax.random.PRNGKey(0))
     r = epochs.per_step_epoch(cfg, env, ts, 0)
@@ -153,7 +153,7 @@ def test_per_step_plan_is_the_plan():
     metrics, here with CEM stopping early on its variance: as many calls as the plan's iterations."""
     cfg = config_lib.resolve("inverted_pendulum", "pets", "smoke",
                              {"planner.iterations": "6", "planner.min_variance": "0.1"})
-    env, pc, dc = envs.make(cfg.env), cfg.planner, cfg.model
+    env, pc, dc = envs.from_config(cfg), cfg.planner, cfg.model
     key = jax.random.PRNGKey(4)
     model = dynamics.init(key, env.spec.obs_dim, env.spec.act_dim, dc)
     obs = jax.jit(env.reset)(key).obs
@@ -171,7 +171,7 @@ def test_planner_row_is_consistent():
     """A planner row at tiny sizes: both modes ran the configured iterations and agree, its FLOPs are
     ``planner.flops_per_step``'s, its rates and matmul shares are those FLOPs over its best times."""
     cfg = config_lib.resolve("inverted_pendulum", "pets", "smoke", {})
-    env, pc = envs.make(cfg.env), cfg.planner
+    env, pc = envs.from_config(cfg), cfg.planner
     r = plans.plan_row(cfg, env, 2, MATMUL)
     o, a = env.spec.obs_dim, env.spec.act_dim
     assert r["iterations"] == r["per_step_iterations"] == pc.iterations
@@ -326,7 +326,7 @@ def test_quick_bench_writes_valid_json_and_a_table(tmp_path):
 def _peer_sizes():
     """The bench's peer sizes at the smoke preset (tiny), with a real buffer of 300 rows."""
     cfg = config_lib.resolve("inverted_pendulum", "ampo", "smoke", {})
-    return cfg, phases.peer_sizes(cfg, envs.make(cfg.env), real_rows=300, pool_rows=200)
+    return cfg, phases.peer_sizes(cfg, envs.from_config(cfg), real_rows=300, pool_rows=200)
 
 
 def _torch_tree(tree):

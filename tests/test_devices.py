@@ -133,7 +133,7 @@ def test_the_memory_check_is_per_device_on_an_accelerator_and_for_all_seeds_on_a
     from ampo_jax import envs, memory
 
     cfg = smoke_runs.smoke_config("mbpo", seeds=4)
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     per_seed = memory.estimate(cfg, env)["total"]
     monkeypatch.setattr(run.memory, "available", lambda: (int(3 * per_seed / 0.9), "test memory"))
     with pytest.raises(run.MemoryLimitError, match="at most 3 seed"):

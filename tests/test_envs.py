@@ -28,8 +28,8 @@ ROLLOUT_KEY = 1  # jax.random.key of every env's random rollouts
 
 
 @functools.lru_cache(maxsize=None)
-def make(name, episode_length=1000):
-    return envs.make(name, episode_length=episode_length)
+def make(name, episode_length=1000, model="gym"):
+    return envs.make(name, episode_length=episode_length, model=model)
 
 
 def test_registry_covers_the_paper_envs():
@@ -208,7 +208,7 @@ def test_termination_paths_agree_at_the_boundaries(name):
 
     def verdicts(index, value):
         data = base.replace(qpos=base.qpos.at[index].set(value))
-        return env._terminated(data), env.termination_fn(env._obs(data))
+        return env.terminated(data), env.termination_fn(env._obs(data))
 
     from_state, from_obs = jax.jit(jax.vmap(verdicts))(jnp.asarray(indices), jnp.asarray(values))
     np.testing.assert_array_equal(np.asarray(from_state), np.asarray(from_obs))
@@ -241,14 +241,31 @@ def test_termination_fn_follows_the_paper_table_at_the_boundary(name, obs_index,
     assert bool(env.termination_fn(jnp.asarray(obs))) is terminated
 
 
-@pytest.mark.parametrize("name, nan_terminates", [
-    ("hopper", True), ("ant", True), ("inverted_pendulum", True), ("walker2d", False),
-    ("humanoid", False), ("halfcheetah", False), ("swimmer", False)])
-def test_non_finite_observation_terminates_where_the_env_checks_finiteness(name, nan_terminates):
+@pytest.mark.parametrize("name", sorted(DIMS))
+def test_non_finite_observation_terminates_on_every_env(name):
     env = make(name)
     obs = np.asarray(env.reset(jax.random.key(0)).obs).copy()
-    obs[-1] = np.nan  # a velocity: no height or angle comparison sees it
-    assert bool(env.termination_fn(jnp.asarray(obs))) is nan_terminates
+    assert not bool(env.termination_fn(jnp.asarray(obs)))
+    for bad in (np.nan, np.inf, -np.inf):
+        obs[-1] = bad  # a velocity: no height or angle comparison sees it
+        assert bool(env.termination_fn(jnp.asarray(obs)))
+
+
+@pytest.mark.parametrize("name", sorted(DIMS))
+def test_non_finite_state_terminates_and_resets_on_every_env(name):
+    """A NaN injected into the physics state: the step that follows is terminal, its next_obs is not
+    finite (what the model must never learn from as a live state), and the slot restarts from a
+    fresh, finite start state."""
+    env = make(name)
+    state = env.reset(jax.random.key(0))
+    bad = state.replace(data=state.data.replace(qvel=state.data.qvel.at[-1].set(jnp.nan)))
+    assert bool(env.terminated(bad.data))
+    nxt = env.step(bad, jnp.zeros(env.spec.act_dim))
+    assert bool(nxt.terminated) and not bool(nxt.truncated) and int(nxt.t) == 0
+    assert not np.isfinite(np.asarray(nxt.next_obs)).all()
+    assert bool(env.termination_fn(nxt.next_obs))
+    assert np.isfinite(np.asarray(nxt.obs)).all() and np.isfinite(np.asarray(nxt.data.qvel)).all()
+    assert not bool(env.termination_fn(nxt.obs))
 
 
 def test_termination_fn_is_batched_over_leading_axes():
@@ -334,10 +351,13 @@ def test_contact_cost_is_mujocos_from_cfrc_ext_and_the_reward_subtracts_it(name)
     """Ant's contact cost 0.5e-3 |clip(cfrc_ext, -1, 1)|^2 and humanoid's impact cost
     min(0.5e-6 |cfrc_ext|^2, 10), from MJX's rne_postconstraint, equal the same formulas on MuJoCo C's
     mj_rnePostConstraint of the same physics state; they are positive once a foot touches the floor,
-    and ant's reward is its forward velocity + 1 - 0.5 |a|^2 minus the cost."""
+    and ant's reward is its forward velocity + 1 - 0.5 |a|^2 minus the cost. On the "fast" model:
+    ``mjx.get_data`` hands MuJoCo C the contacts of Brax's files whole, but not the margin contacts
+    of Gym's; the "gym" model's rewards, costs included, are checked against MuJoCo C's own
+    simulation in test_gym_reference.py."""
     from mujoco import mjx
 
-    env = make(name)
+    env = make(name, model="fast")
     m = env.mj_model
     cost = jax.jit(env.contact_cost if name == "ant" else env.impact_cost)
     state = env.reset(jax.random.key(6))

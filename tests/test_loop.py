@@ -11,7 +11,7 @@ from smoke_runs import smoke_config
 def test_exploration_stores_true_next_obs_and_terminal_flags():
     # the shared smoke run's exploration (SAC: 100 uniform random steps per seed, 2 seeds)
     cfg = smoke_config("sac")
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     ts = loop.Trainer(cfg, env).start()
     assert cfg.loop.init_steps == 100 and cfg.seeds == 2
     for seed in range(cfg.seeds):

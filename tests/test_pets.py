@@ -45,7 +45,7 @@ def test_warm_start_is_the_shifted_solution_and_resets_with_the_episode(pets_run
     """Real steps one by one: within an episode the next warm start ends in the midpoint and carries
     the solution's later steps; after a terminal step it is the midpoint everywhere."""
     cfg, trainer, states, _ = pets_run
-    program = loop.make_train(cfg, envs.make(cfg.env))
+    program = loop.make_train(cfg, envs.from_config(cfg))
     ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])  # seed 0 after a model training
     step = jax.jit(program.steps.plan_step)
     seen_done = seen_mid = False
@@ -103,13 +103,13 @@ def test_planner_buffers_that_do_not_fit_are_refused(monkeypatch):
     monkeypatch.setattr(run.memory, "available", lambda: (2 ** 30, "test memory"))
     lines = []
     with pytest.raises(run.MemoryLimitError, match="planner.population"):
-        run.check_memory(cfg, envs.make(cfg.env), lines.append)
+        run.check_memory(cfg, envs.from_config(cfg), lines.append)
     assert "planner buffers" in lines[0]
 
 
 def test_the_cost_line_names_passes_and_time():
     cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3)
-    line = run.planner_cost(cfg, envs.make(cfg.env))
+    line = run.planner_cost(cfg, envs.from_config(cfg))
     assert "22,575 member forward passes" in line and "per epoch for 3 seed(s)" in line
 
 

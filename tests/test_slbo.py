@@ -47,7 +47,7 @@ def test_a_stage_compiles_once_collects_then_trains(slbo_run):
 
 
 def cfg_obs_dim(cfg):
-    return envs.make(cfg.env).spec.obs_dim
+    return envs.from_config(cfg).spec.obs_dim
 
 
 def test_each_stage_runs_its_model_steps_and_policy_updates(slbo_run):
@@ -128,7 +128,7 @@ def test_presets():
 
 def test_the_cost_line_names_the_stage_and_its_time():
     cfg = config.resolve("inverted_pendulum", "slbo", "cpu", seeds=3)
-    line = run.stage_cost(cfg, envs.make(cfg.env))
+    line = run.stage_cost(cfg, envs.from_config(cfg))
     assert "100,000 virtual steps" in line and "per stage for 3 seed(s)" in line
     flops = slbo.flops_per_stage(cfg.slbo, cfg.trpo, cfg.model, 4, 1)
     # 500 Adam steps x 7 members x 128 windows x 2 steps x (forward + backward) of a 4 x 200 member

@@ -369,7 +369,7 @@ def test_the_nan_guard_names_the_value_and_the_seed():
 
 def test_a_study_that_cannot_fit_is_refused_naming_how_many_values_would(monkeypatch, tmp_path, capsys):
     cfg = smoke_runs.smoke_config("mbpo")  # 2 seeds
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     per_seed = memory.estimate(cfg, env)["total"]
     monkeypatch.setattr(run.memory, "available", lambda: (int(5.5 * per_seed / 0.9), "test memory"))  # 5 members fit
     lines = []

@@ -13,7 +13,7 @@ import difflib
 from typing import Any, Mapping, Sequence
 
 from ampo_jax import adaptation, algorithms, dynamics, planner, sac, slbo, trpo
-from ampo_jax.envs import ENV_NAMES
+from ampo_jax.envs import ENV_NAMES, MODELS as ENV_MODELS
 
 ALGOS = algorithms.NAMES
 # paper: the AMPO paper's settings (for mbpo too: the paper compares both under them; for pets the
@@ -57,6 +57,7 @@ class MBPOConfig:
 @dataclasses.dataclass(frozen=True)
 class Config:
     env: str = "hopper"
+    env_model: str = "gym"  # the env's model files: "gym" (Gym's own, the paper's tasks) or "fast" (Brax's, tuned)
     algo: str = "sac"
     preset: str = "paper"
     seed: int = 0  # seed i of a run is seed + i
@@ -268,6 +269,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, str]:
 
 def validate(cfg: Config) -> None:
     _one_of("env", cfg.env, ENV_NAMES)
+    _one_of("env_model", cfg.env_model, ENV_MODELS)
     _one_of("preset", cfg.preset, PRESETS)
     _one_of("algo", cfg.algo, ALGOS)
     positive = ["seeds", "epochs", "loop.epoch_length", "loop.updates_per_step", "loop.eval_episodes",
@@ -422,6 +424,7 @@ def from_dict(values: Mapping[str, Any]) -> Config:
             kwargs[name] = value
         return cls(**kwargs)
 
-    cfg = build(Config, values, "")
+    # a config written before env_model existed trained on Brax's model files, now the "fast" model
+    cfg = build(Config, {"env_model": "fast", **values}, "")
     validate(cfg)
     return cfg

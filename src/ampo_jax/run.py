@@ -376,7 +376,7 @@ def _train(parts: list[Part], st: Optional[study_lib.Study], *, out_dir: Optiona
             return [[] for _ in parts]
     else:
         rundir.check_out_dir(home, overwrite)
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     mem = check_memory(cfg, env, log, len(seed_devices), len(parts))
     if algorithms.get(cfg.algo).planner:
         log(planner_cost(cfg, env))

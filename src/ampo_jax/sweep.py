@@ -293,7 +293,7 @@ def plan(cells: list[Cell], out_dir: str) -> list[dict]:
     rows = []
     for cell in cells:
         cfg = cell.config
-        env = envs.make(cfg.env)
+        env = envs.from_config(cfg)
         state, done = status(os.path.join(out_dir, cell.name))
         points = max(1, len(cell.points))
         mem = memory.estimate(cfg, env)["total"] * cfg.seeds * points

@@ -161,7 +161,7 @@ def worker(spec: dict) -> dict:
     ``spec['repeats']`` times (epoch index 0: every phase, adaptation included), optionally the
     per-step epoch of the same config (one seed)."""
     cfg = epoch_config(spec["env"], spec["seeds"])
-    env = envs.make(cfg.env)
+    env = envs.from_config(cfg)
     trainer = loop.Trainer(cfg, env)
     t = time.perf_counter()
     ts = harness.ready(trainer.start())

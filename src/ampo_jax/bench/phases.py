@@ -131,7 +131,7 @@ class PhaseBench:
         self.counts = QUICK_COUNTS if quick else FULL_COUNTS
         self.peer_counts = PEER_QUICK if quick else PEER_FULL
         self.cfg = phase_config(env_name)
-        self.env = envs.make(env_name)
+        self.env = envs.from_config(self.cfg)
         self.program = loop.make_train(self.cfg, self.env)
         self.window = algorithms.model_window(self.cfg, 1)
         self.units = units_lib.make_units(self.cfg, self.program, self.window)

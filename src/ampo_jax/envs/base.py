@@ -12,7 +12,9 @@ Conventions (the same for every env):
 - ``terminated`` (the MDP ended: the robot fell) and ``truncated`` (the time limit, ``episode_length``
   steps) are separate flags and never both true;
 - ``termination_fn(next_obs)`` decides termination from observations alone, for model rollouts; it
-  agrees exactly with the env's own ``terminated``, which each env computes from its physics state.
+  agrees exactly with the env's own ``terminated``, which each env computes from its physics state;
+- a non-finite state terminates on every env (a non-finite observation in ``termination_fn``), so a
+  slot whose simulation blew up restarts instead of stepping NaNs for the rest of its episode.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import jax.numpy as jnp
 import mujoco
 from flax import struct
 
+from ampo_jax.envs import contacts
+
 with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" without a GPU
     from mujoco import mjx
 
@@ -40,6 +44,7 @@ class EnvSpec:
     act_dim: int
     episode_length: int
     dt: float  # seconds of simulated time per env step (timestep * n_frames)
+    model: str = "gym"  # which model files and solver: "gym" (Gym's own) or "fast" (Brax's, tuned)
     action_low: float = -1.0
     action_high: float = 1.0
 
@@ -99,8 +104,12 @@ class MjxEnv:
 
     Subclass hooks (all pure functions of ``mjx.Data``):
       ``_obs(data) -> [obs_dim]``, ``_reward(data0, data1, ctrl) -> []``,
-      ``_terminated(data) -> []`` (from the physics state), ``termination_fn(next_obs) -> [...]``
-      (from observations, batched over any leading axes) and ``_start_qpos_qvel(key)``.
+      ``_terminated(data) -> []`` (the task's rule on a finite physics state),
+      ``_terminated_obs(next_obs) -> [...]`` (the same rule on finite observations, batched over any
+      leading axes) and ``_start_qpos_qvel(key)``. Non-finiteness is added here, for every env.
+
+    ``c_contact_frames`` traces the physics with MuJoCo C's plane-capsule contact frames
+    (``envs.contacts``) instead of MJX's.
     """
 
     name: str = ""
@@ -112,9 +121,12 @@ class MjxEnv:
         n_frames: int,
         episode_length: int = 1000,
         solver: Optional[SolverOptions] = None,
+        model: str = "gym",
+        c_contact_frames: bool = False,
     ):
         if solver is not None:
             solver.apply(mj_model)
+        self.c_contact_frames = bool(c_contact_frames)
         self.mj_model = mj_model
         self.sys = mjx.put_model(mj_model)
         self.n_frames = int(n_frames)
@@ -131,6 +143,7 @@ class MjxEnv:
             act_dim=int(mj_model.nu),
             episode_length=self.episode_length,
             dt=self.dt,
+            model=model,
         )
         # Jitted once here so that eager callers get compiled speed and the same argument types
         # (committed-ness included) as jitted callers; under an outer jit/vmap they are inlined.
@@ -150,11 +163,21 @@ class MjxEnv:
     def _terminated(self, data: mjx.Data) -> jax.Array:
         raise NotImplementedError
 
-    def termination_fn(self, next_obs: jax.Array) -> jax.Array:
-        """bool[...]: whether reaching ``next_obs: [..., obs_dim]`` ends the episode."""
+    def _terminated_obs(self, next_obs: jax.Array) -> jax.Array:
         raise NotImplementedError
 
     # ----- shared machinery ---------------------------------------------------------------------
+    def termination_fn(self, next_obs: jax.Array) -> jax.Array:
+        """bool[...]: whether reaching ``next_obs: [..., obs_dim]`` ends the episode: a non-finite
+        entry, or the task's rule."""
+        return jnp.logical_not(jnp.all(jnp.isfinite(next_obs), axis=-1)) | self._terminated_obs(next_obs)
+
+    def terminated(self, data: mjx.Data) -> jax.Array:
+        """bool[]: whether the physics state ``data`` ends the episode: a non-finite position or
+        velocity, or the task's rule."""
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        return jnp.logical_not(finite) | self._terminated(data)
+
     def _noisy_start(self, key: jax.Array, qpos_scale: float, qvel_scale: float,
                      qvel_normal: bool = False) -> tuple[jax.Array, jax.Array]:
         """Gym's start states: qpos0 + U(-qpos_scale, qpos_scale), and qvel = U(-qvel_scale, qvel_scale)
@@ -175,7 +198,8 @@ class MjxEnv:
 
     def _physics_step(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         data = data.replace(ctrl=ctrl)
-        return jax.lax.scan(lambda d, _: (mjx.step(self.sys, d), None), data, None, self.n_frames)[0]
+        with contacts.c_contact_frames() if self.c_contact_frames else contextlib.nullcontext():
+            return jax.lax.scan(lambda d, _: (mjx.step(self.sys, d), None), data, None, self.n_frames)[0]
 
     def action_to_ctrl(self, action: jax.Array) -> jax.Array:
         """Map an action in [-1, 1]^act_dim (clipped) onto the actuators' control ranges."""
@@ -210,7 +234,7 @@ class MjxEnv:
         data1 = self._physics_step(state.data, ctrl)
         next_obs = self._obs(data1)
         reward = self._reward(state.data, data1, ctrl).astype(jnp.float32)
-        terminated = self._terminated(data1)
+        terminated = self.terminated(data1)
         t = state.t + 1
         truncated = jnp.logical_and(t >= self.episode_length, jnp.logical_not(terminated))
         done = jnp.logical_or(terminated, truncated)

@@ -1,21 +1,27 @@
 """The paper's environments: observations, rewards, termination and start states.
 
 Observations, rewards and termination follow the Gym MuJoCo (v2) tasks that MBPO and AMPO use, with
-MBPO's truncated observations for ant (27-d) and humanoid (45-d). Model files are Brax's MJX-ready
-assets (one collision-trimmed MuJoCo XML per robot), except the fixed swimmer, which is ours
-(``assets/fixed_swimmer.xml``). Every env computes ``terminated`` from its physics state in
-``_terminated`` and, separately, from observations in ``termination_fn``; the tests check that the
-two agree on real transitions.
+MBPO's truncated observations for ant (27-d) and humanoid (45-d). Each task can be built from two
+model files (``model=``):
+
+- ``"gym"`` (the default): Gym's own model file (``assets/gym/``, vendored from Gymnasium 1.2.2, the
+  files Gym's v2 tasks ship), with its timestep, integrator, contacts and tendons, MuJoCo C's
+  plane-capsule contact frames (``envs.contacts``) and a Newton solver with the file's iteration
+  count. Humanoid's file asks for PGS, which MJX lacks: it gets Newton with the same 50 iterations.
+- ``"fast"``: Brax's MJX-ready, collision-trimmed model file with a speed-tuned solver
+  (``envs.FAST_SOLVERS``): Euler instead of RK4, feet-only floor contacts, no humanoid tendons.
+
+The fixed swimmer is ours (``assets/fixed_swimmer.xml``) under both names. Every env computes
+``terminated`` from its physics state in ``_terminated`` and, separately, from observations in
+``_terminated_obs``; the tests check that the two agree on real transitions.
 
 Deviations from Gym, all deliberate:
-- heights (``obs[0]`` of hopper and walker2d) are the torso's world z, as in Gym; Brax's XMLs drop
-  the joint ``ref`` that made ``qpos[1]`` the height, so we add the torso's rest height back;
 - ant's contact cost and humanoid's impact cost read ``cfrc_ext`` from MJX's ``rne_postconstraint``
   on the step's final physics state, as MuJoCo 1.50 (mujoco-py 1.50, which MBPO and AMPO pin)
-  computed it in every forward pass; the contact forces are those of Brax's model files, in which
-  only the feet collide with the floor;
+  computed it in every forward pass;
 - humanoid's forward reward uses the centre of mass after the step (Gym reads it one physics
-  sub-step stale).
+  sub-step stale);
+- every env terminates on a non-finite state (Gym v2's hopper and ant already did).
 """
 
 from __future__ import annotations
@@ -32,6 +38,9 @@ from mujoco import mjx
 from ampo_jax.envs.base import MjxEnv, SolverOptions
 
 
+MODELS = ("gym", "fast")
+
+
 def _brax_asset(filename: str) -> str:
     import brax.envs
 
@@ -45,8 +54,8 @@ def _cfrc_ext(sys, data) -> jax.Array:
     return mjx.rne_postconstraint(sys, data).cfrc_ext
 
 
-def _our_asset(filename: str) -> str:
-    return str(importlib.resources.files("ampo_jax.envs") / "assets" / filename)
+def _our_asset(*parts: str) -> str:
+    return str(importlib.resources.files("ampo_jax.envs").joinpath("assets", *parts))
 
 
 def _load(path: str) -> mujoco.MjModel:
@@ -64,22 +73,29 @@ def _load(path: str) -> mujoco.MjModel:
     return model
 
 
-def _all_finite(x: jax.Array) -> jax.Array:
-    return jnp.all(jnp.isfinite(x), axis=-1)
+def model_file(cls: type["_Task"], model: str) -> str:
+    """The path of the model file that ``cls`` is built from under ``model`` ("gym" or "fast")."""
+    if model not in MODELS:
+        raise ValueError(f"unknown env model {model!r}; valid: {', '.join(MODELS)}")
+    if cls.our_asset:
+        return _our_asset(cls.xml)
+    return _our_asset("gym", cls.xml) if model == "gym" else _brax_asset(cls.xml)
 
 
 class _Task(MjxEnv):
-    """An env built from one model file: ``xml`` (a Brax asset, or ours with ``our_asset``) stepped
-    ``frames`` physics steps per env step. ``_setup(model)`` reads model constants before compiling."""
+    """An env built from one model file, ``xml``: Gym's (``assets/gym/``) or Brax's of that name, or
+    ours for both with ``our_asset``; stepped ``frames`` physics steps per env step (Gym's frame
+    skip). ``_setup(model)`` reads model constants before compiling."""
 
     xml = ""
     our_asset = False
     frames = 1
 
-    def __init__(self, solver=None, episode_length=1000):
-        model = _load(_our_asset(self.xml) if self.our_asset else _brax_asset(self.xml))
-        self._setup(model)
-        super().__init__(model, n_frames=self.frames, episode_length=episode_length, solver=solver)
+    def __init__(self, model="gym", solver=None, episode_length=1000):
+        mj_model = _load(model_file(type(self), model))
+        self._setup(mj_model)
+        super().__init__(mj_model, n_frames=self.frames, episode_length=episode_length, solver=solver,
+                         model=model, c_contact_frames=model == "gym")
 
     def _setup(self, model: mujoco.MjModel) -> None:
         pass
@@ -99,7 +115,9 @@ class _PlanarWalker(_Task):
     velocity_clip = 10.0
 
     def _setup(self, model):
-        self._torso_rest_z = float(model.body("torso").pos[2])  # world z of the torso when qpos[1] = 0
+        # world z of the torso = qpos[1] + this: 0 in Gym's files (the rootz joint's ref is the rest
+        # height), the rest height in Brax's (which drop the ref)
+        self._torso_rest_z = float(model.body("torso").pos[2] - model.qpos0[1])
 
     def _start_qpos_qvel(self, key):
         return self._noisy_start(key, self.reset_noise_scale, self.reset_noise_scale)
@@ -127,30 +145,18 @@ class Hopper(_PlanarWalker):
     xml = "hopper.xml"
 
     def _terminated(self, data):
-        qvel = self._observed_qvel(data)
-        state = jnp.concatenate([data.qpos[2:], qvel])
-        healthy = (
-            jnp.all(jnp.isfinite(data.qpos[1:])) & jnp.all(jnp.isfinite(qvel))
-            & jnp.all(jnp.abs(state) < 100.0)
-            & (self._height(data) > 0.7)
-            & (jnp.abs(data.qpos[2]) < 0.2)
-        )
+        state = jnp.concatenate([data.qpos[2:], self._observed_qvel(data)])
+        healthy = jnp.all(jnp.abs(state) < 100.0) & (self._height(data) > 0.7) & (jnp.abs(data.qpos[2]) < 0.2)
         return jnp.logical_not(healthy)
 
-    def termination_fn(self, next_obs):
+    def _terminated_obs(self, next_obs):
         height, angle = next_obs[..., 0], next_obs[..., 1]
-        healthy = (
-            _all_finite(next_obs)
-            & jnp.all(jnp.abs(next_obs[..., 1:]) < 100.0, axis=-1)
-            & (height > 0.7)
-            & (jnp.abs(angle) < 0.2)
-        )
+        healthy = jnp.all(jnp.abs(next_obs[..., 1:]) < 100.0, axis=-1) & (height > 0.7) & (jnp.abs(angle) < 0.2)
         return jnp.logical_not(healthy)
 
 
 class Walker2d(_PlanarWalker):
-    """Walker2d (17-d obs, 6-d action). Gym's rule: healthy iff 0.8 < height < 2 and -1 < pitch < 1
-    (a non-finite height or pitch fails the comparisons and so terminates)."""
+    """Walker2d (17-d obs, 6-d action). Gym's rule: healthy iff 0.8 < height < 2 and -1 < pitch < 1."""
 
     name = "walker2d"
     xml = "walker2d.xml"
@@ -160,7 +166,7 @@ class Walker2d(_PlanarWalker):
         healthy = (height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0)
         return jnp.logical_not(healthy)
 
-    def termination_fn(self, next_obs):
+    def _terminated_obs(self, next_obs):
         height, angle = next_obs[..., 0], next_obs[..., 1]
         healthy = (height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0)
         return jnp.logical_not(healthy)
@@ -168,7 +174,7 @@ class Walker2d(_PlanarWalker):
 
 class HalfCheetah(_Task):
     """HalfCheetah (17-d obs, 6-d action): obs = [qpos[1:], qvel]; reward = forward velocity -
-    0.1 |ctrl|^2; never terminates."""
+    0.1 |ctrl|^2; terminates only on a non-finite state."""
 
     name = "halfcheetah"
 
@@ -188,7 +194,7 @@ class HalfCheetah(_Task):
     def _terminated(self, data):
         return jnp.zeros((), bool)
 
-    def termination_fn(self, next_obs):
+    def _terminated_obs(self, next_obs):
         return jnp.zeros(next_obs.shape[:-1], bool)
 
 
@@ -217,12 +223,11 @@ class Ant(_Task):
 
     def _terminated(self, data):
         z = data.qpos[2]
-        finite = jnp.all(jnp.isfinite(data.qpos[2:])) & jnp.all(jnp.isfinite(data.qvel))
-        return jnp.logical_not(finite & (z >= 0.2) & (z <= 1.0))
+        return jnp.logical_not((z >= 0.2) & (z <= 1.0))
 
-    def termination_fn(self, next_obs):
+    def _terminated_obs(self, next_obs):
         z = next_obs[..., 0]
-        return jnp.logical_not(_all_finite(next_obs) & (z >= 0.2) & (z <= 1.0))
+        return jnp.logical_not((z >= 0.2) & (z <= 1.0))
 
 
 class Humanoid(_Task):
@@ -256,7 +261,7 @@ class Humanoid(_Task):
         z = data.qpos[2]
         return (z < 1.0) | (z > 2.0)
 
-    def termination_fn(self, next_obs):
+    def _terminated_obs(self, next_obs):
         z = next_obs[..., 0]
         return (z < 1.0) | (z > 2.0)
 
@@ -280,18 +285,17 @@ class InvertedPendulum(_Task):
         return jnp.ones((), jnp.float32)
 
     def _terminated(self, data):
-        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-        return jnp.logical_not(finite & (jnp.abs(data.qpos[1]) <= 0.2))
+        return jnp.abs(data.qpos[1]) > 0.2
 
-    def termination_fn(self, next_obs):
-        return jnp.logical_not(_all_finite(next_obs) & (jnp.abs(next_obs[..., 1]) <= 0.2))
+    def _terminated_obs(self, next_obs):
+        return jnp.abs(next_obs[..., 1]) > 0.2
 
 
 class FixedSwimmer(_Task):
     """The fixed swimmer of the MBBL benchmark (see ``assets/fixed_swimmer.xml``): three unit capsules
     in a viscous medium, root hinge at the middle of the chain, two actuated hinges.
     obs = [qpos[2:] (3 hinge angles), qvel (5)]; reward = x-velocity of the front tip site over the
-    step - 1e-4 |ctrl|^2; never terminates."""
+    step - 1e-4 |ctrl|^2; terminates only on a non-finite state."""
 
     name = "swimmer"
     ctrl_cost_weight = 1e-4
@@ -319,11 +323,11 @@ class FixedSwimmer(_Task):
     def _terminated(self, data):
         return jnp.zeros((), bool)
 
-    def termination_fn(self, next_obs):
+    def _terminated_obs(self, next_obs):
         return jnp.zeros(next_obs.shape[:-1], bool)
 
 
 __all__ = [
     "Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid", "InvertedPendulum", "FixedSwimmer",
-    "SolverOptions",
+    "SolverOptions", "MODELS", "model_file",
 ]

@@ -1,0 +1,84 @@
+"""The default ("gym") envs against Gymnasium's MuJoCo tasks on MuJoCo C (``ampo_jax.envs.reference``): the
+same model, and from 5 start states under the same random actions the same observations, rewards
+and termination steps."""
+
+import functools
+
+import mujoco
+import numpy as np
+import pytest
+
+from ampo_jax import envs
+from ampo_jax.envs import reference
+
+
+# Bounds of the side-by-side runs (max |ours - MuJoCo C| over the observation and the 5 starts).
+OBS_TOL_1, OBS_TOL_10, REWARD_TOL = 1e-4, 1e-2, 1e-4
+# Measured exceptions (docs/environments.md, "Against MuJoCo C"). Humanoid: Gym's file asks for
+# PGS, MJX has only Newton, and the two solvers' residuals part the runs. Halfcheetah: its model
+# matches MuJoCo C to 2e-11 over 10 steps when MJX runs in float64, but in float32 its contact-rich
+# gait amplifies rounding to 1.1e-2 by step 10 on one of the 5 starts.
+OBS_TOL_10_MEASURED = {"humanoid": 1e-3, "halfcheetah": 2e-2}
+STEPS = 100
+
+
+@functools.lru_cache(maxsize=None)
+def trajectories(name):
+    return reference.compare(name, STEPS)
+
+
+@pytest.mark.parametrize("name", sorted(reference.GYMNASIUM_IDS))
+def test_gym_model_is_gymnasiums_model(name):
+    """Compiled from the same file: the same masses, geometry, contacts, joints, actuators, tendons,
+    timestep, integrator and frame skip; only the solver differs (Newton with 10 line-search
+    iterations, and humanoid's PGS replaced by Newton)."""
+    env = envs.make(name)
+    ref = reference.Reference(name, env)
+    ours, theirs = env.mj_model, ref.model
+    assert env.n_frames == ref.frame_skip
+    assert ours.opt.timestep == theirs.opt.timestep and ours.opt.integrator == theirs.opt.integrator
+    assert ours.opt.iterations == theirs.opt.iterations and ours.opt.cone == theirs.opt.cone
+    assert ours.opt.solver == int(mujoco.mjtSolver.mjSOL_NEWTON) and ours.opt.ls_iterations == 10
+    for field in ("body_mass", "body_inertia", "body_pos", "geom_size", "geom_friction", "geom_contype",
+                  "geom_conaffinity", "geom_condim", "geom_margin", "geom_solref", "geom_solimp",
+                  "jnt_range", "dof_damping", "dof_armature", "actuator_gear", "actuator_ctrlrange",
+                  "qpos0", "tendon_stiffness", "tendon_damping"):
+        np.testing.assert_allclose(getattr(ours, field), getattr(theirs, field), rtol=1e-12, err_msg=field)
+    assert (ours.ntendon, ours.ngeom, ours.nbody) == (theirs.ntendon, theirs.ngeom, theirs.nbody)
+
+
+@pytest.mark.parametrize("name", sorted(envs.ENV_NAMES))
+def test_gym_env_matches_mujoco_c_step_by_step(name):
+    """Observations within 1e-4 after 1 step and 1e-2 after 10 (the measured bound where stated),
+    rewards within 1e-4 over the first 10 steps, and the same first termination step in every episode
+    that terminates within 100 steps in either simulator."""
+    traj = trajectories(name)
+    err = traj.obs_error()
+    assert np.nanmax(err[0]) < OBS_TOL_1, f"step 1: {np.nanmax(err[0]):.2e}"
+    alive_at_10 = ~np.isnan(err[9])
+    if alive_at_10.any():
+        bound = OBS_TOL_10_MEASURED.get(name, OBS_TOL_10)
+        assert np.nanmax(err[9]) < bound, f"step 10: {np.nanmax(err[9]):.2e}"
+    reward_err = np.abs(traj.reward[:10] - traj.ref_reward[:10])
+    assert np.nanmax(reward_err) < REWARD_TOL, f"rewards: {np.nanmax(reward_err):.2e}"
+    assert traj.first_termination(ours=True) == traj.first_termination(ours=False)
+    if name in ("hopper", "walker2d", "inverted_pendulum", "humanoid"):
+        assert any(t is not None for t in traj.first_termination()), "random actions must end some episodes"
+    else:
+        assert not traj.terminated.any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(envs.ENV_NAMES))
+def test_gym_env_first_divergence_over_1000_steps(name, capsys):
+    """1,000 steps of random actions from the 5 starts (each until its first termination): reports the
+    first step at which each run's observations part from MuJoCo C's by more than 1e-2; none before
+    step 10 (the default test's bound) except where that bound is a measured exception."""
+    traj = reference.compare(name, 1000)
+    first = traj.first_divergence(1e-2)
+    ends = traj.first_termination()
+    with capsys.disabled():
+        print(f"\n{name}: first divergence > 1e-2 at step {first} (None: never); "
+              f"terminated at {ends}; max |obs error| step 1 {np.nanmax(traj.obs_error()[0]):.1e}")
+    if name not in OBS_TOL_10_MEASURED:
+        assert all(f is None or f >= 10 for f in first)
