@@ -39,7 +39,7 @@ run: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/ampo bench --out runs/bench --overwrite
 
-# Every env built, stepped with random actions and timed at batch 1 and 128 (the env table of docs/environments.md).
+# Every env built under both models (gym, fast), stepped with random actions and timed at batch 1 and 128 (docs/environments.md, "Speed").
 env-speed: $(STAMP)
 	$(BIN)/python experiments/env_speed.py --out runs/env_speed
 

@@ -14,11 +14,8 @@ from ampo_jax.envs import reference
 
 # Bounds of the side-by-side runs (max |ours - MuJoCo C| over the observation and the 5 starts).
 OBS_TOL_1, OBS_TOL_10, REWARD_TOL = 1e-4, 1e-2, 1e-4
-# Measured exceptions (docs/environments.md, "Against MuJoCo C"). Humanoid: Gym's file asks for
-# PGS, MJX has only Newton, and the two solvers' residuals part the runs. Halfcheetah: its model
-# matches MuJoCo C to 2e-11 over 10 steps when MJX runs in float64, but in float32 its contact-rich
-# gait amplifies rounding to 1.1e-2 by step 10 on one of the 5 starts.
-OBS_TOL_10_MEASURED = {"humanoid": 1e-3, "halfcheetah": 2e-2}
+# Humanoid, whose file asks for PGS where MJX has only Newton, stays within the 10-step bound too
+# (1.1e-4 measured); the slow test reports where each env's runs part.
 STEPS = 100
 
 
@@ -49,20 +46,26 @@ def test_gym_model_is_gymnasiums_model(name):
 
 @pytest.mark.parametrize("name", sorted(envs.ENV_NAMES))
 def test_gym_env_matches_mujoco_c_step_by_step(name):
-    """Observations within 1e-4 after 1 step and 1e-2 after 10 (the measured bound where stated),
+    """Observations within 1e-4 after 1 step and 1e-2 up to step 10,
     rewards within 1e-4 over the first 10 steps, and the same first termination step in every episode
-    that terminates within 100 steps in either simulator."""
+    that terminates within 100 steps in either simulator while the two runs still agree (obs within
+    1e-2). Where float32 rounding has already parted the runs (ant, from step 20 on one start; the
+    same model in float64 matches MuJoCo C to 1e-14 over all 100 steps) the later steps are chaotic
+    and only counted: at most one such episode."""
     traj = trajectories(name)
     err = traj.obs_error()
     assert np.nanmax(err[0]) < OBS_TOL_1, f"step 1: {np.nanmax(err[0]):.2e}"
-    alive_at_10 = ~np.isnan(err[9])
-    if alive_at_10.any():
-        bound = OBS_TOL_10_MEASURED.get(name, OBS_TOL_10)
-        assert np.nanmax(err[9]) < bound, f"step 10: {np.nanmax(err[9]):.2e}"
+    # steps 1-10 (inverted_pendulum's random-action episodes end within 2-7 steps)
+    assert np.nanmax(err[:10]) < OBS_TOL_10, f"steps 1-10: {np.nanmax(err[:10]):.2e}"
     reward_err = np.abs(traj.reward[:10] - traj.ref_reward[:10])
     assert np.nanmax(reward_err) < REWARD_TOL, f"rewards: {np.nanmax(reward_err):.2e}"
-    assert traj.first_termination(ours=True) == traj.first_termination(ours=False)
-    if name in ("hopper", "walker2d", "inverted_pendulum", "humanoid"):
+    ours, theirs, parted = traj.first_termination(True), traj.first_termination(False), traj.first_divergence(1e-2)
+    comparable = [p is None or (t is not None and t <= p) or (r is not None and r <= p)
+                  for t, r, p in zip(ours, theirs, parted)]
+    chaotic = [i for i, ok in enumerate(comparable) if not ok and ours[i] != theirs[i]]
+    assert len(chaotic) <= 1, f"terminations after the runs parted: ours {ours}, MuJoCo C {theirs}, parted {parted}"
+    assert [t for t, ok in zip(ours, comparable) if ok] == [r for r, ok in zip(theirs, comparable) if ok]
+    if name in ("hopper", "walker2d", "inverted_pendulum", "humanoid", "ant"):
         assert any(t is not None for t in traj.first_termination()), "random actions must end some episodes"
     else:
         assert not traj.terminated.any()
@@ -73,12 +76,11 @@ def test_gym_env_matches_mujoco_c_step_by_step(name):
 def test_gym_env_first_divergence_over_1000_steps(name, capsys):
     """1,000 steps of random actions from the 5 starts (each until its first termination): reports the
     first step at which each run's observations part from MuJoCo C's by more than 1e-2; none before
-    step 10 (the default test's bound) except where that bound is a measured exception."""
+    step 10 (the default test's bound)."""
     traj = reference.compare(name, 1000)
     first = traj.first_divergence(1e-2)
     ends = traj.first_termination()
     with capsys.disabled():
         print(f"\n{name}: first divergence > 1e-2 at step {first} (None: never); "
               f"terminated at {ends}; max |obs error| step 1 {np.nanmax(traj.obs_error()[0]):.1e}")
-    if name not in OBS_TOL_10_MEASURED:
-        assert all(f is None or f >= 10 for f in first)
+    assert all(f is None or f >= 10 for f in first)
