@@ -26,7 +26,7 @@ from ampo_jax.envs import reference
 
 
 def measure(name: str, model: str, steps: int) -> dict:
-    traj = reference.compare(name, steps, envs.make(name, model=model))
+    traj = reference.compare(name, steps, envs.make(name, model=model, episode_length=max(steps, 1000)))
     err = traj.obs_error()
     reward_err = np.abs(traj.reward[:10] - traj.ref_reward[:10])
     ours, theirs = traj.first_termination(True), traj.first_termination(False)

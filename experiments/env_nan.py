@@ -43,7 +43,7 @@ def count_non_finite(env, slots: int, steps: int, seed: int = 0) -> dict:
     return {
         "env": env.spec.name, "model": env.spec.model, "slots": slots, "steps": steps,
         "non_finite_steps": int(bad.sum()), "slots_ever_non_finite": int(bad.any(axis=0).sum()),
-        "first_non_finite_step": int(steps_bad[0]) + 1 if steps_bad.size else None,
+        "first_non_finite_step": int(steps_bad[0]) if steps_bad.size else None,  # 0-based
         "terminal_steps": int(term.sum()), "truncated_steps": int(trunc.sum()),
         "acted_on_obs_all_finite": bool(obs_ok.all()), "seconds_with_compile": round(seconds, 1),
     }

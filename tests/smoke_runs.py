@@ -27,6 +27,12 @@ def smoke_config(algo: str, overrides: dict | None = None, **top) -> config.Conf
     return config.resolve(ENV, algo, PRESET, overrides, **{"seeds": SEEDS, "epochs": EPOCHS, **top})
 
 
+# The sharding tests' config: the AMPO smoke run on the "fast" env model, where their rounding
+# bounds were measured (tests/test_devices.py); seeds sharded over devices change XLA's fusions, and
+# training amplifies that rounding differently on each env model.
+SHARDED_OVERRIDES = {"env_model": "fast"}
+
+
 def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
     """The first ``epochs`` epochs of ``algo``'s shared smoke run, driven one at a time: the config,
     the trainer, the state (host copy) before each epoch and after the last, and each epoch's metrics

@@ -4,8 +4,9 @@ same 2 cores.
 
 Sharded and unsharded runs agree to float rounding only, not bit for bit: each device's block of
 seeds is compiled as a program of its own, which XLA fuses differently, and training amplifies the
-rounding from epoch to epoch (the shared 4-epoch AMPO smoke run: losses within 1e-3 after the first
-epoch and within 5% after the fourth, eval returns within 10%)."""
+rounding from epoch to epoch (the 4-epoch AMPO smoke run on the "fast" env model: losses within
+1e-3 after the first epoch and within 5% after the fourth, eval returns within 10%; on the "gym"
+model one SAC critic loss of 8 was seen 9.5% off at epoch 2)."""
 
 import csv
 import json
@@ -20,7 +21,7 @@ from ampo_jax import cli, run
 import smoke_runs
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
-CFG = smoke_runs.smoke_config("ampo")
+CFG = smoke_runs.smoke_config("ampo", smoke_runs.SHARDED_OVERRIDES)
 LOSSES = ("sac_q_loss", "sac_actor_loss", "sac_entropy", "model_train_loss", "model_val_loss")
 
 

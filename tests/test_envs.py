@@ -180,25 +180,29 @@ def test_auto_reset_draws_a_fresh_start_state_each_episode():
 
 # --- termination boundaries: strict or not, both code paths must agree ----------------------------
 
-# env -> (qpos index of the checked quantity, boundary values in qpos units, obs index)
+# env -> (qpos index of the checked quantity, boundary values, obs index); hopper's and walker2d's
+# heights are qpos[1] + the model's rest-height offset (0 for Gym's files, 1.25 for Brax's)
 BOUNDARIES = {
-    "hopper": [(1, [0.7 - 1.25], 0), (2, [-0.2, 0.2], 1)],
-    "walker2d": [(1, [0.8 - 1.25, 2.0 - 1.25], 0), (2, [-1.0, 1.0], 1)],
+    "hopper": [(1, [0.7], 0), (2, [-0.2, 0.2], 1)],
+    "walker2d": [(1, [0.8, 2.0], 0), (2, [-1.0, 1.0], 1)],
     "ant": [(2, [0.2, 1.0], 0)],
     "humanoid": [(2, [1.0, 2.0], 0)],
     "inverted_pendulum": [(1, [-0.2, 0.2], 1)],
 }
 
 
+@pytest.mark.parametrize("model", envs.MODELS)
 @pytest.mark.parametrize("name", sorted(BOUNDARIES))
-def test_termination_paths_agree_at_the_boundaries(name):
+def test_termination_paths_agree_at_the_boundaries(name, model):
     """Sweep each terminating quantity across its boundary in float32 ulps: the physics-state rule and
     ``termination_fn`` on the resulting observation must give the same verdict at every value."""
-    env = make(name)
+    env = make(name, model=model)
     base = env.reset(jax.random.key(0)).data
     values, indices = [], []
     for qpos_index, bounds, _ in BOUNDARIES[name]:
         for b in bounds:
+            if name in ("hopper", "walker2d") and qpos_index == 1:
+                b = b - env._torso_rest_z
             b32 = np.float32(b)
             ulps = np.arange(-4, 5)
             sweep = b32 + ulps * np.spacing(b32)

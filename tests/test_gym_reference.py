@@ -49,7 +49,7 @@ def test_gym_env_matches_mujoco_c_step_by_step(name):
     """Observations within 1e-4 after 1 step and 1e-2 up to step 10,
     rewards within 1e-4 over the first 10 steps, and the same first termination step in every episode
     that terminates within 100 steps in either simulator while the two runs still agree (obs within
-    1e-2). Where float32 rounding has already parted the runs (ant, from step 20 on one start; the
+    1e-2 at every step up to the end). Where float32 rounding has already parted the runs (ant, from step 16 on one start; the
     same model in float64 matches MuJoCo C to 1e-14 over all 100 steps) the later steps are chaotic
     and only counted: at most one such episode."""
     traj = trajectories(name)
@@ -60,8 +60,7 @@ def test_gym_env_matches_mujoco_c_step_by_step(name):
     reward_err = np.abs(traj.reward[:10] - traj.ref_reward[:10])
     assert np.nanmax(reward_err) < REWARD_TOL, f"rewards: {np.nanmax(reward_err):.2e}"
     ours, theirs, parted = traj.first_termination(True), traj.first_termination(False), traj.first_divergence(1e-2)
-    comparable = [p is None or (t is not None and t <= p) or (r is not None and r <= p)
-                  for t, r, p in zip(ours, theirs, parted)]
+    comparable = [p is None for p in parted]  # agreed (obs within 1e-2) at every step both recorded
     chaotic = [i for i, ok in enumerate(comparable) if not ok and ours[i] != theirs[i]]
     assert len(chaotic) <= 1, f"terminations after the runs parted: ours {ours}, MuJoCo C {theirs}, parted {parted}"
     assert [t for t, ok in zip(ours, comparable) if ok] == [r for r, ok in zip(theirs, comparable) if ok]

@@ -339,16 +339,18 @@ def _finite(x):
     return torch.isfinite(x).all(-1)
 
 
-# The envs' termination functions on predicted next observations (envs/tasks.py, termination_fn).
-TERMINATIONS = dict(
-    hopper=lambda o: ~(_finite(o) & (o[..., 1:].abs() < 100.0).all(-1) & (o[..., 0] > 0.7) & (o[..., 1].abs() < 0.2)),
+# The envs' termination functions on predicted next observations (envs/tasks.py, _terminated_obs),
+# each also true for a non-finite observation (envs/base.py, termination_fn).
+_TASK_TERMINATIONS = dict(
+    hopper=lambda o: ~((o[..., 1:].abs() < 100.0).all(-1) & (o[..., 0] > 0.7) & (o[..., 1].abs() < 0.2)),
     walker2d=lambda o: ~_healthy_walker(o, 0.8, 2.0, 1.0),
-    ant=lambda o: ~(_finite(o) & (o[..., 0] >= 0.2) & (o[..., 0] <= 1.0)),
+    ant=lambda o: ~((o[..., 0] >= 0.2) & (o[..., 0] <= 1.0)),
     humanoid=lambda o: (o[..., 0] < 1.0) | (o[..., 0] > 2.0),
-    inverted_pendulum=lambda o: ~(_finite(o) & (o[..., 1].abs() <= 0.2)),
+    inverted_pendulum=lambda o: o[..., 1].abs() > 0.2,
     halfcheetah=lambda o: torch.zeros(o.shape[:-1], dtype=torch.bool),
     swimmer=lambda o: torch.zeros(o.shape[:-1], dtype=torch.bool),
 )
+TERMINATIONS = {name: (lambda o, rule=rule: ~_finite(o) | rule(o)) for name, rule in _TASK_TERMINATIONS.items()}
 
 
 def elite_params(params: dict, elites) -> dict:

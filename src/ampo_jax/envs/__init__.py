@@ -23,10 +23,10 @@ from ampo_jax.envs.tasks import MODELS
 # (strictly convex) constraint problem.
 GYM_SOLVER = SolverOptions(solver="newton", ls_iterations=10)
 
-# The "fast" model's solver settings, for CPU speed: one Newton iteration with 4 line-search iterations instead of the
-# model files' 4-8 iterations and 50 line-search iterations (3-12x more steps/s at batch 128).
-# Whether to keep the Euler integrator's implicit damping was measured per env (docs/environments.md, "Solver
-# tuning"): turning it off changed s' - s by 4-12% (median) on inverted_pendulum, halfcheetah and
+# The "fast" model's solver settings, for CPU speed: one Newton iteration with 4 line-search
+# iterations instead of Brax's files' 4-8 iterations and 50 line-search iterations (3-12x more
+# steps/s at batch 128). Whether to keep the Euler integrator's implicit damping was measured per
+# env (docs/environments.md, "The fast model's solver tuning"): turning it off changed s' - s by 4-12% (median) on inverted_pendulum, halfcheetah and
 # humanoid, but kept ant and walker2d closer to the model file's dynamics (ant's random-policy
 # termination rate is 4x off with it on). The swimmer integrates with RK4, where the flag has no effect.
 TUNED = SolverOptions(solver="newton", iterations=1, ls_iterations=4)

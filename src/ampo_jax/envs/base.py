@@ -14,7 +14,11 @@ Conventions (the same for every env):
 - ``termination_fn(next_obs)`` decides termination from observations alone, for model rollouts; it
   agrees exactly with the env's own ``terminated``, which each env computes from its physics state;
 - a non-finite state terminates on every env (a non-finite observation in ``termination_fn``), so a
-  slot whose simulation blew up restarts instead of stepping NaNs for the rest of its episode.
+  slot whose simulation blew up restarts instead of stepping NaNs for the rest of its episode (the
+  terminal transition itself is non-finite: a training loop that stores it is stopped by its NaN
+  guard). A state can be non-finite where its observation is not (an infinite velocity that the
+  observation clips, or the unobserved x position): the env terminates there, ``termination_fn``
+  on that observation does not.
 """
 
 from __future__ import annotations
@@ -126,6 +130,9 @@ class MjxEnv:
     ):
         if solver is not None:
             solver.apply(mj_model)
+        if mj_model.opt.solver == mujoco.mjtSolver.mjSOL_PGS:
+            raise ValueError(f"{self.name}: MJX has no PGS solver, which this model file asks for; "
+                             "give solver=SolverOptions(solver='newton') (or 'cg')")
         self.c_contact_frames = bool(c_contact_frames)
         self.mj_model = mj_model
         self.sys = mjx.put_model(mj_model)

@@ -34,10 +34,8 @@ def plane_capsule(plane, cap):
     normal = the plane's z axis, first tangent = the capsule axis projected onto the plane."""
     normal, axis = plane.mat[:, 2], cap.mat[:, 2]
     tangent, length = mjx_math.normalize_with_norm(axis - normal * jnp.dot(normal, axis))
-    # degenerate (capsule along the normal): MuJoCo's default tangent, y unless the normal is near y
-    fallback = jnp.where(jnp.abs(normal[1]) < 0.5, jnp.array([0.0, 1.0, 0.0]), jnp.array([0.0, 0.0, 1.0]))
-    fallback = mjx_math.normalize(fallback - normal * jnp.dot(normal, fallback))
-    tangent = jnp.where(length < MJ_MINVAL, fallback, tangent)
+    # degenerate (capsule along the normal): mju_normalize3's fallback, the x axis
+    tangent = jnp.where(length < MJ_MINVAL, jnp.array([1.0, 0.0, 0.0]), tangent)
     frame = jnp.stack([normal, tangent, jnp.cross(normal, tangent)])[None]  # [1, 3, 3]
     segment = axis * cap.size[1]
     contacts = []

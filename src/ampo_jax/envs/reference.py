@@ -14,8 +14,8 @@ Gymnasium's MuJoCo C state, because Gymnasium's differs from Gym v2's:
 
 - ant's reward: Gymnasium v4 drops the contact cost (``use_contact_forces=False``); Gym v2 on
   mujoco-py 1.50 subtracted it, as our env does;
-- humanoid's reward: Gymnasium v4 reads ``cfrc_ext`` without computing it (zero) and the centre of
-  mass one physics sub-step stale;
+- humanoid's reward: Gymnasium v4's has no impact cost on ``cfrc_ext`` (Gym v2's on mujoco-py 1.50
+  had one, as ours does) and reads the centre of mass one physics sub-step stale;
 - humanoid's termination: Gymnasium v4 is healthy for 1 < z < 2, Gym v2 terminated for z < 1 or
   z > 2 (they differ at the two boundary values only).
 
@@ -141,18 +141,22 @@ class Trajectories:
     ref_reward: np.ndarray
     terminated: np.ndarray  # bool
     ref_terminated: np.ndarray  # bool
+    recorded: np.ndarray  # bool: the steps both simulators took in each episode
 
     def first_termination(self, ours: bool = True) -> list:
         flags = self.terminated if ours else self.ref_terminated
         return [int(np.argmax(flags[:, i])) if flags[:, i].any() else None for i in range(flags.shape[1])]
 
     def obs_error(self) -> np.ndarray:
-        """max |ours - theirs| over the observation, [n_steps, START_KEYS] (NaN after the end)."""
+        """max |ours - theirs| over the observation, [n_steps, START_KEYS]: NaN after the end, inf
+        where a recorded step's observations are not finite in one simulator or both."""
         with np.errstate(invalid="ignore"):
-            return np.max(np.abs(self.obs - self.ref_obs), axis=-1)
+            err = np.max(np.abs(self.obs - self.ref_obs), axis=-1)
+        return np.where(self.recorded, np.where(np.isnan(err), np.inf, err), np.nan)
 
     def first_divergence(self, tol: float = 1e-2) -> list:
-        """The first step (0-based) where the observations differ by more than ``tol``, per start."""
+        """The first step (0-based) where the observations differ by more than ``tol`` (or one is not
+        finite), per start; None where they never do."""
         err = np.nan_to_num(self.obs_error(), nan=-1.0)
         return [int(np.argmax(err[:, i] > tol)) if (err[:, i] > tol).any() else None for i in range(err.shape[1])]
 
@@ -171,7 +175,10 @@ def compare(name: str, n_steps: int, env: MjxEnv | None = None, action_seed: int
     if env is None:
         from ampo_jax import envs
 
-        env = envs.make(name)
+        env = envs.make(name, episode_length=max(n_steps, 1000))
+    if n_steps > env.episode_length:
+        raise ValueError(f"n_steps={n_steps} exceeds the env's episode_length={env.episode_length}: our env "
+                         "would truncate and reset where MuJoCo C goes on; build it with a longer one")
     spec = env.spec
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), START_KEYS))
     refs = [Reference(name, env) for _ in range(START_KEYS)]
@@ -182,13 +189,15 @@ def compare(name: str, n_steps: int, env: MjxEnv | None = None, action_seed: int
     actions = np.random.default_rng(action_seed).uniform(-1, 1, (n_steps, START_KEYS, spec.act_dim)).astype(np.float32)
     shape = (n_steps, START_KEYS)
     out = Trajectories(np.full(shape + (spec.obs_dim,), np.nan), np.full(shape + (spec.obs_dim,), np.nan),
-                       np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool))
+                       np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool),
+                       np.zeros(shape, bool))
     alive = np.ones(START_KEYS, bool)
     step = batched_step(env)
     for t in range(n_steps):
         ctrl = np.asarray(jax.vmap(env.action_to_ctrl)(jnp.asarray(actions[t])), np.float64)
         states = step(states, jnp.asarray(actions[t]))
         obs, reward, term = (np.asarray(x) for x in (states.next_obs, states.reward, states.terminated))
+        out.recorded[t] = alive
         for i in np.nonzero(alive)[0]:
             out.obs[t, i], out.reward[t, i], out.terminated[t, i] = obs[i], reward[i], term[i]
             out.ref_obs[t, i], out.ref_reward[t, i], out.ref_terminated[t, i] = refs[i].step(ctrl[i])

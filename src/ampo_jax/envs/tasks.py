@@ -9,7 +9,7 @@ model files (``model=``):
   plane-capsule contact frames (``envs.contacts``) and a Newton solver with the file's iteration
   count. Humanoid's file asks for PGS, which MJX lacks: it gets Newton with the same 50 iterations.
 - ``"fast"``: Brax's MJX-ready, collision-trimmed model file with a speed-tuned solver
-  (``envs.FAST_SOLVERS``): Euler instead of RK4, feet-only floor contacts, no humanoid tendons.
+  (``envs.default_solver(name, "fast")``): Euler instead of RK4, feet-only floor contacts, no humanoid tendons.
 
 The fixed swimmer is ours (``assets/fixed_swimmer.xml``) under both names. Every env computes
 ``terminated`` from its physics state in ``_terminated`` and, separately, from observations in
@@ -21,7 +21,8 @@ Deviations from Gym, all deliberate:
   computed it in every forward pass;
 - humanoid's forward reward uses the centre of mass after the step (Gym reads it one physics
   sub-step stale);
-- every env terminates on a non-finite state (Gym v2's hopper and ant already did).
+- every env terminates on a non-finite state (Gym v2's hopper, ant and inverted_pendulum
+  already did).
 """
 
 from __future__ import annotations
