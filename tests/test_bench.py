@@ -255,7 +255,7 @@ def test_reference_file_is_light_and_dated():
     for name, table in data.items():
         assert table["date"] and table["machine"] and table["source"], name
     sweep = data["sweep_estimate"]
-    assert set(sweep["env_steps_per_s"]) == set(envs.ENV_NAMES)
+    assert set(sweep["env_steps_per_s"]) == set(sweep["gym_env_steps_per_s"]) == set(envs.ENV_NAMES)
     assert all(sweep[k] > 0 for k in ("sac_gflops", "model_gflops", "adapt_iter_s_hopper", "compile_s"))
     assert data["pytorch_mbpo_hopper"]["seconds_per_1000_steps"] == 181.5
     with pytest.raises(KeyError, match="sections"):

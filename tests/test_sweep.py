@@ -120,6 +120,9 @@ def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys):
 
 def test_estimate_scales_with_seeds_and_epochs():
     _, cells = sweep.load(os.path.join(os.path.dirname(__file__), "..", "experiments", "main.toml"))
+    gym_sac = next(c.config for c in cells if c.name == "hopper-sac")
+    # the bounds below were set on the "fast" env model's rates, where env steps are a small part
+    cells = [dataclasses.replace(c, config=dataclasses.replace(c.config, env_model="fast")) for c in cells]
     hopper = next(c.config for c in cells if c.name == "hopper-mbpo")
     compile_s = reference.section("sweep_estimate")["compile_s"]
     one = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=1), 11, 3, 10) - compile_s
@@ -129,6 +132,12 @@ def test_estimate_scales_with_seeds_and_epochs():
     sac_s = sweep.estimate_seconds(dataclasses.replace(sac_cell, seeds=1), 11, 3, 10) - compile_s
     # 10 epochs of 1000 SAC updates at the measured 91 updates/s, plus env steps and evaluation
     assert 10 * 1000 / 91 * 0.8 < sac_s < 10 * 1000 / 91 * 1.4
+    # the "gym" model differs by its env steps alone: the epoch's real steps and its evaluation's
+    rates, lc = reference.section("sweep_estimate"), gym_sac.loop
+    gym_s = sweep.estimate_seconds(dataclasses.replace(gym_sac, seeds=1), 11, 3, 10) - compile_s
+    env_steps = 10 * (lc.epoch_length + lc.eval_max_steps * lc.eval_episodes ** 0.5)
+    assert gym_s - sac_s == pytest.approx(env_steps * (1 / rates["gym_env_steps_per_s"]["hopper"]
+                                                       - 1 / rates["env_steps_per_s"]["hopper"]))
     assert one > 20 * sac_s  # G3 = 20 and the model on top
     pets = next(c.config for c in cells if c.name == "hopper-pets")
     pets_s = sweep.estimate_seconds(dataclasses.replace(pets, seeds=1), 11, 3, 1) - compile_s
@@ -138,7 +147,6 @@ def test_estimate_scales_with_seeds_and_epochs():
     slbo_cell = next(c.config for c in cells if c.name == "hopper-slbo")
     slbo_s = sweep.estimate_seconds(dataclasses.replace(slbo_cell, seeds=1), 11, 3, 1) - compile_s
     # a stage: 10,000 real steps, then its model steps, virtual rollouts and TRPO updates by their FLOPs
-    rates = reference.section("sweep_estimate")
     f = slbo.flops_per_stage(slbo_cell.slbo, slbo_cell.trpo, slbo_cell.model, 11, 3)
     learning_s = (f["model"] + f["rollouts"]) / (rates["model_gflops"] * 1e9) + f["trpo"] / (rates["sac_gflops"] * 1e9)
     assert learning_s + 10_000 / rates["env_steps_per_s"]["hopper"] < slbo_s < learning_s * 1.05

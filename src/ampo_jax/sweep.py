@@ -241,7 +241,7 @@ def estimate_seconds(cfg: config_lib.Config, obs_dim: int, act_dim: int, epochs:
     at 30 passes (hopper's measured 16-92, capped by model.max_passes). ``points``: a vmapped study's
     values, each costing as much as a cell of its own but for the one compile they share."""
     rates = reference.section("sweep_estimate")
-    env_rate = rates["env_steps_per_s"][cfg.env]
+    env_rate = rates["env_steps_per_s" if cfg.env_model == "fast" else "gym_env_steps_per_s"][cfg.env]
     epochs = cfg.epochs if epochs is None else epochs
     lc, seeds = cfg.loop, cfg.seeds
     row = algorithms.get(cfg.algo)
