@@ -89,22 +89,19 @@ class Reference:
         return np.asarray(obs, np.float64), float(reward), bool(terminated)
 
     # our formulas on MuJoCo C's state (tasks.py has the MJX versions)
-    def _com_x(self):
-        if self.name != "humanoid":
-            return None
+    def _kinematics(self) -> mujoco.MjData:
+        """A copy of the current positions with MuJoCo C's kinematics (and centres of mass) on them."""
         data = mujoco.MjData(self.model)
         data.qpos[:] = self.data.qpos
         mujoco.mj_kinematics(self.model, data)
         mujoco.mj_comPos(self.model, data)
-        return data.subtree_com[1, 0]
+        return data
+
+    def _com_x(self):
+        return self._kinematics().subtree_com[1, 0] if self.name == "humanoid" else None
 
     def _tip_x(self):
-        if self.name != "swimmer":
-            return None
-        data = mujoco.MjData(self.model)
-        data.qpos[:] = self.data.qpos
-        mujoco.mj_kinematics(self.model, data)
-        return data.site_xpos[self.model.site("tip").id, 0]
+        return self._kinematics().site_xpos[self.model.site("tip").id, 0] if self.name == "swimmer" else None
 
     def _cfrc_ext(self):
         data = mujoco.MjData(self.model)
