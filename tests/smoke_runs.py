@@ -27,10 +27,11 @@ def smoke_config(algo: str, overrides: dict | None = None, **top) -> config.Conf
     return config.resolve(ENV, algo, PRESET, overrides, **{"seeds": SEEDS, "epochs": EPOCHS, **top})
 
 
-# The sharding tests' config: the AMPO smoke run on the "fast" env model, where their rounding
-# bounds were measured (tests/test_devices.py); seeds sharded over devices change XLA's fusions, and
-# training amplifies that rounding differently on each env model.
-SHARDED_OVERRIDES = {"env_model": "fast"}
+# The overrides of the tests that compare two programs of one run to float rounding (seeds sharded
+# over devices, tests/test_devices.py; a vmapped study against its separate runs, tests/test_study.py):
+# the "fast" env model, where their per-epoch bounds were measured. The two programs fuse
+# differently, and training amplifies that rounding differently on each env model.
+ROUNDING_OVERRIDES = {"env_model": "fast"}
 
 
 def run_epochs(algo: str, epochs: int, overrides: dict | None = None):

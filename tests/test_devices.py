@@ -21,7 +21,7 @@ from ampo_jax import cli, run
 import smoke_runs
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
-CFG = smoke_runs.smoke_config("ampo", smoke_runs.SHARDED_OVERRIDES)
+CFG = smoke_runs.smoke_config("ampo", smoke_runs.ROUNDING_OVERRIDES)
 LOSSES = ("sac_q_loss", "sac_actor_loss", "sac_entropy", "model_train_loss", "model_val_loss")
 
 
