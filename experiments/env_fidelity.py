@@ -21,7 +21,7 @@ import os
 
 import numpy as np
 
-from ampo_jax import envs
+from ampo_jax import envs, rundir
 from ampo_jax.envs import reference
 
 
@@ -76,11 +76,10 @@ def main(argv=None):
             rows.append(measure(name, model, args.steps))
             print(json.dumps(rows[-1]), flush=True)
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "env_fidelity.json"), "w") as f:
-        json.dump({"date": date, "rows": rows}, f, indent=1)
-    with open(os.path.join(args.out, "env_fidelity.md"), "w") as f:
-        f.write(to_markdown(rows, date))
-    print(to_markdown(rows, date))
+    rundir.write_json(os.path.join(args.out, "env_fidelity.json"), {"date": date, "rows": rows})
+    text = to_markdown(rows, date)
+    rundir.write_text(os.path.join(args.out, "env_fidelity.md"), text)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ os.environ.setdefault("AMPO_JAX_CACHE_DIR", "off")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from ampo_jax import envs  # noqa: E402
+from ampo_jax import envs, rundir  # noqa: E402
 from ampo_jax.bench.harness import call_timed, compile_timed, load  # noqa: E402
 
 def make_rollout(env, batch, steps):
@@ -125,11 +125,10 @@ def main(argv=None):
                 print(json.dumps(row), flush=True)
     meta["load_after"] = load()
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "env_speed.json"), "w") as f:
-        json.dump({"meta": meta, "rows": rows}, f, indent=1)
-    with open(os.path.join(args.out, "env_speed.md"), "w") as f:
-        f.write(to_markdown(rows, meta))
-    print(to_markdown(rows, meta))
+    rundir.write_json(os.path.join(args.out, "env_speed.json"), {"meta": meta, "rows": rows})
+    text = to_markdown(rows, meta)
+    rundir.write_text(os.path.join(args.out, "env_speed.md"), text)
+    print(text)
 
 
 if __name__ == "__main__":
