@@ -514,3 +514,68 @@ def test_rollout_flops_are_counted_with_the_blocks_off():
     members = phases.rollout_members(model, env, cfg)
     assert 0.9 < members["step_member_passes"] < 1.3
     assert cfg.model.ensemble_size * 0.9 < members["all_members_passes"] < cfg.model.ensemble_size * 1.3
+
+
+# ----------------------------------------------------------------------------------------------
+# ampo bench --ab
+# ----------------------------------------------------------------------------------------------
+
+
+def test_ab_verdict_only_where_the_arms_separate():
+    from ampo_jax.bench import ab
+
+    rng = np.random.default_rng(0)
+    base = list(1.0 + 0.05 * rng.standard_normal(8))
+    faster = [v * 0.7 for v in base[::-1]]
+    c = ab.compare(base, faster)
+    assert c["verdict"] == "faster" and c["p"] < ab.VERDICT_P and 1.3 < c["speedup"] < 1.6
+    assert ab.compare(faster, base)["verdict"] == "slower"
+    same = [v * (1 + 0.001 * (-1) ** i) for i, v in enumerate(base[::-1])]
+    c = ab.compare(base, same)
+    assert c["verdict"] == "not separated" and c["p"] > ab.VERDICT_P
+    # separated medians but overlapping quartiles: no verdict
+    wide = [0.5, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5]
+    assert ab.compare(wide, [v * 0.9 for v in wide])["verdict"] == "not separated"
+    s = ab.summarize([3.0, 1.0, 2.0, 4.0])
+    assert (s["min"], s["median"], s["max"], s["n"]) == (1.0, 2.5, 4.0, 4)
+    assert s["q1"] == np.percentile([1, 2, 3, 4], 25) and s["spread"] == pytest.approx(3.0 / 2.5)
+
+
+def test_ab_arms_get_their_dashes():
+    from ampo_jax.bench import ab
+
+    assert ab.normalize("xla_a=1 --xla_b=2") == "--xla_a=1 --xla_b=2"
+    assert ab.normalize("  ") == ""
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--ab="], "--ab needs at least two XLA_FLAGS strings, got 1"),
+    (["--ab=", "--ab", "a=1", "--rounds", "2"], "--rounds must be >= 4"),
+    (["--ab", "a=1", "--ab=--a=1"], "--ab arms must differ"),
+    (["--ab=", "--ab", "a=1", "--unit", "epoch", "--algo", "pets", "--preset", "mbpo"],
+     "preset 'mbpo' is not defined for pets"),
+    (["--ab=", "--ab", "a=1", "--unit", "epoch", "--set", "loop.nope=1"], "loop.nope"),
+])
+def test_ab_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
+    out = tmp_path / "ab"
+    p = _cli("--out", str(out), *args)
+    assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_ab_runs_each_arm_in_a_fresh_process_with_its_flags(tmp_path):
+    out = tmp_path / "ab"
+    arm = "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+    p = _cli("--out", str(out), "--env", "inverted_pendulum", "--unit", "env_step", "--ab=", f"--ab={arm}",
+             "--rounds", "4", "--calls", "1")
+    assert p.returncode == 0, p.stderr[-2000:]
+    result = json.loads((out / "ab.json").read_text())
+    default, other = result["arms"]
+    # the package's default adds its scheduler flag; an arm that chooses the scheduler keeps its own
+    assert {r["xla_flags"] for r in default["runs"]} == {"--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+    assert {r["xla_flags"] for r in other["runs"]} == {arm}
+    for a in result["arms"]:
+        assert a["failed"] == 0 and a["unit_s"]["n"] == 4 and 0 < a["unit_s"]["min"] <= a["unit_s"]["max"]
+    assert other["vs_first"]["verdict"] in ("faster", "slower", "not separated")
+    assert "| XLA_FLAGS |" in (out / "ab.md").read_text()

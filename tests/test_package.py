@@ -31,6 +31,9 @@ def test_import_turns_off_the_concurrent_cpu_scheduler_unless_told_otherwise():
     assert run({}) == "--xla_cpu_enable_concurrency_optimized_scheduler=false"
     assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x --xla_cpu_enable_concurrency_optimized_scheduler=false"
     assert run({"AMPO_JAX_CONCURRENT_SCHEDULER": "1"}) == ""
+    # a user's own scheduler choice wins: nothing of ours beside it
+    for own in ("--xla_cpu_scheduler_type=default", "--xla_cpu_enable_concurrency_optimized_scheduler=true"):
+        assert run({"XLA_FLAGS": own}) == own
 
 
 def test_importing_the_package_plot_and_rundir_loads_no_jax_but_jax_then_uses_the_cache(tmp_path):

@@ -10,7 +10,8 @@ when it is imported), so importing the package does not import jax: ``ampo_jax.p
 variable as ours, so a child process with its own ``AMPO_JAX_CACHE_DIR`` still gets that one.
 
 It also adds ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (unless
-``XLA_FLAGS`` already sets it, or ``AMPO_JAX_CONCURRENT_SCHEDULER=1``). With XLA's default CPU
+``XLA_FLAGS`` already chooses a CPU scheduler, with that flag or ``--xla_cpu_scheduler_type``, or
+``AMPO_JAX_CONCURRENT_SCHEDULER=1``: a user's own flags win). With XLA's default CPU
 scheduler, two independent batched Cholesky factorizations in one program (MJX's Newton solver and
 implicit Euler damping on humanoid do this) can run at once, each blocking one of the intra-op pool's
 threads while waiting for the pool: on 2 cores the program then deadlocks, every thread idle. A
@@ -58,10 +59,14 @@ def _enable_compilation_cache() -> None:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
+# A user's XLA_FLAGS that choose the CPU scheduler themselves get no flag of ours beside them.
+_SCHEDULER_FLAGS = ("xla_cpu_enable_concurrency_optimized_scheduler", "xla_cpu_scheduler_type")
+
+
 def _avoid_cpu_pool_deadlock() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    flag = "xla_cpu_enable_concurrency_optimized_scheduler"
-    if flag in flags or os.environ.get("AMPO_JAX_CONCURRENT_SCHEDULER") == "1":
+    flag = _SCHEDULER_FLAGS[0]
+    if any(f in flags for f in _SCHEDULER_FLAGS) or os.environ.get("AMPO_JAX_CONCURRENT_SCHEDULER") == "1":
         return
     os.environ["XLA_FLAGS"] = (flags + f" --{flag}=false").strip()
 

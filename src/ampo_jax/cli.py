@@ -22,6 +22,12 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
+def ab_units() -> tuple:
+    from ampo_jax.bench.ab import UNITS
+
+    return UNITS
+
+
 def _set_keys_help() -> str:
     cfg = config_lib.Config()
     lines = ["--set keys (defaults shown before the preset and env tables apply):"]
@@ -150,7 +156,25 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--epoch-env", default=None, metavar="ENV",
                        help="env of the smoke-size epoch (per-step vs compiled, seeds scaling, compile "
                        "times) (default: --env; inverted_pendulum with --quick, the fastest to compile)")
-    bench.add_argument("--overwrite", action="store_true", help="replace DIR's bench.json and bench.md")
+    bench.add_argument("--overwrite", action="store_true", help="replace DIR's bench.json and bench.md (ab.json "
+                       "and ab.md with --ab)")
+    bench.add_argument("--ab", action="append", default=None, metavar="XLA_FLAGS",
+                       help="instead of the bench: time --unit under each XLA_FLAGS string given (one --ab per arm, "
+                       "at least two; --ab='' is the package default; write --ab='--flag=v' or --ab flag=v, the "
+                       "leading dashes are added), each measurement a fresh process, arms interleaved; writes "
+                       "ab.json and ab.md with min, median, quartiles and a verdict where the arms separate")
+    bench.add_argument("--unit", default="model_step", choices=ab_units(),
+                       help="with --ab: the unit to time (default: model_step); epoch is a whole epoch program of "
+                       "--algo at --preset")
+    bench.add_argument("--rounds", type=int, default=8, metavar="N",
+                       help="with --ab: fresh processes per arm, interleaved (default: 8)")
+    bench.add_argument("--calls", type=int, default=3, metavar="N",
+                       help="with --ab: timed calls per process after a warm-up; its value is the best (default: 3)")
+    bench.add_argument("--algo", default="ampo", choices=config_lib.ALGOS, help="with --ab --unit epoch (default: ampo)")
+    bench.add_argument("--preset", default="paper", choices=config_lib.PRESETS,
+                       help="with --ab --unit epoch (default: paper)")
+    bench.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                       help="with --ab --unit epoch: a config override, as for train")
     return parser
 
 
@@ -253,8 +277,18 @@ def _bench(parser, args, argv) -> int:
     from ampo_jax import bench
 
     try:
-        bench.run_bench(args.out, quick=args.quick, env_name=args.env, epoch_env=args.epoch_env,
-                        overwrite=args.overwrite)
+        if args.ab is not None:
+            from ampo_jax.bench import ab
+
+            try:
+                overrides = config_lib.parse_overrides(args.overrides)
+            except config_lib.ConfigError as err:
+                raise bench.BenchError(str(err)) from None
+            ab.run_ab(args.out, args.ab, args.unit, env_name=args.env, rounds=args.rounds, calls=args.calls,
+                      algo=args.algo, preset=args.preset, overrides=overrides, overwrite=args.overwrite)
+        else:
+            bench.run_bench(args.out, quick=args.quick, env_name=args.env, epoch_env=args.epoch_env,
+                            overwrite=args.overwrite)
     except bench.BenchError as err:
         parser.error(str(err))
     return 0

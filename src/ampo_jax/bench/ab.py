@@ -1,0 +1,361 @@
+"""``ampo bench --ab``: which of two or more XLA configurations runs a unit faster, decided by
+interleaved fresh processes.
+
+One XLA configuration is one ``XLA_FLAGS`` string (an *arm*; the empty string is the package's
+default, which adds the safe scheduler flag: see ``ampo_jax/__init__.py``). Every measurement of an
+arm is a fresh process (``python -m ampo_jax.bench`` with ``{"ab": ...}``) started with that
+``XLA_FLAGS`` and no persistent compilation cache, so its compile is cold and its flags reach every
+program. The arms are interleaved round by round, A B then B A (an ABBA order, so that a drift of the
+machine's speed over the run falls on every arm alike), for ``rounds`` rounds.
+
+A process compiles the unit's program (timed), calls it once to warm up, then ``calls`` times; its
+value is the best call's seconds per unit. Per arm the report gives the min, median, quartiles and
+max of those values over the rounds and the median compile time. Each arm is compared with the first:
+the ratio of medians, and a verdict ("faster" / "slower") only where the two arms' interquartile
+ranges do not overlap and a two-sided Mann-Whitney U test gives p < 0.01; otherwise "not separated".
+
+Units (``UNITS``): the bench's phases at ``env``'s paper preset, AMPO's sizes, one seed, as the epoch
+runs them (``units``): ``model_step`` (a pass's loop of minibatch steps), ``training_pass`` (a whole
+model training held at ``TRAINING_PASSES`` passes, shuffles and the holdout check included),
+``rollout_step`` (``ModelPhase.rollout`` at batch F), ``env_step``, ``sac_update`` (the epoch's G3
+scans) and ``adapt_iteration`` (``Steps.adapt``); they all start from one saved state (the preset's
+random exploration and one rollout step), made once per ``ab`` run by a process with the package's
+default flags. ``epoch`` is one whole epoch program (``loop.Trainer``) of ``algo`` at ``preset`` with
+``overrides``, epoch 0 after the exploration, evaluation left out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Callable
+
+import numpy as np
+
+from ampo_jax.bench import BenchError
+
+UNITS = ("model_step", "training_pass", "rollout_step", "env_step", "sac_update", "adapt_iteration", "epoch")
+# Units per program call of each phase unit (the epoch unit: one epoch per call).
+UNIT_COUNTS = dict(model_step=200, training_pass=3, rollout_step=5, env_step=2000, sac_update=1000,
+                   adapt_iteration=20)
+TRAINING_PASSES = UNIT_COUNTS["training_pass"]
+VERDICT_P = 0.01  # the Mann-Whitney p-value below which separated quartiles give a verdict
+WORKER_TIMEOUT_S = 3600  # a process that takes longer counts as a failed measurement of its arm
+
+
+# ----------------------------------------------------------------------------------------------
+# In a worker process
+# ----------------------------------------------------------------------------------------------
+
+
+def _phase_config(env_name: str, overrides: dict | None = None):
+    from ampo_jax.bench import phases
+
+    return phases.phase_config(env_name, overrides)
+
+
+def make_state(env_name: str, path: str) -> dict:
+    """The phase units' start: ``env_name``'s paper-preset exploration and one rollout step (so the
+    model buffer that SAC and the adaptation sample holds rows), pickled to ``path``."""
+    import jax
+
+    from ampo_jax import envs, loop
+
+    cfg = _phase_config(env_name)
+    program = loop.make_train(cfg, envs.from_config(cfg))
+    t = time.perf_counter()
+
+    def start(key):
+        ts = program.explore(program.init(key))
+        buffer = program.model.rollout(ts.model, ts.agent, ts.buffer, ts.model_buffer, 1, jax.random.PRNGKey(2))[0]
+        return ts.replace(model_buffer=buffer)
+
+    ts = jax.device_get(jax.jit(start)(jax.random.PRNGKey(0)))
+    with open(path, "wb") as f:
+        pickle.dump(ts, f)
+    return dict(seconds=time.perf_counter() - t, rows=int(ts.buffer.size))
+
+
+def phase_program(name: str, cfg, env, program, ts) -> tuple[Callable, tuple, int]:
+    """(fn, consts, units) of phase unit ``name``: ``fn(ts, *consts) -> ts`` runs ``units`` units as
+    the epoch runs them."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    from ampo_jax import algorithms, dynamics, loop
+    from ampo_jax.bench import units as units_lib
+
+    n = UNIT_COUNTS[name]
+    window = algorithms.model_window(cfg, 1)
+    units = units_lib.make_units(cfg, program, window)
+    steps, model = program.steps, program.model
+    rows = jnp.int32(int(ts.buffer.size))
+    if name == "model_step":
+        dc = cfg.model
+        d = jax.jit(functools.partial(units_lib.training_data, config=dc))(ts.buffer.data, rows,
+                                                                          jax.random.PRNGKey(5))
+        per_pass = int(dynamics.num_minibatches(d, dc))
+        order = jax.jit(functools.partial(dynamics.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
+
+        def model_phase(ts, x, y, order, n_train):
+            def body(i, c):
+                return units.model_step(c, i % per_pass, x, y, order, n_train)
+            params, opt_state = jax.lax.fori_loop(0, n, body, (ts.model.params, ts.model.opt_state))
+            return ts.replace(model=ts.model.replace(params=params, opt_state=opt_state))
+        return model_phase, (d.x, d.y, order, d.n_train), n
+    if name == "training_pass":
+        fixed = _phase_config(cfg.env, {"model.max_passes": str(n), "model.patience": str(n)})
+        train = loop.make_train(fixed, env).model.train
+
+        def training(ts, size):
+            return ts.replace(model=train(ts.model, ts.buffer, size, jax.random.PRNGKey(4))[0])
+        return training, (rows,), n
+    if name == "rollout_step":
+        def rollout_phase(ts, k):
+            buffer = model.rollout(ts.model, ts.agent, ts.buffer, ts.model_buffer, k, jax.random.PRNGKey(2))[0]
+            return ts.replace(model_buffer=buffer)
+        return rollout_phase, (jnp.int32(n),), n
+    if name == "env_step":
+        def env_phase(ts):
+            return jax.lax.scan(lambda ts, i: (units.env_step(ts, i), None), ts, jnp.arange(n))[0]
+        return env_phase, (), n
+    if name == "sac_update":
+        g3 = cfg.loop.updates_per_step
+        real_steps = max(1, n // g3)
+
+        def sac_phase(ts):
+            def body(agent_state, k):
+                return steps.sac_updates(ts.replace(agent=agent_state), window, k)[0], None
+            return ts.replace(agent=jax.lax.scan(body, ts.agent, jax.random.split(ts.key, real_steps))[0])
+        return sac_phase, (), real_steps * g3
+    if name == "adapt_iteration":
+        def adapt_phase(ts):
+            return steps.adapt(ts, jnp.int32(n), window, jax.random.PRNGKey(6))[0]
+        return adapt_phase, (), n
+    raise BenchError(f"unknown unit {name!r}; valid: {', '.join(UNITS)}")
+
+
+def _time_program(compiled, carry, consts: tuple, calls: int) -> list[float]:
+    from ampo_jax.bench import harness
+
+    carry = harness.ready(compiled(harness.copy(carry), *consts))  # warm-up; donated: aliases nothing
+    times = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        carry = harness.ready(compiled(carry, *consts))
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def measure(spec: dict) -> dict:
+    """One arm's measurement in this process (its ``XLA_FLAGS`` already set): compile s, and the
+    seconds per unit of each of ``spec['calls']`` calls after a warm-up call."""
+    import jax
+
+    from ampo_jax import config as config_lib, envs, loop
+    from ampo_jax.bench import harness
+
+    name, calls = spec["unit"], spec["calls"]
+    if name == "epoch":
+        cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], spec.get("overrides") or {}, seeds=1)
+        trainer = loop.Trainer(cfg, envs.from_config(cfg))
+        ts = harness.ready(trainer.start())
+        t = time.perf_counter()
+        compiled = trainer.epoch.lower(ts, jax.numpy.int32(0)).compile()
+        compile_s = time.perf_counter() - t
+
+        def epoch(ts, index):
+            return compiled(ts, index)[0]
+        times, units = _time_program(epoch, ts, (jax.numpy.int32(0),), calls), 1
+    else:
+        cfg = _phase_config(spec["env"])
+        env = envs.from_config(cfg)
+        program = loop.make_train(cfg, env)
+        with open(spec["state"], "rb") as f:
+            ts = jax.device_put(pickle.load(f))
+        fn, consts, units = phase_program(name, cfg, env, program, ts)
+        compiled, compile_s = harness.compile_timed(fn, ts, *consts, donate_argnums=0)
+        times = _time_program(compiled, ts, consts, calls)
+    per_unit = [s / units for s in times]
+    return dict(compile_s=compile_s, unit_s=min(per_unit), unit_s_all=per_unit, units_per_call=units,
+                xla_flags=os.environ.get("XLA_FLAGS", ""), load=harness.load())
+
+
+def worker(spec: dict) -> dict:
+    """A child process of ``run_ab``: the state (``spec['make_state']``) or one measurement."""
+    if spec.get("make_state"):
+        return make_state(spec["env"], spec["state"])
+    return measure(spec)
+
+
+# ----------------------------------------------------------------------------------------------
+# The parent: rounds, statistics, the report
+# ----------------------------------------------------------------------------------------------
+
+
+def _child(spec: dict, xla_flags: str | None) -> dict:
+    """``worker(spec)`` in a fresh process with ``XLA_FLAGS=xla_flags`` (None: the caller's) and no
+    persistent compilation cache; a failure is a dict with ``error``."""
+    env = dict(os.environ, AMPO_JAX_CACHE_DIR="off")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("AMPO_JAX_OWN_CACHE_DIR", None)
+    if xla_flags is not None:
+        env.pop("AMPO_JAX_CONCURRENT_SCHEDULER", None)
+        if xla_flags:
+            env["XLA_FLAGS"] = xla_flags
+        else:
+            env.pop("XLA_FLAGS", None)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "ampo_jax.bench", json.dumps(dict(ab=spec))], env=env,
+                              capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return dict(error=f"timed out after {WORKER_TIMEOUT_S} s")
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
+        return dict(error=f"exit {proc.returncode}: {tail[0][:300]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def label(flags: str) -> str:
+    return flags if flags else "(package default)"
+
+
+def summarize(values: list[float]) -> dict:
+    v = np.asarray(values, float)
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return dict(n=len(v), min=float(v.min()), q1=float(q1), median=float(med), q3=float(q3), max=float(v.max()),
+                spread=float((v.max() - v.min()) / med))
+
+
+def compare(base: list[float], other: list[float]) -> dict:
+    """``other`` against ``base`` (seconds per unit, lower is faster): the ratio of medians (base over
+    other: above 1 means ``other`` is faster), the Mann-Whitney p-value and the verdict."""
+    from scipy import stats
+
+    b, o = summarize(base), summarize(other)
+    p = float(stats.mannwhitneyu(base, other, alternative="two-sided").pvalue)
+    if p < VERDICT_P and o["q3"] < b["q1"]:
+        verdict = "faster"
+    elif p < VERDICT_P and o["q1"] > b["q3"]:
+        verdict = "slower"
+    else:
+        verdict = "not separated"
+    return dict(speedup=b["median"] / o["median"], p=p, verdict=verdict)
+
+
+def normalize(arm: str) -> str:
+    """An arm's flags with each token's leading ``--`` added where it was left out (``a=1 --b=2``
+    -> ``--a=1 --b=2``)."""
+    return " ".join(t if t.startswith("--") else "--" + t for t in arm.split())
+
+
+def check(arms: list[str], unit: str, rounds: int, calls: int) -> None:
+    if len(arms) < 2:
+        raise BenchError(f"--ab needs at least two XLA_FLAGS strings, got {len(arms)}")
+    if len(set(arms)) != len(arms):
+        raise BenchError(f"--ab arms must differ; got {arms}")
+    if unit not in UNITS:
+        raise BenchError(f"unknown --unit {unit!r}; valid: {', '.join(UNITS)}")
+    if rounds < 4:
+        raise BenchError(f"--rounds must be >= 4 (a verdict needs several fresh processes per arm), got {rounds}")
+    if calls < 1:
+        raise BenchError(f"--calls must be >= 1, got {calls}")
+
+
+def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", rounds: int = 8, calls: int = 3,
+           algo: str = "ampo", preset: str = "paper", overrides: dict | None = None, overwrite: bool = False,
+           log: Callable[[str], None] = print) -> dict:
+    """Measure every arm ``rounds`` times, interleaved, and write ``out_dir/ab.json`` and ``ab.md``."""
+    from ampo_jax import config as config_lib, envs, rundir
+    from ampo_jax.bench import harness
+
+    arms = [normalize(a) for a in arms]
+    check(arms, unit, rounds, calls)
+    if env_name not in envs.ENV_NAMES:
+        raise BenchError(f"unknown env {env_name!r}; valid: {', '.join(envs.ENV_NAMES)}")
+    if unit == "epoch":
+        try:
+            config_lib.resolve(env_name, algo, preset, overrides or {}, seeds=1)
+        except config_lib.ConfigError as err:
+            raise BenchError(str(err)) from None
+    for name in ("ab.json", "ab.md"):
+        if os.path.exists(os.path.join(out_dir, name)) and not overwrite:
+            raise BenchError(f"{os.path.join(out_dir, name)} exists; pass --overwrite to replace it, or another --out")
+    t0 = time.perf_counter()
+    tmp = tempfile.mkdtemp(prefix="ampo_ab_")
+    spec = dict(unit=unit, env=env_name, calls=calls, algo=algo, preset=preset, overrides=overrides or {},
+                state=os.path.join(tmp, "state.pkl"))
+    result = dict(unit=unit, env=env_name, rounds=rounds, calls=calls, load_before=harness.load(),
+                  machine=harness.machine_info(), arms=[dict(flags=a, runs=[]) for a in arms])
+    if unit == "epoch":
+        result.update(algo=algo, preset=preset, overrides=overrides or {})
+    log(f"ampo bench --ab: {unit} on {env_name}, {len(arms)} arms x {rounds} rounds, load {result['load_before']}")
+    try:
+        if unit != "epoch":
+            made = _child(dict(spec, make_state=True), None)
+            if "error" in made:
+                raise BenchError(f"could not make the units' start state: {made['error']}")
+            log(f"  start state: {made['rows']:,} rows in {made['seconds']:.0f} s")
+        for r in range(rounds):
+            order = list(range(len(arms))) if r % 2 == 0 else list(range(len(arms)))[::-1]
+            for i in order:
+                run = _child(spec, arms[i])
+                result["arms"][i]["runs"].append(run)
+                shown = (f"error: {run['error']}" if "error" in run else
+                         f"{run['unit_s'] * 1e3:.3f} ms per unit, compile {run['compile_s']:.1f} s")
+                log(f"  round {r + 1}/{rounds} {label(arms[i])}: {shown}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    for arm in result["arms"]:
+        ok = [run for run in arm["runs"] if "error" not in run]
+        arm["failed"] = len(arm["runs"]) - len(ok)
+        arm["unit_s"] = summarize([run["unit_s"] for run in ok]) if ok else None
+        arm["compile_s"] = float(np.median([run["compile_s"] for run in ok])) if ok else None
+    base = result["arms"][0]
+    for arm in result["arms"][1:]:
+        arm["vs_first"] = (compare([r["unit_s"] for r in base["runs"] if "error" not in r],
+                                   [r["unit_s"] for r in arm["runs"] if "error" not in r])
+                           if base["unit_s"] and arm["unit_s"] and min(base["unit_s"]["n"], arm["unit_s"]["n"]) >= 2
+                           else None)
+    result["load_after"] = harness.load()
+    result["wall_s"] = time.perf_counter() - t0
+    os.makedirs(out_dir, exist_ok=True)
+    rundir.write_json(os.path.join(out_dir, "ab.json"), result)
+    rundir.write_text(os.path.join(out_dir, "ab.md"), markdown(result))
+    log(markdown(result))
+    return result
+
+
+def markdown(result: dict) -> str:
+    what = result["unit"] + (f" ({result['algo']}, {result['preset']} preset"
+                             + "".join(f", {k}={v}" for k, v in result.get("overrides", {}).items()) + ")"
+                             if result["unit"] == "epoch" else " (paper preset, AMPO's sizes)")
+    lines = [f"#### A/B: {what} on {result['env']}, {result['rounds']} interleaved rounds",
+             "",
+             f"{result['machine'].get('cpu', '')}; load {result['load_before']} before, {result['load_after']} after; "
+             f"{result['wall_s'] / 60:.1f} min. Per fresh process: the best of {result['calls']} calls after a "
+             "warm-up, in ms per unit; compile: median cold XLA compile.",
+             "",
+             "| XLA_FLAGS | min | q1 | median | q3 | max | compile s | vs first arm |",
+             "|---|---|---|---|---|---|---|---|"]
+    for arm in result["arms"]:
+        s = arm["unit_s"]
+        vs = arm.get("vs_first")
+        vs_text = (f"{vs['speedup']:.2f}x, p = {vs['p']:.3f}: **{vs['verdict']}**" if vs else
+                   ("(first)" if arm is result["arms"][0] else "too few runs"))
+        fail = f" ({arm['failed']} failed)" if arm["failed"] else ""
+        if s is None:
+            first_error = next(r["error"] for r in arm["runs"] if "error" in r)
+            lines.append(f"| `{label(arm['flags'])}` | every run failed: {first_error} | | | | | | |")
+            continue
+        ms = [f"{s[k] * 1e3:.3f}" for k in ("min", "q1", "median", "q3", "max")]
+        lines.append(f"| `{label(arm['flags'])}`{fail} | " + " | ".join(ms) + f" | {arm['compile_s']:.1f} | {vs_text} |")
+    return "\n".join(lines) + "\n"
