@@ -71,5 +71,6 @@ def _avoid_cpu_pool_deadlock() -> None:
     os.environ["XLA_FLAGS"] = (flags + f" --{flag}=false").strip()
 
 
+_USER_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")  # before ours are added (ampo_jax.xla reads it)
 _avoid_cpu_pool_deadlock()
 _enable_compilation_cache()

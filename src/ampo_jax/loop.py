@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac, slbo, study
+from ampo_jax import adaptation, algorithms, buffers, compat, dynamics, evaluation, model_phase, planner, sac, slbo, study, xla
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
@@ -594,12 +594,13 @@ class Trainer:
     def compile(self, ts) -> CompiledEpoch:
         """The epoch and evaluation programs for states shaped like ``ts``, compiled and timed."""
         t = time.perf_counter()
-        lowered = self.epoch.lower(ts, jnp.int32(0), *self.study_values)
+        traced = self.epoch.trace(ts, jnp.int32(0), *self.study_values)
+        lowered, options = traced.lower(), xla.compiler_options(traced)
         t_lowered = time.perf_counter()
-        epoch = lowered.compile()
+        epoch = lowered.compile(compiler_options=options or None)
         t_epoch = time.perf_counter()
         # eval keys: shaped like the state's
-        evaluate = self.evaluate.lower(self.policy_state(ts), ts.key).compile()
+        evaluate = xla.compile(self.evaluate.trace(self.policy_state(ts), ts.key))
         return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch,
                              self.policy_state, self.study_values)
 

@@ -160,7 +160,7 @@ def measure(spec: dict) -> dict:
     seconds per unit of each of ``spec['calls']`` calls after a warm-up call."""
     import jax
 
-    from ampo_jax import config as config_lib, envs, loop
+    from ampo_jax import config as config_lib, envs, loop, xla
     from ampo_jax.bench import harness
 
     name, calls = spec["unit"], spec["calls"]
@@ -169,7 +169,7 @@ def measure(spec: dict) -> dict:
         trainer = loop.Trainer(cfg, envs.from_config(cfg))
         ts = harness.ready(trainer.start())
         t = time.perf_counter()
-        compiled = trainer.epoch.lower(ts, jax.numpy.int32(0)).compile()
+        compiled = xla.compile(trainer.epoch.trace(ts, jax.numpy.int32(0)))
         compile_s = time.perf_counter() - t
 
         def epoch(ts, index):

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ampo_jax import dynamics, sac
+from ampo_jax import dynamics, sac, xla
 
 # ----------------------------------------------------------------------------------------------
 # Blocking, compiling, timing
@@ -44,10 +44,10 @@ def copy(tree):
 
 
 def compile_timed(fn: Callable, *args, donate_argnums=()) -> tuple[Any, float]:
-    """(compiled program, seconds) of ``jax.jit(fn).lower(*args).compile()`` (tracing, lowering and
-    the XLA compile: a persistent-cache hit makes the last part short)."""
+    """(compiled program, seconds) of ``jax.jit(fn)`` traced, lowered and compiled with the
+    package's per-program options (``xla.compile``; a persistent-cache hit makes the XLA compile short)."""
     t = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+    compiled = xla.compile(jax.jit(fn, donate_argnums=donate_argnums).trace(*args))
     return compiled, time.perf_counter() - t
 
 
