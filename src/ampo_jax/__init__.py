@@ -11,13 +11,12 @@ variable as ours, so a child process with its own ``AMPO_JAX_CACHE_DIR`` still g
 
 It also adds ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (unless
 ``XLA_FLAGS`` already chooses a CPU scheduler, with that flag or ``--xla_cpu_scheduler_type``, or
-``AMPO_JAX_CONCURRENT_SCHEDULER=1``: a user's own flags win). With XLA's default CPU
-scheduler, two independent batched Cholesky factorizations in one program (MJX's Newton solver and
-implicit Euler damping on humanoid do this) can run at once, each blocking one of the intra-op pool's
-threads while waiting for the pool: on 2 cores the program then deadlocks, every thread idle. A
-10-line reproducer (two ``jnp.linalg.cholesky`` of [128, 23, 23]) hung within 1,500 calls with the
-default scheduler and never in 16,000 calls with this flag. It must be set before JAX creates its
-CPU client, so import ampo_jax before running any JAX code.
+``AMPO_JAX_CONCURRENT_SCHEDULER=1``: a user's own flags win), making the memory-optimized scheduler
+every program's default. With XLA's default scheduler, two LAPACK factorizations that no data path
+orders can run at once and deadlock XLA:CPU's thread pool (docs/troubleshooting.md). The run's own
+programs are compiled through ``ampo_jax.xla``, which gives XLA's default scheduler back to every
+program that has no such pair. The flag must be set before JAX creates its CPU client, so import
+ampo_jax before running any JAX code.
 """
 
 import os
