@@ -34,7 +34,15 @@ def smoke_config(algo: str, overrides: dict | None = None, **top) -> config.Conf
 ROUNDING_OVERRIDES = {"env_model": "fast"}
 
 
-def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
+class SmokeRun(tuple):
+    """(config, trainer, states, metrics) of ``run_epochs``; ``epoch_programs``: how many epoch
+    programs the trainer had compiled when the run ended (read then: the suite clears JAX's caches
+    after each test module, tests/conftest.py)."""
+
+    epoch_programs: int
+
+
+def run_epochs(algo: str, epochs: int, overrides: dict | None = None) -> SmokeRun:
     """The first ``epochs`` epochs of ``algo``'s shared smoke run, driven one at a time: the config,
     the trainer, the state (host copy) before each epoch and after the last, and each epoch's metrics
     of seed 0."""
@@ -47,7 +55,9 @@ def run_epochs(algo: str, epochs: int, overrides: dict | None = None):
         ts, m = trainer.run_epoch(ts, e)
         metrics.append(jax.tree.map(lambda x: float(x[0]), m))
     states.append(jax.tree.map(np.asarray, ts))
-    return cfg, trainer, states, metrics
+    result = SmokeRun((cfg, trainer, states, metrics))
+    result.epoch_programs = trainer.epoch._cache_size()
+    return result
 
 
 def whole_run(cfg: config.Config, folder) -> str:

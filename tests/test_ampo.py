@@ -30,7 +30,7 @@ def test_adaptation_runs_up_to_the_stop_epoch_and_not_after_in_one_compiled_prog
     # epoch 1 > stop_epoch: no adaptation at all, the critic and the optimizer states stay as they were
     assert off["adapt_steps"] == 0 and np.isnan(off["wasserstein"]) and np.isnan(off["extractor_loss"])
     assert _same(states[2].adapt, states[1].adapt)
-    assert trainer.epoch._cache_size() == 1
+    assert ampo_run.epoch_programs == 1
 
 
 def test_adaptation_never_stops_for_ampo_nostop():

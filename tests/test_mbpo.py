@@ -132,7 +132,7 @@ def test_the_epoch_compiles_once_while_k_and_the_fill_levels_change(mbpo_run):
     sizes = [m["model_buffer_size"] for m in metrics]
     real = [int(ts.buffer.size[0]) for ts in states[1:]]
     assert ks == [1.0, 2.0, 3.0, 3.0]
-    assert trainer.epoch._cache_size() == 1
+    assert mbpo_run.epoch_programs == 1
     assert real == [150, 200, 250, 300] and sizes[0] < sizes[1] < sizes[2]
     # the epoch's model trainings take the fill level from unbatched counts: it must be the buffer's
     assert real == [int(loop.real_rows(cfg, e + 1, 0)) for e in range(4)]

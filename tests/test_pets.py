@@ -27,7 +27,7 @@ text = smoke_runs.text
 
 def test_the_epoch_compiles_once_and_carries_no_agent(pets_run):
     cfg, trainer, states, metrics = pets_run
-    assert trainer.epoch._cache_size() == 1
+    assert pets_run.epoch_programs == 1
     ts = states[-1]
     assert ts.agent is None and ts.model_buffer is None
     assert ts.plan.shape == (cfg.seeds, cfg.planner.horizon, 1)

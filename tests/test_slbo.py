@@ -28,7 +28,7 @@ text = smoke_runs.text
 
 def test_a_stage_compiles_once_collects_then_trains(slbo_run):
     cfg, trainer, states, metrics = slbo_run
-    assert trainer.epoch._cache_size() == 1
+    assert slbo_run.epoch_programs == 1
     ts = states[-1]
     assert ts.agent is None and ts.model_buffer is None and ts.plan is None
     # no warm-up: each stage adds exactly its epoch_length real transitions, before it trains
