@@ -536,6 +536,13 @@ def test_ab_verdict_only_where_the_arms_separate():
     # separated medians but overlapping quartiles: no verdict
     wide = [0.5, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5]
     assert ab.compare(wide, [v * 0.9 for v in wide])["verdict"] == "not separated"
+    # a drift over the rounds hides a steady 10% in the pooled values; paired by round it shows
+    drift = [1.0, 1.6, 1.2, 2.0, 1.4, 1.8]
+    a = ab.compare(drift, [v / 1.1 for v in drift])
+    assert a["verdict"] == "not separated" and a["paired_verdict"] == "faster"
+    assert a["paired_speedup"] == pytest.approx(1.1) and a["paired_p"] == pytest.approx(1 / 32)
+    # a failed round drops out of the pairs
+    assert ab.compare(drift + [1.0], [v / 1.1 for v in drift] + [None])["paired_verdict"] == "faster"
     s = ab.summarize([3.0, 1.0, 2.0, 4.0])
     assert (s["min"], s["median"], s["max"], s["n"]) == (1.0, 2.5, 4.0, 4)
     assert s["q1"] == np.percentile([1, 2, 3, 4], 25) and s["spread"] == pytest.approx(3.0 / 2.5)

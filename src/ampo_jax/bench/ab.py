@@ -10,9 +10,11 @@ machine's speed over the run falls on every arm alike), for ``rounds`` rounds.
 
 A process compiles the unit's program (timed), calls it once to warm up, then ``calls`` times; its
 value is the best call's seconds per unit. Per arm the report gives the min, median, quartiles and
-max of those values over the rounds and the median compile time. Each arm is compared with the first:
-the ratio of medians, and a verdict ("faster" / "slower") only where the two arms' interquartile
-ranges do not overlap and a two-sided Mann-Whitney U test gives p < 0.01; otherwise "not separated".
+max of those values over the rounds and the median compile time. Each arm is compared with the first
+(``compare``): the ratio of medians, and a verdict ("faster" / "slower") only where the two arms'
+interquartile ranges do not overlap and a two-sided Mann-Whitney U test gives p < 0.01, otherwise
+"not separated"; and, paired by round (which cancels the machine's drift over the run, often larger
+than the difference looked for), the per-round ratios with a Wilcoxon signed-rank verdict.
 
 Units (``UNITS``): the bench's phases at ``env``'s paper preset, AMPO's sizes, one seed, as the epoch
 runs them (``units``): ``model_step`` (a pass's loop of minibatch steps), ``training_pass`` (a whole
@@ -46,6 +48,7 @@ UNIT_COUNTS = dict(model_step=200, training_pass=3, rollout_step=5, env_step=200
                    adapt_iteration=20)
 TRAINING_PASSES = UNIT_COUNTS["training_pass"]
 VERDICT_P = 0.01  # the Mann-Whitney p-value below which separated quartiles give a verdict
+PAIRED_P = 0.05  # the Wilcoxon p-value below which the per-round ratios give a paired verdict
 WORKER_TIMEOUT_S = 3600  # a process that takes longer counts as a failed measurement of its arm
 
 
@@ -235,20 +238,30 @@ def summarize(values: list[float]) -> dict:
                 spread=float((v.max() - v.min()) / med))
 
 
-def compare(base: list[float], other: list[float]) -> dict:
-    """``other`` against ``base`` (seconds per unit, lower is faster): the ratio of medians (base over
-    other: above 1 means ``other`` is faster), the Mann-Whitney p-value and the verdict."""
+def compare(base: list, other: list) -> dict:
+    """``other`` against ``base``, seconds per unit by round (lower is faster; None where a round's run
+    failed). Unpaired: the ratio of medians (base over other: above 1 means ``other`` is faster), the
+    Mann-Whitney p-value and the verdict. Paired by round (the two ran minutes apart, so the machine's
+    drift cancels in their ratio): the per-round ratios' median and range, the Wilcoxon signed-rank
+    p-value of their logs and its verdict (p < ``PAIRED_P``; 6 rounds all one way give p = 0.031)."""
     from scipy import stats
 
-    b, o = summarize(base), summarize(other)
-    p = float(stats.mannwhitneyu(base, other, alternative="two-sided").pvalue)
-    if p < VERDICT_P and o["q3"] < b["q1"]:
-        verdict = "faster"
-    elif p < VERDICT_P and o["q1"] > b["q3"]:
-        verdict = "slower"
-    else:
-        verdict = "not separated"
-    return dict(speedup=b["median"] / o["median"], p=p, verdict=verdict)
+    b_ok, o_ok = [v for v in base if v is not None], [v for v in other if v is not None]
+    b, o = summarize(b_ok), summarize(o_ok)
+    p = float(stats.mannwhitneyu(b_ok, o_ok, alternative="two-sided").pvalue)
+    out = dict(speedup=b["median"] / o["median"], p=p, verdict=_verdict(p < VERDICT_P and o["q3"] < b["q1"],
+                                                                         p < VERDICT_P and o["q1"] > b["q3"]))
+    ratios = np.array([x / y for x, y in zip(base, other) if x is not None and y is not None])
+    if len(ratios) >= 4:
+        pp = float(stats.wilcoxon(np.log(ratios)).pvalue)
+        med = float(np.median(ratios))
+        out.update(paired_speedup=med, paired_min=float(ratios.min()), paired_max=float(ratios.max()), paired_p=pp,
+                   paired_verdict=_verdict(pp < PAIRED_P and med > 1, pp < PAIRED_P and med < 1))
+    return out
+
+
+def _verdict(faster: bool, slower: bool) -> str:
+    return "faster" if faster else "slower" if slower else "not separated"
 
 
 def normalize(arm: str) -> str:
@@ -321,8 +334,7 @@ def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", r
         arm["compile_s"] = float(np.median([run["compile_s"] for run in ok])) if ok else None
     base = result["arms"][0]
     for arm in result["arms"][1:]:
-        arm["vs_first"] = (compare([r["unit_s"] for r in base["runs"] if "error" not in r],
-                                   [r["unit_s"] for r in arm["runs"] if "error" not in r])
+        arm["vs_first"] = (compare([r.get("unit_s") for r in base["runs"]], [r.get("unit_s") for r in arm["runs"]])
                            if base["unit_s"] and arm["unit_s"] and min(base["unit_s"]["n"], arm["unit_s"]["n"]) >= 2
                            else None)
     result["load_after"] = harness.load()
@@ -342,19 +354,28 @@ def markdown(result: dict) -> str:
              "",
              f"{result['machine'].get('cpu', '')}; load {result['load_before']} before, {result['load_after']} after; "
              f"{result['wall_s'] / 60:.1f} min. Per fresh process: the best of {result['calls']} calls after a "
-             "warm-up, in ms per unit; compile: median cold XLA compile.",
+             "warm-up, in ms per unit; compile: median s of tracing, lowering and the cold XLA compile. Against "
+             "the first arm: the ratio of medians with a Mann-Whitney test, and the median (range) of the "
+             "per-round ratios with a Wilcoxon signed-rank test; above 1 is faster.",
              "",
-             "| XLA_FLAGS | min | q1 | median | q3 | max | compile s | vs first arm |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| XLA_FLAGS | min | q1 | median | q3 | max | compile s | vs first arm | paired by round |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for arm in result["arms"]:
         s = arm["unit_s"]
         vs = arm.get("vs_first")
         vs_text = (f"{vs['speedup']:.2f}x, p = {vs['p']:.3f}: **{vs['verdict']}**" if vs else
                    ("(first)" if arm is result["arms"][0] else "too few runs"))
+        if vs and "paired_speedup" in vs:
+            vs_text += (f" | {vs['paired_speedup']:.2f}x ({vs['paired_min']:.2f}-{vs['paired_max']:.2f}), "
+                        f"p = {vs['paired_p']:.3f}: **{vs['paired_verdict']}**")
+        elif arm is result["arms"][0]:
+            vs_text += " | (first)"
+        else:
+            vs_text += " | too few rounds"
         fail = f" ({arm['failed']} failed)" if arm["failed"] else ""
         if s is None:
             first_error = next(r["error"] for r in arm["runs"] if "error" in r)
-            lines.append(f"| `{label(arm['flags'])}` | every run failed: {first_error} | | | | | | |")
+            lines.append(f"| `{label(arm['flags'])}` | every run failed: {first_error} | | | | | | | |")
             continue
         ms = [f"{s[k] * 1e3:.3f}" for k in ("min", "q1", "median", "q3", "max")]
         lines.append(f"| `{label(arm['flags'])}`{fail} | " + " | ".join(ms) + f" | {arm['compile_s']:.1f} | {vs_text} |")
