@@ -64,6 +64,18 @@ def test_unordered_factorizations(fn, args, unordered):
     assert xla.compiler_options(traced) == ({} if unordered else xla.XLA_DEFAULT_SCHEDULER)
 
 
+def test_a_program_with_host_callbacks_keeps_the_safe_scheduler():
+    def with_callback(x):
+        jax.debug.callback(lambda v: None, x)
+        return jnp.tanh(x)
+
+    def in_a_loop(x):
+        return jax.lax.fori_loop(0, 2, lambda i, c: with_callback(c), x)
+
+    for fn in (with_callback, in_a_loop):
+        assert xla.compiler_options(jax.jit(fn).trace(jnp.ones(3))) == {}
+
+
 @pytest.mark.parametrize("name, model, unordered", [
     ("hopper", "gym", False), ("humanoid", "gym", False),  # RK4 and Newton: one chain of factorizations
     ("humanoid", "fast", True), ("hopper", "fast", True),  # Euler's implicit damping beside the solver's

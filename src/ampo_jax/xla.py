@@ -5,7 +5,8 @@ XLA's default (concurrency-optimized) scheduler two LAPACK factorizations that n
 can run at once, each blocking one of the intra-op pool's threads while it waits for the pool, and on
 2 cores the program deadlocks (docs/troubleshooting.md). A program has such a pair only if its jaxpr
 does: ``unordered_factorizations`` finds them, and ``compiler_options`` gives every other program
-XLA's default scheduler back (``jax.stages.Lowered.compile(compiler_options=...)`` sets it for that
+without host callbacks (``CALLBACKS``: their order would no longer be the program's) XLA's default
+scheduler back (``jax.stages.Lowered.compile(compiler_options=...)`` sets it for that
 program alone). The run's epoch and evaluation programs are compiled through ``compile``.
 
 The analysis is on the jaxpr: calls (``jit``, custom derivatives, ``shard_map``, remat) are inlined,
@@ -26,6 +27,9 @@ from jax.extend import core as jax_core
 FACTORIZATIONS = frozenset({"cholesky", "lu", "qr", "geqrf", "householder_product", "eigh", "eig", "svd",
                             "schur", "hessenberg", "tridiagonal"})
 LOOPS = frozenset({"while", "scan"})
+# Host callbacks: under XLA's default scheduler two that no data orders fire in any order (the live
+# progress lines of an epoch came out of order), so a program with callbacks keeps the safe one.
+CALLBACKS = frozenset({"io_callback", "pure_callback", "debug_callback"})
 XLA_DEFAULT_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_DEFAULT"}
 
 
@@ -68,10 +72,7 @@ class _Analysis:
         return self.next_id
 
     def has_factorization(self, jaxpr) -> bool:
-        for eqn in _jaxpr(jaxpr).eqns:
-            if eqn.primitive.name in FACTORIZATIONS or any(self.has_factorization(s) for s in _sub_jaxprs(eqn)):
-                return True
-        return False
+        return has_primitive(jaxpr, FACTORIZATIONS)
 
     def body(self, jaxpr) -> None:
         """``jaxpr`` as a scope of its own (a loop body, a branch, the program)."""
@@ -123,6 +124,14 @@ class _Analysis:
         return [upstream([v]) for v in jaxpr.outvars]
 
 
+def has_primitive(jaxpr, names: frozenset) -> bool:
+    """Whether ``jaxpr`` (or a jaxpr inside it) has an equation of one of the primitives ``names``."""
+    for eqn in _jaxpr(jaxpr).eqns:
+        if eqn.primitive.name in names or any(has_primitive(s, names) for s in _sub_jaxprs(eqn)):
+            return True
+    return False
+
+
 def unordered_factorizations(jaxpr) -> bool:
     """Whether two LAPACK factorizations of ``jaxpr`` (a ClosedJaxpr or Jaxpr) could run at once."""
     analysis = _Analysis()
@@ -140,13 +149,15 @@ def user_chose_scheduler() -> bool:
 
 def compiler_options(traced) -> dict:
     """The XLA options for the program ``traced`` (``jax.jit(f).trace(...)``): XLA's default
-    scheduler where no two factorizations are unordered, on CPU, unless the user chose a scheduler;
-    else none (the package's memory-optimized default holds)."""
+    scheduler where no two factorizations are unordered and no host callback fires, on CPU, unless
+    the user chose a scheduler; else none (the package's memory-optimized default holds)."""
     import jax
 
     if jax.default_backend() != "cpu" or user_chose_scheduler():
         return {}
-    return {} if unordered_factorizations(traced.jaxpr) else dict(XLA_DEFAULT_SCHEDULER)
+    if has_primitive(traced.jaxpr, CALLBACKS) or unordered_factorizations(traced.jaxpr):
+        return {}
+    return dict(XLA_DEFAULT_SCHEDULER)
 
 
 def compile(traced) -> Any:
