@@ -586,3 +586,17 @@ def test_ab_runs_each_arm_in_a_fresh_process_with_its_flags(tmp_path):
         assert a["failed"] == 0 and a["unit_s"]["n"] == 4 and 0 < a["unit_s"]["min"] <= a["unit_s"]["max"]
     assert other["vs_first"]["verdict"] in ("faster", "slower", "not separated")
     assert "| XLA_FLAGS |" in (out / "ab.md").read_text()
+
+
+@pytest.mark.slow
+def test_ab_times_a_whole_epoch_program(tmp_path):
+    out = tmp_path / "ab"
+    p = _cli("--out", str(out), "--env", "inverted_pendulum", "--unit", "epoch", "--algo", "mbpo", "--preset",
+             "smoke", "--set", "loop.epoch_length=25", "--ab=", "--ab=xla_cpu_experimental_ynn_fusion_type=",
+             "--rounds", "4", "--calls", "1")
+    assert p.returncode == 0, p.stderr[-2000:]
+    result = json.loads((out / "ab.json").read_text())
+    assert result["overrides"] == {"loop.epoch_length": "25"} and result["algo"] == "mbpo"
+    for a in result["arms"]:
+        assert a["failed"] == 0 and a["unit_s"]["n"] == 4 and all(r["units_per_call"] == 1 for r in a["runs"])
+    assert "paired_verdict" in result["arms"][1]["vs_first"]
