@@ -71,9 +71,6 @@ class _Analysis:
         self.next_id += 1
         return self.next_id
 
-    def has_factorization(self, jaxpr) -> bool:
-        return has_primitive(jaxpr, FACTORIZATIONS)
-
     def body(self, jaxpr) -> None:
         """``jaxpr`` as a scope of its own (a loop body, a branch, the program)."""
         jaxpr = _jaxpr(jaxpr)
@@ -111,7 +108,7 @@ class _Analysis:
             elif subs:  # a loop or a cond: one unit here, each body a scope of its own
                 for s in subs:
                     self.body(s)
-                if any(self.has_factorization(s) for s in subs):
+                if any(has_primitive(s, FACTORIZATIONS) for s in subs):
                     unit = self.new_unit()
                     scope.add(unit, up)
                     out = up | {unit}
