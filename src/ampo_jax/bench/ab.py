@@ -18,7 +18,7 @@ than the difference looked for), the per-round ratios with a Wilcoxon signed-ran
 
 Units (``UNITS``): the bench's phases at ``env``'s paper preset, AMPO's sizes, one seed, as the epoch
 runs them (``units``): ``model_step`` (a pass's loop of minibatch steps), ``training_pass`` (a whole
-model training held at ``TRAINING_PASSES`` passes, shuffles and the holdout check included),
+model training held at ``UNIT_COUNTS["training_pass"]`` passes, shuffles and the holdout check included),
 ``rollout_step`` (``ModelPhase.rollout`` at batch F), ``env_step``, ``sac_update`` (the epoch's G3
 scans) and ``adapt_iteration`` (``Steps.adapt``); they all start from one saved state (the preset's
 random exploration and one rollout step), made once per ``ab`` run by a process with the package's
@@ -46,7 +46,6 @@ UNITS = ("model_step", "training_pass", "rollout_step", "env_step", "sac_update"
 # Units per program call of each phase unit (the epoch unit: one epoch per call).
 UNIT_COUNTS = dict(model_step=200, training_pass=3, rollout_step=5, env_step=2000, sac_update=1000,
                    adapt_iteration=20)
-TRAINING_PASSES = UNIT_COUNTS["training_pass"]
 VERDICT_P = 0.01  # the Mann-Whitney p-value below which separated quartiles give a verdict
 PAIRED_P = 0.05  # the Wilcoxon p-value below which the per-round ratios give a paired verdict
 WORKER_TIMEOUT_S = 3600  # a process that takes longer counts as a failed measurement of its arm
