@@ -36,8 +36,8 @@ ROUNDING_OVERRIDES = {"env_model": "fast"}
 
 class SmokeRun(tuple):
     """(config, trainer, states, metrics) of ``run_epochs``; ``epoch_programs``: how many epoch
-    programs the trainer had compiled when the run ended (read then: the suite clears JAX's caches
-    after each test module, tests/conftest.py)."""
+    programs the trainer had compiled when the run ended (read then: the run releases them,
+    tests/conftest.py says why)."""
 
     epoch_programs: int
 
@@ -56,7 +56,8 @@ def run_epochs(algo: str, epochs: int, overrides: dict | None = None) -> SmokeRu
         metrics.append(jax.tree.map(lambda x: float(x[0]), m))
     states.append(jax.tree.map(np.asarray, ts))
     result = SmokeRun((cfg, trainer, states, metrics))
-    result.epoch_programs = trainer.epoch._cache_size()
+    result.epoch_programs = trainer.epoch_programs
+    trainer.release()  # the fixtures live all session: keep their programs' memory maps from piling up
     return result
 
 

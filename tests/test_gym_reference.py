@@ -49,9 +49,11 @@ def test_gym_env_matches_mujoco_c_step_by_step(name):
     """Observations within 1e-4 after 1 step and 1e-2 up to step 10,
     rewards within 1e-4 over the first 10 steps, and the same first termination step in every episode
     that terminates within 100 steps in either simulator while the two runs still agree (obs within
-    1e-2 at every step up to the end). Where float32 rounding has already parted the runs (ant, from step 16 on one start; the
-    same model in float64 matches MuJoCo C to 1e-14 over all 100 steps) the later steps are chaotic
-    and only counted: at most one such episode."""
+    1e-2 at every step up to the end), with at least one such terminating episode compared. Where
+    float32 rounding has already parted the runs the later steps are chaotic and their terminations
+    are not compared: ant parted from step 16 on one of the 5 starts on an Intel Xeon, and on 4 of
+    them (steps 16-48) on an AMD EPYC; the same model in float64 matches MuJoCo C to 1e-14 over all
+    100 steps."""
     traj = trajectories(name)
     err = traj.obs_error()
     assert np.nanmax(err[0]) < OBS_TOL_1, f"step 1: {np.nanmax(err[0]):.2e}"
@@ -60,12 +62,12 @@ def test_gym_env_matches_mujoco_c_step_by_step(name):
     reward_err = np.abs(traj.reward[:10] - traj.ref_reward[:10])
     assert np.nanmax(reward_err) < REWARD_TOL, f"rewards: {np.nanmax(reward_err):.2e}"
     ours, theirs, parted = traj.first_termination(True), traj.first_termination(False), traj.first_divergence(1e-2)
-    comparable = [p is None for p in parted]  # agreed (obs within 1e-2) at every step both recorded
-    chaotic = [i for i, ok in enumerate(comparable) if not ok and ours[i] != theirs[i]]
-    assert len(chaotic) <= 1, f"terminations after the runs parted: ours {ours}, MuJoCo C {theirs}, parted {parted}"
-    assert [t for t, ok in zip(ours, comparable) if ok] == [r for r, ok in zip(theirs, comparable) if ok]
+    # agreed (obs within 1e-2) at every step both recorded
+    agreed = [(t, r) for t, r, p in zip(ours, theirs, parted) if p is None]
+    assert [t for t, _ in agreed] == [r for _, r in agreed], f"ours {ours}, MuJoCo C {theirs}, parted {parted}"
     if name in ("hopper", "walker2d", "inverted_pendulum", "humanoid", "ant"):
         assert any(t is not None for t in traj.first_termination()), "random actions must end some episodes"
+        assert any(r is not None for _, r in agreed), f"no terminating episode agreed to its end: parted {parted}"
     else:
         assert not traj.terminated.any()
 

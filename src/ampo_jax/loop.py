@@ -552,6 +552,7 @@ class Trainer:
     def __init__(self, config: Config, env: MjxEnv, progress: Optional[Callable] = None,
                  devices: Optional[Sequence] = None, study_values: Optional[dict] = None):
         self.config = config
+        self._programs: dict = {}  # run_epoch's compiled programs, by state type
         self.points = len(next(iter(study_values.values()))) // config.seeds if study_values else 1
         self.members = self.points * config.seeds
         self.devices = list(devices) if devices else jax.local_devices()[:1]
@@ -616,6 +617,21 @@ class Trainer:
         return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes)
 
     def run_epoch(self, ts, epoch_index: int):
-        """One epoch and its evaluation -> (ts, metrics)."""
-        ts, metrics, eval_keys = self.epoch(ts, jnp.asarray(epoch_index, jnp.int32), *self.study_values)
-        return ts, {**metrics, **self.evaluate(self.policy_state(ts), eval_keys)}
+        """One epoch and its evaluation -> (ts, metrics), by the programs ``compile`` makes for states
+        typed like ``ts`` (compiled once per state type and kept: ``epoch_programs`` counts them), so
+        a caller stepping epochs itself runs, and caches, the very programs ``run.train`` runs."""
+        leaves, treedef = jax.tree.flatten(ts)
+        signature = (treedef, tuple(jax.typeof(x) for x in leaves))
+        if signature not in self._programs:
+            self._programs[signature] = self.compile(ts)
+        return self._programs[signature](ts, jnp.asarray(epoch_index, jnp.int32))
+
+    @property
+    def epoch_programs(self) -> int:
+        """How many epoch programs ``run_epoch`` has compiled: one per state type it was called with."""
+        return len(self._programs)
+
+    def release(self) -> None:
+        """Drops the programs ``run_epoch`` keeps (an XLA:CPU program holds thousands of memory maps;
+        docs/troubleshooting.md); a later ``run_epoch`` compiles again, or reads the persistent cache."""
+        self._programs.clear()
