@@ -25,15 +25,39 @@ def test_compilation_cache_folder_is_overridable_and_can_be_disabled(tmp_path):
 
 def test_import_turns_off_the_concurrent_cpu_scheduler_unless_told_otherwise():
     probe = "import ampo_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "AMPO_JAX_CONCURRENT_SCHEDULER")}
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "AMPO_JAX_CONCURRENT_SCHEDULER", "AMPO_JAX_OWN_XLA_FLAG")}
     run = lambda extra: subprocess.run([sys.executable, "-c", probe], env={**env, **extra},
                                        capture_output=True, text=True, check=True).stdout.strip()
-    assert run({}) == "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-    assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    ours = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    assert run({}) == ours
+    assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x " + ours
     assert run({"AMPO_JAX_CONCURRENT_SCHEDULER": "1"}) == ""
     # a user's own scheduler choice wins: nothing of ours beside it
     for own in ("--xla_cpu_scheduler_type=default", "--xla_cpu_enable_concurrency_optimized_scheduler=true"):
         assert run({"XLA_FLAGS": own}) == own
+
+
+def test_a_child_process_does_not_take_the_parents_flag_for_the_users_choice():
+    """A process started by one that imported the package inherits our flag and its mark: the child
+    adds it once, not twice, and still compiles its programs with XLA's default scheduler where safe;
+    a scheduler the child's caller added after ours is the user's, and ours goes."""
+    probe = ("import ampo_jax, os; from ampo_jax import xla; "
+             "print(os.environ['XLA_FLAGS'], '|', ampo_jax._USER_XLA_FLAGS, '|', xla.user_chose_scheduler())")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "AMPO_JAX_CONCURRENT_SCHEDULER", "AMPO_JAX_OWN_XLA_FLAG")}
+    run = lambda extra: subprocess.run([sys.executable, "-c", probe], env={**env, **extra},
+                                       capture_output=True, text=True, check=True).stdout.strip()
+    ours = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    mark = {"AMPO_JAX_OWN_XLA_FLAG": ours}
+    assert run({"XLA_FLAGS": ours, **mark}) == f"{ours} |  | False"
+    inherited = f"--xla_dump_to=/tmp/x {ours} --xla_force_host_platform_device_count=2"
+    assert run({"XLA_FLAGS": inherited, **mark}) == \
+        f"--xla_dump_to=/tmp/x --xla_force_host_platform_device_count=2 {ours} | " \
+        "--xla_dump_to=/tmp/x --xla_force_host_platform_device_count=2 | False"
+    own = "--xla_cpu_scheduler_type=default"
+    assert run({"XLA_FLAGS": f"{ours} {own}", **mark}) == f"{own} | {own} | True"
+    assert run({"XLA_FLAGS": ours}) == f"{ours} | {ours} | True"  # no mark: the user's own flag
 
 
 def test_importing_the_package_plot_and_rundir_loads_no_jax_but_jax_then_uses_the_cache(tmp_path):

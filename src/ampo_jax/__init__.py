@@ -11,7 +11,8 @@ variable as ours, so a child process with its own ``AMPO_JAX_CACHE_DIR`` still g
 
 It also adds ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (unless
 ``XLA_FLAGS`` already chooses a CPU scheduler, with that flag or ``--xla_cpu_scheduler_type``, or
-``AMPO_JAX_CONCURRENT_SCHEDULER=1``: a user's own flags win), making the memory-optimized scheduler
+``AMPO_JAX_CONCURRENT_SCHEDULER=1``: a user's own flags win; ``AMPO_JAX_OWN_XLA_FLAG`` marks it as
+ours, so a child process does not take it for the user's), making the memory-optimized scheduler
 every program's default. With XLA's default scheduler, two LAPACK factorizations that no data path
 orders can run at once and deadlock XLA:CPU's thread pool (docs/troubleshooting.md). The run's own
 programs are compiled through ``ampo_jax.xla``, which gives XLA's default scheduler back to every
@@ -60,16 +61,33 @@ def _enable_compilation_cache() -> None:
 
 # A user's XLA_FLAGS that choose the CPU scheduler themselves get no flag of ours beside them.
 _SCHEDULER_FLAGS = ("xla_cpu_enable_concurrency_optimized_scheduler", "xla_cpu_scheduler_type")
+_FLAG = f"--{_SCHEDULER_FLAGS[0]}=false"  # the one this package adds
+# Set to _FLAG where this package added it: a child process inherits both, and takes ours back out
+# before it reads the user's flags (else every subprocess of a run, a sweep's workers, a test
+# process of pytest-xdist, would count our flag as the user's choice).
+_OWN_FLAG = "AMPO_JAX_OWN_XLA_FLAG"
 
 
-def _avoid_cpu_pool_deadlock() -> None:
+def _user_xla_flags() -> str:
+    """XLA_FLAGS without the flag an ancestor process that imported this package added."""
     flags = os.environ.get("XLA_FLAGS", "")
-    flag = _SCHEDULER_FLAGS[0]
-    if any(f in flags for f in _SCHEDULER_FLAGS) or os.environ.get("AMPO_JAX_CONCURRENT_SCHEDULER") == "1":
+    if os.environ.get(_OWN_FLAG) == _FLAG:
+        head, found, tail = flags.rpartition(_FLAG)
+        if found:
+            flags = " ".join((head + tail).split())
+    return flags
+
+
+def _avoid_cpu_pool_deadlock(user_flags: str) -> None:
+    if any(f in user_flags for f in _SCHEDULER_FLAGS) or os.environ.get("AMPO_JAX_CONCURRENT_SCHEDULER") == "1":
+        os.environ.pop(_OWN_FLAG, None)
+        if user_flags or "XLA_FLAGS" in os.environ:
+            os.environ["XLA_FLAGS"] = user_flags
         return
-    os.environ["XLA_FLAGS"] = (flags + f" --{flag}=false").strip()
+    os.environ["XLA_FLAGS"] = (user_flags + " " + _FLAG).strip()
+    os.environ[_OWN_FLAG] = _FLAG
 
 
-_USER_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")  # before ours are added (ampo_jax.xla reads it)
-_avoid_cpu_pool_deadlock()
+_USER_XLA_FLAGS = _user_xla_flags()  # before ours are added (ampo_jax.xla reads it)
+_avoid_cpu_pool_deadlock(_USER_XLA_FLAGS)
 _enable_compilation_cache()

@@ -211,6 +211,7 @@ def _child(spec: dict, xla_flags: str | None) -> dict:
     env.pop("AMPO_JAX_OWN_CACHE_DIR", None)
     if xla_flags is not None:
         env.pop("AMPO_JAX_CONCURRENT_SCHEDULER", None)
+        env.pop("AMPO_JAX_OWN_XLA_FLAG", None)  # the arm's flags are all the user's, none inherited
         if xla_flags:
             env["XLA_FLAGS"] = xla_flags
         else:
