@@ -23,12 +23,17 @@ def test_compilation_cache_folder_is_overridable_and_can_be_disabled(tmp_path):
     assert _cache_dir({"AMPO_JAX_CACHE_DIR": "off"}) == "None"
 
 
-def test_import_turns_off_the_concurrent_cpu_scheduler_unless_told_otherwise():
-    probe = "import ampo_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
+def _scheduler_probe(code: str):
+    """``run(extra_env)`` -> what ``code`` prints in a fresh process whose environment has none of the
+    scheduler variables but those in ``extra_env``."""
     env = {k: v for k, v in os.environ.items()
            if k not in ("XLA_FLAGS", "AMPO_JAX_CONCURRENT_SCHEDULER", "AMPO_JAX_OWN_XLA_FLAG")}
-    run = lambda extra: subprocess.run([sys.executable, "-c", probe], env={**env, **extra},
-                                       capture_output=True, text=True, check=True).stdout.strip()
+    return lambda extra: subprocess.run([sys.executable, "-c", code], env={**env, **extra},
+                                        capture_output=True, text=True, check=True).stdout.strip()
+
+
+def test_import_turns_off_the_concurrent_cpu_scheduler_unless_told_otherwise():
+    run = _scheduler_probe("import ampo_jax, os; print(os.environ.get('XLA_FLAGS', ''))")
     ours = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
     assert run({}) == ours
     assert run({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x " + ours
@@ -42,12 +47,8 @@ def test_a_child_process_does_not_take_the_parents_flag_for_the_users_choice():
     """A process started by one that imported the package inherits our flag and its mark: the child
     adds it once, not twice, and still compiles its programs with XLA's default scheduler where safe;
     a scheduler the child's caller added after ours is the user's, and ours goes."""
-    probe = ("import ampo_jax, os; from ampo_jax import xla; "
-             "print(os.environ['XLA_FLAGS'], '|', ampo_jax._USER_XLA_FLAGS, '|', xla.user_chose_scheduler())")
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("XLA_FLAGS", "AMPO_JAX_CONCURRENT_SCHEDULER", "AMPO_JAX_OWN_XLA_FLAG")}
-    run = lambda extra: subprocess.run([sys.executable, "-c", probe], env={**env, **extra},
-                                       capture_output=True, text=True, check=True).stdout.strip()
+    run = _scheduler_probe("import ampo_jax, os; from ampo_jax import xla; print(os.environ['XLA_FLAGS'], '|', "
+                           "ampo_jax._USER_XLA_FLAGS, '|', xla.user_chose_scheduler())")
     ours = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
     mark = {"AMPO_JAX_OWN_XLA_FLAG": ours}
     assert run({"XLA_FLAGS": ours, **mark}) == f"{ours} |  | False"
