@@ -81,7 +81,7 @@ def _user_xla_flags() -> str:
 def _avoid_cpu_pool_deadlock(user_flags: str) -> None:
     if any(f in user_flags for f in _SCHEDULER_FLAGS) or os.environ.get("AMPO_JAX_CONCURRENT_SCHEDULER") == "1":
         os.environ.pop(_OWN_FLAG, None)
-        if user_flags or "XLA_FLAGS" in os.environ:
+        if "XLA_FLAGS" in os.environ:  # an inherited flag of ours goes
             os.environ["XLA_FLAGS"] = user_flags
         return
     os.environ["XLA_FLAGS"] = (user_flags + " " + _FLAG).strip()
