@@ -38,6 +38,36 @@ def test_uninterrupted_run_leaves_one_checkpoint_of_the_last_epoch(uninterrupted
     assert len(text(uninterrupted, "times.csv").splitlines()) == 1 + 4
 
 
+def test_a_second_run_of_the_config_in_the_process_reuses_its_programs_and_equals_the_first(uninterrupted, tmp_path):
+    """``run.train`` keeps its last run's programs: the same config again lowers and compiles
+    nothing (no jax lowering or XLA compile event, not even an eager op's) and writes the same
+    metrics; another config or ``run.release_programs`` drops them."""
+    events = []
+
+    def listen(event, duration, **kwargs):
+        if event in ("/jax/core/compile/jaxpr_to_mlir_module_duration", "/jax/core/compile/backend_compile_duration"):
+            events.append((event, kwargs.get("fun_name")))
+
+    run.train(CFG, str(tmp_path / "first"), log=lambda line: None)  # the kept run is this file's CFG now
+    lines = []
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        run.train(CFG, str(tmp_path / "again"), log=lines.append)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert any("programs reused from this process's last run" in line for line in lines), lines
+    assert not any("epoch program compiled" in line for line in lines)
+    assert events == [], events
+    assert text(str(tmp_path / "again")) == text(uninterrupted)
+    kept = run._kept["trainer"]
+    other = smoke_runs.smoke_config("ampo", seed=3)
+    with pytest.raises(smoke_runs.Crash):  # stopped before its programs are traced
+        run.train(other, str(tmp_path / "other"), log=smoke_runs.crash_after("ampo on"))
+    assert run._kept["key"][0] == other and run._kept["trainer"] is not kept
+    run.release_programs()
+    assert run._kept == {}
+
+
 def test_checkpoint_restores_every_leaf_of_the_state(ampo_run, tmp_path):
     cfg, trainer, states, _ = ampo_run  # the shared run: CFG, driven epoch by epoch
     assert cfg == CFG

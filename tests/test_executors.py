@@ -1,9 +1,10 @@
 """Where a sweep's cells run (``--executor local|submitit|ray``), Ctrl-C on the driver, requeue,
 and the cell locks between processes. The engines' tests skip without the ``cluster`` extra.
 
-The cells are test_sweep's two SAC cells at 100 epochs with the replay buffer held at the shared
+The cells are test_sweep's two SAC cells at 40 epochs with the replay buffer held at the shared
 smoke runs' 300 slots: the same programs as the shared 4-epoch runs (so the compilation cache
-serves them), but enough epochs that a cell is still training when a test stops it."""
+serves them), but enough epochs that a cell is still training when a test stops it (a smoke SAC
+epoch and its checkpoint take about 0.3 s: a cell trains for about 12 s after its first epoch)."""
 
 import os
 import re
@@ -24,7 +25,7 @@ for _engine in ("ray", "submitit"):  # imported at collection: their log handler
     except ImportError:
         pass
 
-EPOCHS = 100
+EPOCHS = 40
 LONG = re.sub(r"^epochs = 4 .*$", f'epochs = {EPOCHS}\nset = {{"loop.replay_capacity" = 300}}', SWEEP,
               flags=re.M)
 CELLS = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]

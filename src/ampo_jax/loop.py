@@ -536,6 +536,13 @@ class CompiledEpoch(NamedTuple):
 SEED_AXIS = "seed"  # the mesh axis a run's seeds are sharded over
 
 
+def state_signature(ts) -> tuple:
+    """What a compiled epoch program is specific to: the state's tree and each leaf's type (shape,
+    dtype, weak type, sharding's memory kind)."""
+    leaves, treedef = jax.tree.flatten(ts)
+    return treedef, tuple(jax.typeof(x) for x in leaves)
+
+
 class Trainer:
     """The host side: the vmapped-over-seeds, jitted-once functions of one run.
 
@@ -553,6 +560,7 @@ class Trainer:
                  devices: Optional[Sequence] = None, study_values: Optional[dict] = None):
         self.config = config
         self._programs: dict = {}  # run_epoch's compiled programs, by state type
+        self._state_shapes = None
         self.points = len(next(iter(study_values.values()))) // config.seeds if study_values else 1
         self.members = self.points * config.seeds
         self.devices = list(devices) if devices else jax.local_devices()[:1]
@@ -612,16 +620,19 @@ class Trainer:
         return ts.replace(**{name: getattr(explored, name) for name in EXPLORED})
 
     def state_shapes(self) -> Any:
-        """The shapes, dtypes and shardings of ``start()``'s state, computed without running it."""
-        shapes = jax.eval_shape(self.start)
-        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes)
+        """The shapes, dtypes and shardings of ``start()``'s state, computed (traced) once without
+        running it."""
+        if self._state_shapes is None:
+            shapes = jax.eval_shape(self.start)
+            self._state_shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding),
+                                              shapes)
+        return self._state_shapes
 
     def run_epoch(self, ts, epoch_index: int):
         """One epoch and its evaluation -> (ts, metrics), by the programs ``compile`` makes for states
         typed like ``ts`` (compiled once per state type and kept: ``epoch_programs`` counts them), so
         a caller stepping epochs itself runs, and caches, the very programs ``run.train`` runs."""
-        leaves, treedef = jax.tree.flatten(ts)
-        signature = (treedef, tuple(jax.typeof(x) for x in leaves))
+        signature = state_signature(ts)
         if signature not in self._programs:
             self._programs[signature] = self.compile(ts)
         return self._programs[signature](ts, jnp.asarray(epoch_index, jnp.int32))

@@ -427,6 +427,34 @@ def _start_run_dir(part: Part, meta: dict, study_dir: Optional[str], points: int
     rundir.write_json(os.path.join(part.out_dir, rundir.CONFIG), dict(meta, sweep=part.sweep) if part.sweep else meta)
 
 
+# The programs of this process's last run, for the next run of the same config on the same devices
+# in this process (a resume after a crash, a notebook's second run, a test's reference run): it
+# reuses them instead of tracing its functions and loading its programs again (about 15 s for a
+# smoke run of AMPO; an XLA compile if the persistent cache is off). Only the last run's: every
+# XLA:CPU program holds thousands of memory maps (docs/troubleshooting.md). A study's programs and
+# those of a run with live progress (its callback is the run's own) are not kept.
+_kept: dict = {}
+
+
+def release_programs() -> None:
+    """Drop the compiled programs ``train`` keeps from this process's last run."""
+    _kept.clear()
+
+
+def _trainer(cfg: config_lib.Config, env, live: "_Progress", progress: bool, devices: list,
+             values: Optional[dict]) -> tuple[Trainer, dict]:
+    """The run's trainer and its compiled epoch programs by state signature: the last run's, if it
+    had this config and these devices (``_kept``), else new ones (kept unless a study or progress)."""
+    key = (cfg, tuple(devices))
+    if values is None and not progress and _kept.get("key") == key:
+        return _kept["trainer"], _kept["epochs"]
+    _kept.clear()
+    trainer, epochs = Trainer(cfg, env, live if progress else None, devices, values), {}
+    if values is None and not progress:
+        _kept.update(key=key, trainer=trainer, epochs=epochs)
+    return trainer, epochs
+
+
 class _Session:
     """One session of a run (its start, or a resume): the compiled epoch program, the checkpointer,
     the training state of all seeds (of every point of a study), the rows (per part) and times so
@@ -437,7 +465,7 @@ class _Session:
         self.parts, self.study, self.home, self.live, self.log = parts, st, home, live, log
         self.cfg = cfg = parts[0].cfg
         values = study_lib.member_values([p.cfg for p in parts], st.fields, cfg.seeds) if st else None
-        self.trainer = Trainer(cfg, env, live if progress else None, devices, values)
+        self.trainer, self._epoch_programs = _trainer(cfg, env, live, progress, devices, values)
         self.ckpt = checkpoint.Checkpointer(home)
         configs = [config_lib.to_dict(p.cfg) for p in parts]
         self.ident = checkpoint.identity(configs[0] if st is None else {"study": st.to_dict(), "configs": configs})
@@ -461,12 +489,19 @@ class _Session:
                 self.log(f"{self.home} has no checkpoint yet: starting the run from the beginning")
             self._start()
         t_compile = time.perf_counter()
-        self.epoch_program = self.trainer.compile(self.ts)
+        signature = loop.state_signature(self.ts)
+        reused = signature in self._epoch_programs
+        if not reused:
+            self._epoch_programs[signature] = self.trainer.compile(self.ts)
+        self.epoch_program = self._epoch_programs[signature]
         self.compile_s = time.perf_counter() - t_compile
-        self.log(f"{'state restored' if self.restored else 'initial exploration done'} in "
-                 f"{t_compile - self.t_start:.1f} s; epoch program compiled in "
-                 f"{self.epoch_program.lower_s + self.epoch_program.compile_s:.1f} s, its evaluation in "
-                 f"{self.epoch_program.evaluate_compile_s:.1f} s")
+        done = f"{'state restored' if self.restored else 'initial exploration done'} in {t_compile - self.t_start:.1f} s"
+        if reused:
+            self.log(f"{done}; epoch and evaluation programs reused from this process's last run of this config")
+        else:
+            self.log(f"{done}; epoch program compiled in "
+                     f"{self.epoch_program.lower_s + self.epoch_program.compile_s:.1f} s, its evaluation in "
+                     f"{self.epoch_program.evaluate_compile_s:.1f} s")
 
     def _restore(self, latest: int) -> None:
         saved = self.ckpt.read_meta(latest)
