@@ -2,6 +2,7 @@
 that never stopped; a checkpoint from another config or other code is refused."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -12,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from ampo_jax import checkpoint, cli, rundir, run
+from ampo_jax import checkpoint, cli, loop, rundir, run
 import smoke_runs
 
 # AMPO carries the most state (model, both buffers, critic and its optimizers); epoch 0 adapts and
@@ -125,6 +126,37 @@ def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted
     assert text(out) == text(uninterrupted)
 
 
+def test_live_progress_lines_name_each_chunk_phase_the_env_steps_and_the_etas():
+    """The host end of the progress callback, fed the calls a 4-epoch MBPO smoke epoch program
+    makes with the monitoring critic (epoch, steps done, phase at each of its 2 chunks; the slow
+    test below and tests/test_devices.py see them come from inside a compiled epoch)."""
+    cfg = smoke_runs.smoke_config("mbpo", {"adapt.monitor": "true"})
+    lines = []
+    live = run._Progress(cfg, lines.append, every_s=0.0)
+    half = cfg.loop.epoch_length // 2
+    for epoch in range(cfg.epochs):
+        live.start_epoch(math.nan if epoch == 0 else 1.0)  # the run's mean epoch time, from epoch 2 on
+        for steps in (0, half):
+            for phase in (loop.PHASE_MODEL, loop.PHASE_SAC):
+                live(np.int32(epoch), np.int32(steps), np.int32(phase))
+                time.sleep(0.001)  # time passes: the ETAs extrapolate from it
+    assert len(lines) == 4 * cfg.epochs
+    assert [line.split(" | ")[0:2] for line in lines[4:8]] == [
+        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 50"],
+        ["  epoch 2/4: env steps, SAC updates", "env steps 50"],
+        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 75"],
+        ["  epoch 2/4: env steps, SAC updates", "env steps 75"]]
+    assert "epoch ETA" in lines[-1] and "run ETA" in lines[-1] and "run ETA" in lines[7]
+    assert "ETA" not in lines[4]  # the epoch's first point: nothing to extrapolate from yet
+    assert "epoch ETA" in lines[2] and "run ETA" not in lines[2]  # epoch 1: no mean epoch time yet
+    lines.clear()
+    slow = run._Progress(cfg, lines.append, every_s=3600.0)
+    slow.start_epoch(1.0)
+    slow(np.int32(0), np.int32(half), np.int32(loop.PHASE_MODEL))
+    assert lines == []  # at most one line per every_s
+
+
+@pytest.mark.slow  # its epoch program has callbacks, so it is compiled in every run (never cached): about 50 s
 def test_live_progress_reports_each_chunk_phase_from_inside_the_epoch(tmp_path):
     cfg = smoke_runs.smoke_config("mbpo", {"adapt.monitor": "true"})
     lines = []

@@ -1,5 +1,6 @@
 """Where a sweep's cells run (``--executor local|submitit|ray``), Ctrl-C on the driver, requeue,
-and the cell locks between processes. The engines' tests skip without the ``cluster`` extra.
+and the cell locks between processes. The engines' tests skip without the ``cluster`` extra; their
+whole interrupted-and-resumed sweeps are slow tests (``make test-slow``), the local one is not.
 
 The cells are test_sweep's two SAC cells at 40 epochs with the replay buffer held at the shared
 smoke runs' 300 slots: the same programs as the shared 4-epoch runs (so the compilation cache
@@ -127,6 +128,7 @@ def job_log(out, name) -> str:
     return mine[0]
 
 
+@pytest.mark.slow  # a whole interrupted and resumed sweep, as the local test's, on its engine: about 60 s
 def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep, tmp_path):
     """Both cells as jobs of submitit's local executor; the first one is preempted mid-run: its
     job gets submitit's signal (SIGUSR2, what SLURM sends), CellTask.checkpoint stops the cell
@@ -166,6 +168,7 @@ def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep,
     assert_equals_uninterrupted(out, reference)
 
 
+@pytest.mark.slow  # a whole interrupted and resumed sweep, as the local test's, on its engine: about 60 s
 def test_ray_local_trains_the_sweep_and_ctrl_c_cancels_every_cell_checkpointed(long_sweep, tmp_path):
     """A local Ray (2 CPUs, a cell each): Ctrl-C on the driver cancels both tasks, each passes
     SIGINT on to its cell, which stops after its epoch; the same call then finishes the sweep."""
