@@ -60,13 +60,14 @@ def test_a_second_run_of_the_config_in_the_process_reuses_its_programs_and_equal
     assert not any("epoch program compiled" in line for line in lines)
     assert events == [], events
     assert text(str(tmp_path / "again")) == text(uninterrupted)
-    kept = run._kept["trainer"]
+    kept = dict(run._kept)
     other = smoke_runs.smoke_config("ampo", seed=3)
     with pytest.raises(smoke_runs.Crash):  # stopped before its programs are traced
         run.train(other, str(tmp_path / "other"), log=smoke_runs.crash_after("ampo on"))
-    assert run._kept["key"][0] == other and run._kept["trainer"] is not kept
+    assert run._kept["key"][0] == other and run._kept["trainer"] is not kept["trainer"]
     run.release_programs()
     assert run._kept == {}
+    run._kept.update(kept)  # CFG's programs again, for this file's later tests
 
 
 def test_checkpoint_restores_every_leaf_of_the_state(ampo_run, tmp_path):

@@ -536,13 +536,6 @@ class CompiledEpoch(NamedTuple):
 SEED_AXIS = "seed"  # the mesh axis a run's seeds are sharded over
 
 
-def state_signature(ts) -> tuple:
-    """What a compiled epoch program is specific to: the state's tree and each leaf's type (shape,
-    dtype, weak type, sharding's memory kind)."""
-    leaves, treedef = jax.tree.flatten(ts)
-    return treedef, tuple(jax.typeof(x) for x in leaves)
-
-
 class Trainer:
     """The host side: the vmapped-over-seeds, jitted-once functions of one run.
 
@@ -559,7 +552,7 @@ class Trainer:
     def __init__(self, config: Config, env: MjxEnv, progress: Optional[Callable] = None,
                  devices: Optional[Sequence] = None, study_values: Optional[dict] = None):
         self.config = config
-        self._programs: dict = {}  # run_epoch's compiled programs, by state type
+        self._programs: dict = {}  # program's compiled programs, by state type
         self._state_shapes = None
         self.points = len(next(iter(study_values.values()))) // config.seeds if study_values else 1
         self.members = self.points * config.seeds
@@ -628,21 +621,26 @@ class Trainer:
                                               shapes)
         return self._state_shapes
 
-    def run_epoch(self, ts, epoch_index: int):
-        """One epoch and its evaluation -> (ts, metrics), by the programs ``compile`` makes for states
-        typed like ``ts`` (compiled once per state type and kept: ``epoch_programs`` counts them), so
-        a caller stepping epochs itself runs, and caches, the very programs ``run.train`` runs."""
-        signature = state_signature(ts)
+    def program(self, ts) -> CompiledEpoch:
+        """The programs ``compile`` makes for states typed like ``ts``, compiled once per state type
+        and kept (``epoch_programs`` counts them)."""
+        leaves, treedef = jax.tree.flatten(ts)
+        signature = (treedef, tuple(jax.typeof(x) for x in leaves))
         if signature not in self._programs:
             self._programs[signature] = self.compile(ts)
-        return self._programs[signature](ts, jnp.asarray(epoch_index, jnp.int32))
+        return self._programs[signature]
+
+    def run_epoch(self, ts, epoch_index: int):
+        """One epoch and its evaluation -> (ts, metrics), by ``program(ts)``: a caller stepping epochs
+        itself runs, and caches, the very programs ``run.train`` runs."""
+        return self.program(ts)(ts, jnp.asarray(epoch_index, jnp.int32))
 
     @property
     def epoch_programs(self) -> int:
-        """How many epoch programs ``run_epoch`` has compiled: one per state type it was called with."""
+        """How many epoch programs ``program`` has compiled: one per state type it was called with."""
         return len(self._programs)
 
     def release(self) -> None:
-        """Drops the programs ``run_epoch`` keeps (an XLA:CPU program holds thousands of memory maps;
+        """Drops the programs ``program`` keeps (an XLA:CPU program holds thousands of memory maps;
         docs/troubleshooting.md); a later ``run_epoch`` compiles again, or reads the persistent cache."""
         self._programs.clear()

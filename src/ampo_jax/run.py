@@ -442,17 +442,19 @@ def release_programs() -> None:
 
 
 def _trainer(cfg: config_lib.Config, env, live: "_Progress", progress: bool, devices: list,
-             values: Optional[dict]) -> tuple[Trainer, dict]:
-    """The run's trainer and its compiled epoch programs by state signature: the last run's, if it
-    had this config and these devices (``_kept``), else new ones (kept unless a study or progress)."""
+             values: Optional[dict]) -> Trainer:
+    """The run's trainer, with the epoch programs it compiled (``Trainer.program``): the last run's
+    if it had this config and these devices (``_kept``), else a new one (kept unless a study's or
+    with live progress)."""
     key = (cfg, tuple(devices))
-    if values is None and not progress and _kept.get("key") == key:
-        return _kept["trainer"], _kept["epochs"]
+    keep = values is None and not progress
+    if keep and _kept.get("key") == key:
+        return _kept["trainer"]
     _kept.clear()
-    trainer, epochs = Trainer(cfg, env, live if progress else None, devices, values), {}
-    if values is None and not progress:
-        _kept.update(key=key, trainer=trainer, epochs=epochs)
-    return trainer, epochs
+    trainer = Trainer(cfg, env, live if progress else None, devices, values)
+    if keep:
+        _kept.update(key=key, trainer=trainer)
+    return trainer
 
 
 class _Session:
@@ -465,7 +467,7 @@ class _Session:
         self.parts, self.study, self.home, self.live, self.log = parts, st, home, live, log
         self.cfg = cfg = parts[0].cfg
         values = study_lib.member_values([p.cfg for p in parts], st.fields, cfg.seeds) if st else None
-        self.trainer, self._epoch_programs = _trainer(cfg, env, live, progress, devices, values)
+        self.trainer = _trainer(cfg, env, live, progress, devices, values)
         self.ckpt = checkpoint.Checkpointer(home)
         configs = [config_lib.to_dict(p.cfg) for p in parts]
         self.ident = checkpoint.identity(configs[0] if st is None else {"study": st.to_dict(), "configs": configs})
@@ -489,11 +491,9 @@ class _Session:
                 self.log(f"{self.home} has no checkpoint yet: starting the run from the beginning")
             self._start()
         t_compile = time.perf_counter()
-        signature = loop.state_signature(self.ts)
-        reused = signature in self._epoch_programs
-        if not reused:
-            self._epoch_programs[signature] = self.trainer.compile(self.ts)
-        self.epoch_program = self._epoch_programs[signature]
+        compiled = self.trainer.epoch_programs
+        self.epoch_program = self.trainer.program(self.ts)
+        reused = self.trainer.epoch_programs == compiled
         self.compile_s = time.perf_counter() - t_compile
         done = f"{'state restored' if self.restored else 'initial exploration done'} in {t_compile - self.t_start:.1f} s"
         if reused:
