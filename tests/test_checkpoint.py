@@ -127,6 +127,19 @@ def test_sigint_mid_epoch_stops_after_that_epoch_and_resume_equals_uninterrupted
     assert text(out) == text(uninterrupted)
 
 
+def assert_live_lines(lines, epochs):
+    """The progress lines of the 4-epoch MBPO smoke run with the monitoring critic: two chunks of 25
+    steps per 50-step epoch, the model phase, then the real steps, of each."""
+    assert len(lines) == 4 * epochs
+    assert [line.split(" | ")[0:2] for line in lines[4:8]] == [
+        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 50"],
+        ["  epoch 2/4: env steps, SAC updates", "env steps 50"],
+        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 75"],
+        ["  epoch 2/4: env steps, SAC updates", "env steps 75"]]
+    assert "epoch ETA" in lines[-1] and "run ETA" in lines[-1] and "run ETA" in lines[7]
+    assert "ETA" not in lines[4]  # the epoch's first point: nothing to extrapolate from yet
+
+
 def test_live_progress_lines_name_each_chunk_phase_the_env_steps_and_the_etas():
     """The host end of the progress callback, fed the calls a 4-epoch MBPO smoke epoch program
     makes with the monitoring critic (epoch, steps done, phase at each of its 2 chunks; the slow
@@ -141,14 +154,7 @@ def test_live_progress_lines_name_each_chunk_phase_the_env_steps_and_the_etas():
             for phase in (loop.PHASE_MODEL, loop.PHASE_SAC):
                 live(np.int32(epoch), np.int32(steps), np.int32(phase))
                 time.sleep(0.001)  # time passes: the ETAs extrapolate from it
-    assert len(lines) == 4 * cfg.epochs
-    assert [line.split(" | ")[0:2] for line in lines[4:8]] == [
-        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 50"],
-        ["  epoch 2/4: env steps, SAC updates", "env steps 50"],
-        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 75"],
-        ["  epoch 2/4: env steps, SAC updates", "env steps 75"]]
-    assert "epoch ETA" in lines[-1] and "run ETA" in lines[-1] and "run ETA" in lines[7]
-    assert "ETA" not in lines[4]  # the epoch's first point: nothing to extrapolate from yet
+    assert_live_lines(lines, cfg.epochs)
     assert "epoch ETA" in lines[2] and "run ETA" not in lines[2]  # epoch 1: no mean epoch time yet
     lines.clear()
     slow = run._Progress(cfg, lines.append, every_s=3600.0)
@@ -163,15 +169,7 @@ def test_live_progress_reports_each_chunk_phase_from_inside_the_epoch(tmp_path):
     lines = []
     run.train(cfg, str(tmp_path / "live"), log=lines.append, progress=True, progress_every_s=0.0)
     live = [line for line in lines if line.startswith("  epoch")]
-    # two chunks of 25 steps per 50-step epoch: the model phase, then the real steps, of each
-    assert len(live) == 4 * cfg.epochs
-    assert [line.split(" | ")[0:2] for line in live[4:8]] == [
-        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 50"],
-        ["  epoch 2/4: env steps, SAC updates", "env steps 50"],
-        ["  epoch 2/4: model training, rollouts, W1 critic", "env steps 75"],
-        ["  epoch 2/4: env steps, SAC updates", "env steps 75"]]
-    assert "epoch ETA" in live[-1] and "run ETA" in live[-1] and "run ETA" in live[7]
-    assert "ETA" not in live[4]  # the epoch's first point: nothing to extrapolate from yet
+    assert_live_lines(live, cfg.epochs)
     assert json.load(open(tmp_path / "live" / "config.json"))["progress"] is True
 
 
