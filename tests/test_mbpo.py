@@ -2,15 +2,17 @@
 one compile per run, the NaN guard and the memory check."""
 
 import csv
+import dataclasses
 import json
 import os
 
 import jax
 import jax.numpy as jnp
+import chex
 import numpy as np
 import pytest
 
-from ampo_jax import algorithms, buffers, cli, dynamics, loop, memory, run
+from ampo_jax import algorithms, buffers, cli, dynamics, loop, memory, model_phase, run
 from ampo_jax import config as C
 from ampo_jax import envs
 from ampo_jax.buffers import Transition
@@ -199,3 +201,47 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_before_anything_is_written(t
     assert not os.path.exists(out)
     est = memory.estimate(C.resolve("hopper", "mbpo", "paper"), envs.make("hopper"))
     assert est["model_buffer"] == 100_000 * 20 * 4 * (11 + 3 + 1 + 11 + 1) * 4 + 8  # float32 rows, ptr, size
+
+
+def test_vmapped_model_training_runs_each_seed_alone_and_equals_it(monkeypatch):
+    """On CPU a vmapped model training runs its seeds one after another (``sequential_vmap``), each
+    to its own early stop, instead of every seed until the slowest stops; both ways give each seed
+    what its own unbatched training gives, a study's traced learning rate included."""
+    assert model_phase.one_seed_at_a_time()  # this suite runs on CPU
+    cfg = C.resolve("inverted_pendulum", "mbpo", "smoke", {"model.max_passes": "40"})
+    n, seeds = 400, 3
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    lrs = jnp.array([1e-3, 3e-3, 1e-2])
+
+    def one(key, lr):
+        k_data, k_init, k_train = jax.random.split(key, 3)
+        obs = jax.random.normal(k_data, (n, 4))
+        act = jax.random.uniform(k_init, (n, 1), minval=-1.0, maxval=1.0)
+        noise = jax.random.normal(k_train, (n, 4))  # half unpredictable: the holdout MSE soon stalls
+        data = Transition(obs=obs, act=act, reward=jnp.sum(obs, -1), next_obs=0.9 * obs + 0.1 * act + noise,
+                          terminated=jnp.zeros(n))
+        real = buffers.add(buffers.init(n, jax.tree.map(lambda x: x[0], data)), data)
+        traced = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, learning_rate=lr))
+        model = dynamics.init(k_init, 4, 1, traced.model)
+        return model_phase.train(traced, model, real, jnp.int32(n), k_train)
+
+    alone = [jax.device_get(jax.jit(one)(keys[i], lrs[i])) for i in range(seeds)]
+    passes = [int(a[1]["passes"]) for a in alone]
+    assert len(set(passes)) > 1 and max(passes) < 40, f"the seeds must stop at different passes: {passes}"
+    for sequential in (True, False):
+        monkeypatch.setattr(model_phase, "one_seed_at_a_time", lambda: sequential)
+        batched = jax.device_get(jax.jit(jax.vmap(one))(keys, lrs))
+        for i in range(seeds):
+            mine = jax.tree.map(lambda x: x[i], batched)
+            assert int(mine[1]["passes"]) == passes[i]
+            (model, stats, ok), (model_1, stats_1, ok_1) = mine, alone[i]
+            assert bool(ok) and bool(ok_1)
+            np.testing.assert_array_equal(model.elites, model_1.elites)
+            chex.assert_trees_all_close(stats, stats_1, rtol=1e-2)
+            # rounding differs between the programs and grows over 10-30 passes (most at lr 1e-2):
+            # each leaf within 0.5% of its largest entry; Adam's moments, which follow the last
+            # minibatches' gradients, within 5%
+            for frac, tree, tree_1 in ((5e-3, (model.params, model.normalizer), (model_1.params, model_1.normalizer)),
+                                       (5e-2, model.opt_state, model_1.opt_state)):
+                for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(tree_1)):
+                    assert np.max(np.abs(a - b), initial=0) <= frac * np.max(np.abs(b), initial=0)

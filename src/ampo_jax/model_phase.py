@@ -18,6 +18,7 @@ the rollouts):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Callable, NamedTuple
 
@@ -67,10 +68,34 @@ def finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def one_seed_at_a_time() -> bool:
+    """Whether a vmapped model training runs its seeds one after another (on CPU) rather than as
+    one batched loop (on an accelerator). A batched early-stopping loop runs every seed until the
+    slowest one stops, selecting the whole carry of each at every pass: on CPU, where one seed's
+    minibatch steps already keep the cores busy, that waste is all cost (docs/design.md, "Rules
+    that keep it one program"); a GPU has the width to spare."""
+    return jax.default_backend() == "cpu"
+
+
+def _fit(model_config, model: dynamics.ModelState, data, rows, key):
+    """``dynamics.train``, one seed at a time under vmap where ``one_seed_at_a_time``. A study's
+    traced fields of ``model_config`` (a vmapped learning rate) go in as arguments: a function that
+    runs sequentially under vmap cannot close over batched values."""
+    if not one_seed_at_a_time():
+        return dynamics.train(model, data, rows, key, model_config)
+    traced = {f.name: getattr(model_config, f.name) for f in dataclasses.fields(model_config)
+              if isinstance(getattr(model_config, f.name), jax.Array)}
+
+    def fit(values, model, data, rows, key):
+        return dynamics.train(model, data, rows, key, dataclasses.replace(model_config, **values))
+
+    return jax.custom_batching.sequential_vmap(fit)(traced, model, data, rows, key)
+
+
 def train(config: Config, model: dynamics.ModelState, real: BufferState, rows, key):
     """Model training on the real buffer's first ``rows`` transitions until early stopping (warm
     start). -> (model, stats {train_loss (elites' mean NLL), val_loss, passes}, ok)."""
-    model, m = dynamics.train(model, real.data, rows, key, config.model)
+    model, m = _fit(config.model, model, real.data, rows, key)
     stats = dict(train_loss=jnp.mean(m["train_nll"][m["elites"]]), val_loss=m["elite_holdout_mse"],
                  passes=m["passes"].astype(jnp.float32))
     return model, stats, finite((stats["train_loss"], stats["val_loss"], model.params))
