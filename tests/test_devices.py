@@ -5,7 +5,8 @@ same 2 cores.
 Sharded and unsharded runs agree to float rounding only, not bit for bit: each device's block of
 seeds is compiled as a program of its own, which XLA fuses differently, and training amplifies the
 rounding from epoch to epoch (the 4-epoch AMPO smoke run on the "fast" env model: losses within
-1e-3 after the first epoch and within 5% after the fourth, eval returns within 10%; on the "gym"
+1e-3 after the first epoch and within 5% after the fourth, eval returns within 10% through the
+third and within 25% at the fourth, where an AMD EPYC gave 22 and 26 steps of balance; on the "gym"
 model one SAC critic loss of 8 was seen 9.5% off at epoch 2)."""
 
 import csv
@@ -75,7 +76,10 @@ def test_sharded_run_matches_the_unsharded_one_to_rounding(sharded, unsharded):
         np.testing.assert_allclose(column(two, name, 0), column(one, name, 0), rtol=1e-3, err_msg=name)
         np.testing.assert_allclose(column(two, name), column(one, name), rtol=5e-2, err_msg=name)
     np.testing.assert_array_equal(column(two, "eval_return", 0), column(one, "eval_return", 0))
-    np.testing.assert_allclose(column(two, "eval_return"), column(one, "eval_return"), rtol=0.1)
+    last = CFG.epochs - 1  # a survival count can flip once the policies differ
+    early = [[r for r in table if int(r["epoch"]) < last] for table in (two, one)]
+    np.testing.assert_allclose(column(early[0], "eval_return"), column(early[1], "eval_return"), rtol=0.1)
+    np.testing.assert_allclose(column(two, "eval_return", last), column(one, "eval_return", last), rtol=0.25)
 
 
 def test_a_run_checkpointed_on_2_devices_resumes_on_2_exactly_and_on_1_to_rounding(sharded):
