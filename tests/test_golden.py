@@ -11,6 +11,9 @@ import record  # noqa: E402
 
 # Recorded with the versions in tests/golden/versions.json (jax/jaxlib 0.10.2, mujoco 3.17.0, x86_64
 # CPU): other XLA or MuJoCo versions may round differently, so the comparison runs only on those.
+# The files in the repository were last recorded on a 2-core AMD EPYC (2026-12-22, after the model
+# training began running vmapped seeds one at a time: every model-based case moved by rounding,
+# at most 5e-3 relative, the sac case not at all); an Intel Xeon rounds some of them differently.
 _HAVE, _RECORDED = record.installed_versions(), record.recorded_versions()
 _DIFF = ", ".join(f"{k} {_HAVE.get(k)} (recorded {v})" for k, v in _RECORDED.items() if _HAVE.get(k) != v)
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(_DIFF), reason=f"golden files are exact for other versions: {_DIFF}")]
