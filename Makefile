@@ -21,11 +21,12 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(BIN)/python -m pip install --quiet $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[test]'
 	touch $(STAMP)
 
-# Test processes (pytest-xdist), each given whole files: most of the suite's time is XLA compiling,
-# which uses one core, so two processes use both of a 2-core machine. TEST_WORKERS=0 runs in this one.
+# Test processes (pytest-xdist), each given whole files (files that share compiled programs together:
+# tests/conftest.py): most of the suite's time is XLA compiling, which uses one core, so two processes
+# use both of a 2-core machine. TEST_WORKERS=0 runs in this one.
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

@@ -7,11 +7,33 @@ whole suite compiles far more programs than that; a later module that needs one 
 from the persistent cache."""
 
 import gc
+import os
 
 import jax
 import pytest
 
 import smoke_runs
+
+
+# Files whose tests compile the same programs or read the same session fixtures, run in one test
+# process (``make test``'s ``--dist loadgroup``): the env tests' random rollouts and the MuJoCo C
+# comparison step each env through one program (``envs.reference.rollout``), and five files read the
+# shared smoke runs below. Two processes compiling the same program at the same time would both pay
+# for it, and each process trains a session fixture it needs once.
+SHARED_PROGRAMS = {
+    "test_envs": "envs", "test_gym_reference": "envs",
+    **{name: "smoke_runs" for name in ("test_ampo", "test_checkpoint", "test_mbpo", "test_multistep", "test_plot")},
+}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Every test in an xdist group: its file's (so ``--dist loadgroup`` keeps a file in one process,
+    as ``loadfile`` does) or its file's ``SHARED_PROGRAMS`` group."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            module = os.path.splitext(os.path.basename(item.nodeid.split("::")[0]))[0]
+            item.add_marker(pytest.mark.xdist_group(SHARED_PROGRAMS.get(module, module)))
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -1,7 +1,10 @@
-"""Helpers shared by the env tests: batched random-policy rollouts in one compiled program."""
+"""Helpers shared by the env tests: batched random-policy rollouts."""
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from ampo_jax.envs import reference
 
 
 def rollout_inputs(key, bias, n_steps):
@@ -14,19 +17,20 @@ def rollout_inputs(key, bias, n_steps):
 
 
 def random_policy_rollout(env, key, bias, n_steps):
-    """Roll out ``bias.shape[0]`` env slots for ``n_steps`` with actions clip(U(-1, 1) + bias).
+    """Roll out ``bias.shape[0]`` env slots (a multiple of ``reference.START_KEYS``) for ``n_steps``
+    with actions clip(U(-1, 1) + bias), START_KEYS slots at a time through ``reference.rollout``:
+    the program the MuJoCo C comparison runs, compiled once per env for both.
 
-    bias: [n_envs, act_dim]. Returns the stacked step states, leaves [n_steps, n_envs, ...].
+    bias: [n_envs, act_dim]. Returns the step states but their physics and key, host arrays with
+    leaves [n_steps, n_envs, ...].
     """
     reset_keys, actions = rollout_inputs(key, bias, n_steps)
-    states = jax.vmap(env.reset)(reset_keys)
-
-    def body(states, action):
-        states = jax.vmap(env.step)(states, action)
-        return states, states
-
-    _, traj = jax.lax.scan(body, states, actions)
-    return traj
+    b = reference.START_KEYS
+    if bias.shape[0] % b:
+        raise ValueError(f"{bias.shape[0]} env slots: need a multiple of {b}")
+    parts = [reference.rollout(env)(reference.batched_reset(env)(reset_keys[i:i + b]), actions[:, i:i + b])
+             for i in range(0, bias.shape[0], b)]
+    return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs], axis=1), *parts)
 
 
 def mixed_biases(n_envs, act_dim, magnitude=0.6):

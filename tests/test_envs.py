@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import envs
+from ampo_jax.envs import reference
 from rollout_utils import mixed_biases, random_policy_rollout, rollout_inputs
 
 # (obs_dim, act_dim) from PAPER_SETTINGS' environment table.
@@ -23,7 +24,9 @@ DIMS = {
     "humanoid": (45, 17),
 }
 TERMINATING = ("inverted_pendulum", "hopper", "walker2d", "ant", "humanoid")
-N_ENVS, N_STEPS = 64, 48  # 3072 transitions per env, half random, half random with a bias
+# 3000 transitions per env, half random, half random with a bias: 6 batches of the START_KEYS slots
+# and 100 steps of the MuJoCo C comparison (tests/test_gym_reference.py), the same program
+N_ENVS, N_STEPS = 6 * reference.START_KEYS, 100
 ROLLOUT_KEY = 1  # jax.random.key of every env's random rollouts
 
 
@@ -65,7 +68,7 @@ def test_spec_and_shapes(name):
     state = jax.eval_shape(env.step, state, jnp.zeros(act_dim))
     chex.assert_shape([state.obs, state.next_obs], (obs_dim,))
     assert state.terminated.dtype == jnp.bool_ and state.truncated.dtype == jnp.bool_
-    traj = real_transitions(name)  # 3072 steps, vmapped
+    traj = real_transitions(name)  # 3000 steps, vmapped
     assert traj.obs.shape == (N_STEPS, N_ENVS, obs_dim) and traj.terminated.dtype == np.bool_
     assert np.isfinite(traj.obs).all() and np.isfinite(traj.next_obs).all() and np.isfinite(traj.reward).all()
 
@@ -90,16 +93,13 @@ def test_reset_is_deterministic_in_its_key():
 
 @functools.lru_cache(maxsize=None)
 def real_transitions(name):
-    """3072 real transitions of ``name`` under random and biased-random policies (host arrays)."""
-    env = make(name)
-    rollout = jax.jit(lambda k, b: random_policy_rollout(env, k, b, N_STEPS))
-    traj = rollout(jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, env.spec.act_dim))
-    return jax.tree.map(np.asarray, traj.replace(data=None, key=None))
+    """3000 real transitions of ``name`` under random and biased-random policies (host arrays)."""
+    return random_policy_rollout(make(name), jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, DIMS[name][1]), N_STEPS)
 
 
 @pytest.mark.parametrize("name", ["hopper", "swimmer"])
 def test_vmapped_stepping_equals_sequential_stepping(name):
-    """The random rollouts (reset and step vmapped over 64 slots, in one compiled scan) against four of
+    """The random rollouts (reset and step vmapped over 5 slots, in one compiled scan) against four of
     their slots stepped one at a time, unbatched, from the same keys with the same actions."""
     env = make(name)
     traj = real_transitions(name)
@@ -145,23 +145,24 @@ def test_true_next_obs_is_kept_across_auto_reset(name):
 
 
 def test_truncation_keeps_true_next_obs_and_is_not_termination():
-    """At the time limit the slot resets, but next_obs equals the un-reset continuation."""
+    """At the time limit the slot resets, but next_obs equals the un-reset continuation (halfcheetah
+    never terminates: every 5th step of the short env truncates, the long env's never do)."""
     short, long = make("halfcheetah", episode_length=5), make("halfcheetah")
-    key = jax.random.key(11)
-    actions = jax.random.uniform(jax.random.key(12), (7, 6), minval=-1, maxval=1)
-    s_short, s_long = short.reset(key), long.reset(key)
+    keys = jax.random.split(jax.random.key(11), reference.START_KEYS)
+    actions = jax.random.uniform(jax.random.key(12), (N_STEPS, reference.START_KEYS, 6), minval=-1, maxval=1)
+    s_short, s_long = (jax.tree.map(np.asarray, reference.rollout(env)(reference.batched_reset(env)(keys), actions))
+                       for env in (short, long))
     for t in range(7):
-        s_short, s_long = short.step(s_short, actions[t]), long.step(s_long, actions[t])
         if t < 4:
-            np.testing.assert_allclose(s_short.obs, s_long.obs, atol=1e-6)
+            np.testing.assert_allclose(s_short.obs[t], s_long.obs[t], atol=1e-6)
         if t == 4:  # the 5th step hits the limit
-            assert bool(s_short.truncated) and not bool(s_short.terminated)
-            assert int(s_short.t) == 0
-            np.testing.assert_allclose(s_short.next_obs, s_long.next_obs, atol=1e-6)
-            assert not np.allclose(s_short.obs, s_long.obs)
-        else:
-            assert not bool(s_short.truncated)
-    assert not bool(s_long.truncated)
+            assert s_short.truncated[t].all() and not s_short.terminated[t].any()
+            assert (s_short.t[t] == 0).all()
+            np.testing.assert_allclose(s_short.next_obs[t], s_long.next_obs[t], atol=1e-6)
+            assert not np.allclose(s_short.obs[t], s_long.obs[t])
+    steps = np.arange(N_STEPS)
+    np.testing.assert_array_equal(s_short.truncated, np.broadcast_to((steps % 5 == 4)[:, None], s_short.truncated.shape))
+    assert not s_long.truncated.any() and not s_short.terminated.any()
 
 
 def test_auto_reset_draws_a_fresh_start_state_each_episode():
@@ -257,19 +258,23 @@ def test_non_finite_observation_terminates_on_every_env(name):
 
 @pytest.mark.parametrize("name", sorted(DIMS))
 def test_non_finite_state_terminates_and_resets_on_every_env(name):
-    """A NaN injected into the physics state: the step that follows is terminal, its next_obs is not
-    finite (what the model must never learn from as a live state), and the slot restarts from a
-    fresh, finite start state."""
+    """A NaN injected into one slot's physics state: the step that follows is terminal, its next_obs is
+    not finite (what the model must never learn from as a live state), and the slot restarts from a
+    fresh, finite start state that then steps on finitely; the other slots are untouched."""
     env = make(name)
-    state = env.reset(jax.random.key(0))
-    bad = state.replace(data=state.data.replace(qvel=state.data.qvel.at[-1].set(jnp.nan)))
-    assert bool(env.terminated(bad.data))
-    nxt = env.step(bad, jnp.zeros(env.spec.act_dim))
-    assert bool(nxt.terminated) and not bool(nxt.truncated) and int(nxt.t) == 0
-    assert not np.isfinite(np.asarray(nxt.next_obs)).all()
-    assert bool(env.termination_fn(nxt.next_obs))
-    assert np.isfinite(np.asarray(nxt.obs)).all() and np.isfinite(np.asarray(nxt.data.qvel)).all()
-    assert not bool(env.termination_fn(nxt.obs))
+    b = reference.START_KEYS
+    states = reference.batched_reset(env)(jax.random.split(jax.random.key(0), b))
+    bad = states.replace(data=states.data.replace(qvel=states.data.qvel.at[0, -1].set(jnp.nan)))
+    assert bool(env.terminated(jax.tree.map(lambda x: x[0], bad.data)))
+    # the batch and length of the random rollouts: the same compiled program
+    steps = reference.rollout(env)(bad, jnp.zeros((N_STEPS, b, env.spec.act_dim)))
+    first = jax.tree.map(lambda x: np.asarray(x[0]), steps)
+    assert first.terminated[0] and not first.truncated[0] and first.t[0] == 0
+    assert not np.isfinite(first.next_obs[0]).all()
+    assert bool(env.termination_fn(first.next_obs[0]))
+    assert np.isfinite(first.obs[0]).all() and not bool(env.termination_fn(first.obs[0]))
+    assert np.isfinite(np.asarray(steps.next_obs[1, 0])).all() and np.isfinite(float(steps.reward[1, 0]))
+    assert not first.terminated[1:].any() and (first.t[1:] == 1).all() and np.isfinite(first.next_obs[1:]).all()
 
 
 def test_termination_fn_is_batched_over_leading_axes():

@@ -204,8 +204,9 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
 
 
 def test_workers_train_the_same_cells_as_one_process(tmp_path, capsys):
-    """--workers 2: each cell in an `ampo sweep --cell` process of its own, both at once; every
-    metrics.csv equals the one-process sweep's, byte for byte, and the summary is the same."""
+    """--workers 2: each cell in an `ampo sweep --cell` process of its own, both at once, each pinned to
+    its half of the CPUs (on a machine with 2 or more); every metrics.csv equals the one-process
+    sweep's, byte for byte, and the summary is the same."""
     path = write(tmp_path, SWEEP)
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     assert cli.main(["sweep", path, "--out", one]) == 0
@@ -216,6 +217,8 @@ def test_workers_train_the_same_cells_as_one_process(tmp_path, capsys):
         assert f"{name}: worker pid" in text and f"[{name}] " in text  # its output relayed, prefixed
         assert open(os.path.join(two, name, "metrics.csv")).read() == open(os.path.join(one, name, "metrics.csv")).read()
         assert not os.path.exists(sweep.lock_path(two, name))
+    for share in sweep.cpu_shares(os.sched_getaffinity(0), 2):
+        assert f"on CPUs {sweep._cpu_list(share)}" in text
     assert open(os.path.join(two, "summary.md")).read() == open(os.path.join(one, "summary.md")).read()
     capsys.readouterr()
     assert cli.main(["sweep", path, "--out", two, "--workers", "2"]) == 0  # all done: no worker starts
@@ -366,3 +369,26 @@ def test_a_study_cell_trains_in_one_program_and_its_points_are_summary_rows_and_
     capsys.readouterr()
     assert cli.main(["sweep", path, "--out", out]) == 0  # done: skipped as one cell
     assert capsys.readouterr().out.count("done, skipped") == 1
+
+
+def test_cpu_shares_split_the_cpus_into_disjoint_equal_runs():
+    assert sweep.cpu_shares({0, 1}, 2) == [{0}, {1}]
+    assert sweep.cpu_shares(range(7), 3) == [{0, 1}, {2, 3}, {4, 5, 6}]
+    assert sweep.cpu_shares({0, 1}, 1) == [] and sweep.cpu_shares({0}, 2) == []  # one process, too few CPUs
+    assert sweep._cpu_list({0, 1, 2, 5, 7, 8}) == "0-2,5,7-8"
+
+
+def test_a_pinned_worker_and_the_threads_it_starts_later_run_on_its_share():
+    """What ``--workers`` does to each worker right after starting it: the worker's main thread and a
+    thread it starts afterwards (as XLA's pool is) may use the share's CPUs only."""
+    cpu = min(os.sched_getaffinity(0))
+    child = ("import os, sys, threading, time\n"
+             "time.sleep(0.5)\n"
+             "seen = []\n"
+             "t = threading.Thread(target=lambda: seen.append(sorted(os.sched_getaffinity(0))))\n"
+             "t.start(); t.join()\n"
+             "print(sorted(os.sched_getaffinity(0)), seen[0])\n")
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    sweep._pin(proc.pid, {cpu})
+    out, _ = proc.communicate(timeout=60)
+    assert out.split() == [f"[{cpu}]", f"[{cpu}]"]

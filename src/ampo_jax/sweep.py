@@ -593,15 +593,40 @@ def _run_engine(executor: str, cells: list[Cell], path: str, out_dir: str, size:
     return nonfinite, failed, interrupted
 
 
+def cpu_shares(cpus, processes: int) -> list:
+    """The CPUs each of ``processes`` workers running at once is pinned to: ``cpus`` (the ones this
+    process may use) split into that many disjoint, equal, contiguous shares (the remainder to the
+    last); [] (no pinning) for one process or fewer CPUs than processes."""
+    cpus = sorted(cpus)
+    if processes < 2 or len(cpus) < processes:
+        return []
+    n = len(cpus) // processes
+    return [set(cpus[i * n:(i + 1) * n if i < processes - 1 else len(cpus)]) for i in range(processes)]
+
+
+def _pin(pid: int, cpus: set) -> None:
+    """Pin a worker that has just started to ``cpus``: its one thread now, every thread it starts later
+    (XLA sizes its CPU thread pool by the CPUs it may use, when JAX starts)."""
+    try:
+        os.sched_setaffinity(pid, cpus)
+    except (OSError, AttributeError):  # exited already, or a platform without affinity
+        pass
+
+
 def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress: str, checkpoint_every: int,
                  workers: int, log: Callable[[str], None]) -> tuple[list, list, bool]:
     """Each cell not yet complete in its own ``ampo sweep --cell`` process, ``workers`` at a time.
-    Their output is relayed line by line, prefixed with the cell's name. A SIGINT is passed on to every
-    running cell once (each stops after its epoch, checkpointed; a second one stops them at once) and
-    no new cell starts. Returns (non-finite cells, other failures, interrupted)."""
+    Their output is relayed line by line, prefixed with the cell's name. With more than one at once,
+    each worker is pinned to its own share of the CPUs (``cpu_shares``): two processes that each size
+    XLA's thread pool for the whole machine slow each other down (``make run``'s epochs 20% slower,
+    docs/benchmarks.md). A SIGINT is passed on to every running cell once (each stops after its
+    epoch, checkpointed; a second one stops them at once) and no new cell starts. Returns (non-finite
+    cells, other failures, interrupted)."""
     todo = _todo(cells, out_dir, log)
     running, out_lock, nonfinite, failed = {}, threading.Lock(), [], []
     interrupted = False
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    shares = cpu_shares(affinity, min(workers, len(todo)))
 
     def on_sigint(signum, frame):
         nonlocal interrupted
@@ -623,14 +648,18 @@ def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress
                 # its own session: a Ctrl-C reaches the driver only, which passes it on exactly once
                 proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                         bufsize=1, start_new_session=True)
+                slot = min(set(range(len(shares))) - {r[3] for r in running.values()}, default=None)
+                if slot is not None:
+                    _pin(proc.pid, shares[slot])
                 relay = threading.Thread(target=_relay, args=(proc, cell.name, log, out_lock), daemon=True)
                 relay.start()
-                running[proc] = (i, cell, relay)
+                running[proc] = (i, cell, relay, slot)
+                where = "" if slot is None else f" on CPUs {_cpu_list(shares[slot])}"
                 with out_lock:
-                    log(f"[{i + 1}/{len(cells)}] {cell.name}: worker pid {proc.pid}")
+                    log(f"[{i + 1}/{len(cells)}] {cell.name}: worker pid {proc.pid}{where}")
             time.sleep(0.2)
             for proc in [p for p in running if p.poll() is not None]:
-                i, cell, relay = running.pop(proc)
+                i, cell, relay, _ = running.pop(proc)
                 relay.join()
                 _outcome(cell, proc.returncode, interrupted, nonfinite, failed)
                 write_summary(cells, out_dir)
@@ -638,6 +667,17 @@ def _run_workers(cells: list[Cell], path: str, out_dir: str, size: str, progress
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
     return nonfinite, failed, interrupted
+
+
+def _cpu_list(cpus) -> str:
+    """{0, 1, 2, 5} -> '0-2,5'."""
+    cpus, runs = sorted(cpus), []
+    for c in cpus:
+        if runs and c == runs[-1][1] + 1:
+            runs[-1][1] = c
+        else:
+            runs.append([c, c])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def check_executor(spec: dict, executor: str, cluster: Optional[dict]) -> dict:

@@ -159,14 +159,33 @@ class Trajectories:
 
 
 @functools.lru_cache(maxsize=None)
-def batched_step(env):
-    return jax.jit(jax.vmap(env.step))
+def batched_reset(env: MjxEnv):
+    """``env.reset`` vmapped over a batch of keys, jitted: keys [B] -> EnvState [B]."""
+    return jax.jit(jax.vmap(env.reset))
+
+
+@functools.lru_cache(maxsize=None)
+def rollout(env: MjxEnv):
+    """``env.step`` vmapped over B slots and scanned over T steps, jitted: (states [B], actions
+    [T, B, act_dim]) -> every step's state but its physics and key (leaves [T, B, ...]).
+
+    One program per env and shape: ``compare`` and the env tests' random rollouts call it with the
+    same B = ``START_KEYS`` and T, so a test run compiles each env's step program once."""
+
+    def run(states, actions):
+        def body(states, action):
+            states = jax.vmap(env.step)(states, action)
+            return states, states.replace(data=None, key=None)
+
+        return jax.lax.scan(body, states, actions)[1]
+
+    return jax.jit(run)
 
 
 def compare(name: str, n_steps: int, env: MjxEnv | None = None, action_seed: int = 0) -> Trajectories:
     """Step our env (``envs.make(name)`` unless given; the START_KEYS start states as one vmapped
-    batch) and MuJoCo C (one reference per start state) side by side with the same uniform random
-    actions, for ``n_steps`` steps; each episode is followed until its first termination in either
+    batch, all ``n_steps`` in one ``rollout``) and MuJoCo C (one reference per start state) with the
+    same uniform random actions; each episode is followed until its first termination in either
     simulator. A start state is carried over as its offset from the model's ``qpos0``, so that the
     "fast" model's files (whose rootz joints have no ``ref``) start where Gym's do."""
     if env is None:
@@ -177,27 +196,26 @@ def compare(name: str, n_steps: int, env: MjxEnv | None = None, action_seed: int
         raise ValueError(f"n_steps={n_steps} exceeds the env's episode_length={env.episode_length}: our env "
                          "would truncate and reset where MuJoCo C goes on; build it with a longer one")
     spec = env.spec
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), START_KEYS))
+    states = batched_reset(env)(jax.random.split(jax.random.key(0), START_KEYS))
     refs = [Reference(name, env) for _ in range(START_KEYS)]
     qpos = np.asarray(states.data.qpos, np.float64) - env.mj_model.qpos0 + refs[0].model.qpos0
     qvel = np.asarray(states.data.qvel, np.float64)
     for i, ref in enumerate(refs):
         ref.set_state(qpos[i], qvel[i])
     actions = np.random.default_rng(action_seed).uniform(-1, 1, (n_steps, START_KEYS, spec.act_dim)).astype(np.float32)
+    ours = jax.tree.map(np.asarray, rollout(env)(states, jnp.asarray(actions)))
+    ctrl = np.asarray(env.action_to_ctrl(jnp.asarray(actions)), np.float64)
     shape = (n_steps, START_KEYS)
     out = Trajectories(np.full(shape + (spec.obs_dim,), np.nan), np.full(shape + (spec.obs_dim,), np.nan),
                        np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool),
                        np.zeros(shape, bool))
     alive = np.ones(START_KEYS, bool)
-    step = batched_step(env)
     for t in range(n_steps):
-        ctrl = np.asarray(jax.vmap(env.action_to_ctrl)(jnp.asarray(actions[t])), np.float64)
-        states = step(states, jnp.asarray(actions[t]))
-        obs, reward, term = (np.asarray(x) for x in (states.next_obs, states.reward, states.terminated))
         out.recorded[t] = alive
         for i in np.nonzero(alive)[0]:
-            out.obs[t, i], out.reward[t, i], out.terminated[t, i] = obs[i], reward[i], term[i]
-            out.ref_obs[t, i], out.ref_reward[t, i], out.ref_terminated[t, i] = refs[i].step(ctrl[i])
+            out.obs[t, i], out.reward[t, i] = ours.next_obs[t, i], ours.reward[t, i]
+            out.terminated[t, i] = ours.terminated[t, i]
+            out.ref_obs[t, i], out.ref_reward[t, i], out.ref_terminated[t, i] = refs[i].step(ctrl[t, i])
         alive &= ~(out.terminated[t] | out.ref_terminated[t])
         if not alive.any():
             break
