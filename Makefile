@@ -32,7 +32,7 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 # The main job: a smoke sweep of AMPO vs MBPO on inverted_pendulum, 3 seeds per cell (the two cells
-# at once, one process each: a cell uses about 1.4 of the 2 cores alone), then its
+# at once, one process each, each pinned to its share of the cores), then its
 # figures (README, "The two commands"). Finished cells are skipped, so a second call only redraws.
 run: $(STAMP)
 	$(BIN)/ampo sweep experiments/main.toml --size smoke --out runs/main_smoke --workers 2

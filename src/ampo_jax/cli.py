@@ -122,8 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--progress", default="auto", choices=("auto", "on", "off"),
                        help="live progress lines inside long epochs (default: auto, as for train)")
     sweep.add_argument("--workers", type=int, default=1, metavar="N",
-                       help="train up to N cells at once, each in a process of its own (default: 1, one "
-                       "after another). On 2 CPU cores 2 workers finish small cells about 2x sooner")
+                       help="train up to N cells at once, each in a process of its own pinned to its share "
+                       "of the CPUs (default: 1, one after another). On 2 CPU cores 2 workers finish small "
+                       "cells about 2x sooner")
     sweep.add_argument("--executor", default="local", metavar="NAME",
                        help="where the cells run: local (this machine; see --workers), submitit (a SLURM job "
                        "array, requeued with resume on preemption or timeout) or ray (a Ray task per cell); "
