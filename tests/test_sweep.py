@@ -382,7 +382,7 @@ def test_a_pinned_worker_and_the_threads_it_starts_later_run_on_its_share():
     """What ``--workers`` does to each worker right after starting it: the worker's main thread and a
     thread it starts afterwards (as XLA's pool is) may use the share's CPUs only."""
     cpu = min(os.sched_getaffinity(0))
-    child = ("import os, sys, threading, time\n"
+    child = ("import os, threading, time\n"
              "time.sleep(0.5)\n"
              "seen = []\n"
              "t = threading.Thread(target=lambda: seen.append(sorted(os.sched_getaffinity(0))))\n"

@@ -82,7 +82,7 @@ def test_a_program_with_host_callbacks_keeps_the_safe_scheduler():
 ])
 def test_env_steps(name, model, unordered):
     env = envs.make(name, model=model)
-    # shapes only: an eager reset would dispatch the whole MJX forward op by op (20 s for humanoid)
+    # shapes only: a real reset would compile and run the MJX forward first (20 s for humanoid)
     state = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 1))
     traced = jax.jit(jax.vmap(env.step)).trace(state, jnp.zeros((1, env.spec.act_dim)))
     assert xla.unordered_factorizations(traced.jaxpr) is unordered

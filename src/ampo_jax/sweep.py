@@ -609,7 +609,7 @@ def _pin(pid: int, cpus: set) -> None:
     (XLA sizes its CPU thread pool by the CPUs it may use, when JAX starts)."""
     try:
         os.sched_setaffinity(pid, cpus)
-    except (OSError, AttributeError):  # exited already, or a platform without affinity
+    except OSError:  # exited already (without sched_getaffinity there are no shares to pin to)
         pass
 
 
