@@ -32,7 +32,7 @@ def leaf_shardings(tree) -> list:
 def main(out: str) -> None:
     assert jax.device_count() == 2, jax.devices()
     t0 = time.perf_counter()
-    cfg = smoke_runs.smoke_config("ampo", smoke_runs.ROUNDING_OVERRIDES)
+    cfg = smoke_runs.smoke_config("ampo")
     calls = []
     trainer = loop.Trainer(cfg, envs.from_config(cfg), lambda *a: calls.append([int(x) for x in a]),
                            devices=jax.devices())

@@ -1,4 +1,5 @@
-"""The smoke runs the fast tests share: inverted_pendulum, the smoke preset, 2 seeds, 4 epochs.
+"""The smoke runs the fast tests share: inverted_pendulum on the "fast" env model, the smoke preset,
+2 seeds, 4 epochs.
 
 Most of ``make test``'s time is XLA compiling. A program's compile is paid once per process for a
 jitted function and once per machine through the persistent compilation cache for the same program,
@@ -8,6 +9,15 @@ epoch programs are then compiled once for the whole suite, and the exploration a
 programs (which depend only on the env, the seeds, the replay capacity and the policy's sizes) once
 for every algorithm. The replay capacity is clipped to the run's length, so the number of epochs is
 part of the programs' shapes: a test that needs fewer epochs runs fewer of the same 4-epoch config.
+
+The env model is the "fast" one (Brax's model file, a tuned solver), not the default "gym": the
+algorithm tests exercise the training pipeline, which treats the env as a plug-in, and the gym
+model's programs take longer to compile (a smoke MBPO run's init, exploration, epoch and evaluation
+programs: 64 s on gym, 39 s on fast, from an empty cache, 2-core EPYC). The gym models are checked
+against MuJoCo C in tests/test_envs.py and tests/test_gym_reference.py, and tests/test_cli.py trains
+SAC end to end on the default model. The tests that compare two programs of one run to float
+rounding (seeds sharded over devices, a vmapped study against its separate runs) had their per-epoch
+bounds measured on this model too.
 """
 
 import os
@@ -18,20 +28,18 @@ import numpy as np
 from ampo_jax import config, envs, loop, run, rundir
 
 ENV, PRESET, SEEDS, EPOCHS = "inverted_pendulum", "smoke", 2, 4
+ENV_MODEL = "fast"
 # the same, as `ampo train` arguments (add --algo and --out)
-ARGS = ["--env", ENV, "--preset", PRESET, "--seeds", str(SEEDS), "--epochs", str(EPOCHS)]
+ARGS = ["--env", ENV, "--preset", PRESET, "--seeds", str(SEEDS), "--epochs", str(EPOCHS),
+        "--set", f"env_model={ENV_MODEL}"]
 
 
 def smoke_config(algo: str, overrides: dict | None = None, **top) -> config.Config:
     """The shared smoke config of ``algo`` (``top``: seeds, epochs or seed, where a test needs others)."""
-    return config.resolve(ENV, algo, PRESET, overrides, **{"seeds": SEEDS, "epochs": EPOCHS, **top})
+    return config.resolve(ENV, algo, PRESET, {"env_model": ENV_MODEL, **(overrides or {})},
+                          **{"seeds": SEEDS, "epochs": EPOCHS, **top})
 
 
-# The overrides of the tests that compare two programs of one run to float rounding (seeds sharded
-# over devices, tests/test_devices.py; a vmapped study against its separate runs, tests/test_study.py):
-# the "fast" env model, where their per-epoch bounds were measured. The two programs fuse
-# differently, and training amplifies that rounding differently on each env model.
-ROUNDING_OVERRIDES = {"env_model": "fast"}
 
 
 class SmokeRun(tuple):

@@ -9,6 +9,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from ampo_jax import algorithms, cli, loop, rundir
 from ampo_jax import envs
@@ -33,6 +34,7 @@ def test_adaptation_runs_up_to_the_stop_epoch_and_not_after_in_one_compiled_prog
     assert ampo_run.epoch_programs == 1
 
 
+@pytest.mark.slow  # an epoch program of its own (45 s from an empty cache); test_study.py's points stop at 0 and 1
 def test_adaptation_never_stops_for_ampo_nostop():
     cfg, _, states, metrics = run_epochs("ampo-nostop", 2)
     assert [m["adapt_steps"] for m in metrics] == [4.0, 4.0]
@@ -78,6 +80,7 @@ def test_ampo_mmd_writes_the_decayed_decoder_back_only_with_mmd_decay():
             assert np.array_equal(after["w"], before["w"])
 
 
+@pytest.mark.slow  # an epoch program of its own (45 s from an empty cache)
 def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training(mbpo_run):
     """mbpo trains a critic alongside for the W1 metric; the agent, the model and the data are the
     same bit for bit as with the monitor off (the default)."""
@@ -90,6 +93,7 @@ def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training(mbpo_r
     assert m_watched[0]["eval_return"] == m_plain[0]["eval_return"]
 
 
+@pytest.mark.slow  # ampo-mmd's whole run; the decoder test above runs its epoch in make test
 def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
     out = str(tmp_path / "mmd")
     assert cli.main(["train", *ARGS, "--algo", "ampo-mmd", "--out", out]) == 0

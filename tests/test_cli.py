@@ -59,6 +59,22 @@ def test_smoke_run_writes_the_run_directory(two_seed_run):
         assert np.isfinite(float(r["sac_q_loss"])) and float(r["sac_alpha"]) > 0
 
 
+def test_a_seeds_run_does_not_depend_on_its_slot_or_its_neighbour(two_seed_run, tmp_path):
+    """Seeds 1 and 2 in one program: seed 1, now in the first slot beside seed 2, equals seed 1 of the
+    2-seed run of seeds 0 and 1 (the second slot), with the same compiled programs."""
+    out = str(tmp_path / "shifted")
+    assert cli.main(SMOKE + ["--seeds", "2", "--seed", "1", "--out", out]) == 0
+    shifted = read_metrics(out)
+    assert [r["seed"] for r in shifted] == ["1", "2"] * EPOCHS
+    first = [r for r in shifted if r["seed"] == "1"]
+    second = [r for r in read_metrics(two_seed_run) if r["seed"] == "1"]
+    assert len(first) == len(second) == EPOCHS
+    for a, b in zip(first, second):
+        for name in a:
+            np.testing.assert_allclose(float(a[name]), float(b[name]), rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+@pytest.mark.slow  # a 1-seed program of its own (60 s from an empty cache); the slot test above is fast
 def test_two_seed_run_seed_1_equals_one_seed_run_of_seed_1(two_seed_run, tmp_path):
     out = str(tmp_path / "one")
     assert cli.main(SMOKE + ["--seeds", "1", "--seed", "1", "--out", out]) == 0

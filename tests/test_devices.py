@@ -22,7 +22,10 @@ from ampo_jax import cli, run
 import smoke_runs
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
-CFG = smoke_runs.smoke_config("ampo", smoke_runs.ROUNDING_OVERRIDES)
+CFG = smoke_runs.smoke_config("ampo")
+# The tests that read the 2-device process's runs: slow (its sharded programs are compiled for that
+# process alone, about 170 s from an empty cache on 2 cores); the device-count checks below are fast.
+SHARDED = pytest.mark.slow
 LOSSES = ("sac_q_loss", "sac_actor_loss", "sac_entropy", "model_train_loss", "model_val_loss")
 
 
@@ -54,6 +57,7 @@ def unsharded(tmp_path_factory):
     return out
 
 
+@SHARDED
 def test_every_state_leaf_is_split_over_the_seed_axis_before_and_after_an_epoch(sharded):
     _, report = sharded
     # sharding type, the mesh axis of dim 0, devices, seeds in all and per device
@@ -62,12 +66,14 @@ def test_every_state_leaf_is_split_over_the_seed_axis_before_and_after_an_epoch(
     assert report["after"] == report["before"]  # the compiled epoch takes its own output again
 
 
+@SHARDED
 def test_live_progress_fires_once_per_point_not_once_per_device(sharded):
     _, report = sharded
     half = CFG.loop.epoch_length // 2  # two chunks per smoke epoch: model phase (0), real steps (1)
     assert report["progress"] == [[0, 0, 0], [0, 0, 1], [0, half, 0], [0, half, 1]]
 
 
+@SHARDED
 def test_sharded_run_matches_the_unsharded_one_to_rounding(sharded, unsharded):
     two, one = rows(os.path.join(sharded[0], "two")), rows(unsharded)
     assert [(r["seed"], r["epoch"], r["env_steps_total"]) for r in two] == \
@@ -82,6 +88,7 @@ def test_sharded_run_matches_the_unsharded_one_to_rounding(sharded, unsharded):
     np.testing.assert_allclose(column(two, "eval_return", last), column(one, "eval_return", last), rtol=0.25)
 
 
+@SHARDED
 def test_a_run_checkpointed_on_2_devices_resumes_on_2_exactly_and_on_1_to_rounding(sharded):
     out, _ = sharded
     two, moved = rows(os.path.join(out, "two")), rows(os.path.join(out, "moved"))

@@ -11,6 +11,7 @@ import pytest
 
 from ampo_jax import envs
 from ampo_jax.envs import reference
+from env_cases import stepping
 from rollout_utils import mixed_biases, random_policy_rollout, rollout_inputs
 
 # (obs_dim, act_dim) from PAPER_SETTINGS' environment table.
@@ -53,7 +54,7 @@ def test_non_positive_episode_length_is_refused():
         envs.make("hopper", episode_length=0)
 
 
-@pytest.mark.parametrize("name", sorted(DIMS))
+@pytest.mark.parametrize("name", stepping(sorted(DIMS)))
 def test_spec_and_shapes(name):
     env = make(name)
     obs_dim, act_dim = DIMS[name]
@@ -114,7 +115,7 @@ def test_vmapped_stepping_equals_sequential_stepping(name):
     assert not np.allclose(traj.obs[4, 0], traj.obs[4, 1])  # the slots are not copies of one another
 
 
-@pytest.mark.parametrize("name", sorted(DIMS))
+@pytest.mark.parametrize("name", stepping(sorted(DIMS)))
 def test_termination_fn_matches_env_terminated_on_real_transitions(name):
     env = make(name)
     traj = real_transitions(name)
@@ -129,7 +130,7 @@ def test_termination_fn_matches_env_terminated_on_real_transitions(name):
         assert not traj.terminated.any()
 
 
-@pytest.mark.parametrize("name", TERMINATING)
+@pytest.mark.parametrize("name", stepping(TERMINATING))
 def test_true_next_obs_is_kept_across_auto_reset(name):
     env = make(name)
     traj = real_transitions(name)
@@ -256,7 +257,7 @@ def test_non_finite_observation_terminates_on_every_env(name):
         assert bool(env.termination_fn(jnp.asarray(obs)))
 
 
-@pytest.mark.parametrize("name", sorted(DIMS))
+@pytest.mark.parametrize("name", stepping(sorted(DIMS)))
 def test_non_finite_state_terminates_and_resets_on_every_env(name):
     """A NaN injected into one slot's physics state: the step that follows is terminal, its next_obs is
     not finite (what the model must never learn from as a live state), and the slot restarts from a
@@ -355,7 +356,7 @@ def test_action_is_scaled_onto_the_ctrlrange():
     np.testing.assert_allclose(env.action_to_ctrl(jnp.array([7.0])), [3.0])  # clipped to [-1, 1]
 
 
-@pytest.mark.parametrize("name", ["ant", "humanoid"])
+@pytest.mark.parametrize("name", stepping(["ant", "humanoid"]))
 def test_contact_cost_is_mujocos_from_cfrc_ext_and_the_reward_subtracts_it(name):
     """Ant's contact cost 0.5e-3 |clip(cfrc_ext, -1, 1)|^2 and humanoid's impact cost
     min(0.5e-6 |cfrc_ext|^2, 10), from MJX's rne_postconstraint, equal the same formulas on MuJoCo C's

@@ -92,6 +92,7 @@ def assert_equals_uninterrupted(out, reference):
     assert open(os.path.join(out, "summary.md")).read() == open(os.path.join(reference, "summary.md")).read()
 
 
+@pytest.mark.slow  # a 40-epoch sweep uninterrupted, interrupted and resumed: about 120 s from an empty cache
 def test_ctrl_c_on_local_workers_stops_every_cell_checkpointed_and_the_same_command_continues(long_sweep, tmp_path):
     path, reference = long_sweep
     out = str(tmp_path / "out")

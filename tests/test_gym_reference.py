@@ -10,6 +10,7 @@ import pytest
 
 from ampo_jax import envs
 from ampo_jax.envs import reference
+from env_cases import stepping
 
 
 # Bounds of the side-by-side runs (max |ours - MuJoCo C| over the observation and the 5 starts).
@@ -44,7 +45,7 @@ def test_gym_model_is_gymnasiums_model(name):
     assert (ours.ntendon, ours.ngeom, ours.nbody) == (theirs.ntendon, theirs.ngeom, theirs.nbody)
 
 
-@pytest.mark.parametrize("name", sorted(envs.ENV_NAMES))
+@pytest.mark.parametrize("name", stepping(sorted(envs.ENV_NAMES)))
 def test_gym_env_matches_mujoco_c_step_by_step(name):
     """Observations within 1e-4 after 1 step and 1e-2 up to step 10,
     rewards within 1e-4 over the first 10 steps, and the same first termination step in every episode

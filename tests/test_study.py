@@ -1,8 +1,8 @@
 """Vmapped studies (``ampo train --vmap``, ``run.train_study``): several values of a scalar setting
 trained in one compiled program, on the seeds' vmapped axis.
 
-The study trained here is AMPO's smoke run on the "fast" env model (``smoke_runs.ROUNDING_OVERRIDES``,
-where the bounds below were measured) over adapt.stop_epoch = 0, 1: point 0 (the smoke default, 0) is
+The study trained here is AMPO's smoke run (on the "fast" env model, where the bounds below were
+measured) over adapt.stop_epoch = 0, 1: point 0 (the smoke default, 0) is
 the program test_devices.py's unsharded run trains too, so its separate run is compiled once for the
 suite; point 1 adapts in epochs 0 and 1, point 0 in epoch 0 only, so epoch 1 runs the adaptation's
 loop for some members and not others (the per-member predicate of ``loop._adaptation_switch``).
@@ -11,7 +11,7 @@ A point of the study equals its separate run (``run.train`` of the point's confi
 only, not bit for bit: the study compiles a batch of 4 members where a separate run has 2, which XLA
 fuses differently, and a studied field is an array in the program where a separate run has a Python
 constant. Training amplifies the rounding from epoch to epoch. Measured on this smoke study on the
-"fast" env model, which the study runs on (``smoke_runs.ROUNDING_OVERRIDES``; 2 CPU cores, jax 0.10.2), the largest difference of a point's metric from its separate run's, over both
+"fast" env model (2 CPU cores, jax 0.10.2), the largest difference of a point's metric from its separate run's, over both
 points and seeds (relative; eval_return: in steps, of at most 50):
 
   epoch                                              0         1         2         3
@@ -45,7 +45,7 @@ import smoke_runs
 
 ALGO = "ampo"
 STUDY = study.parse_cli(["adapt.stop_epoch=0,1"], None)
-POINTS = study.resolve(STUDY, lambda more: smoke_runs.smoke_config(ALGO, {**smoke_runs.ROUNDING_OVERRIDES, **more}))
+POINTS = study.resolve(STUDY, lambda more: smoke_runs.smoke_config(ALGO, more))
 LABELS = ["adapt.stop_epoch=0", "adapt.stop_epoch=1"]
 SEEDS, EPOCHS = smoke_runs.SEEDS, smoke_runs.EPOCHS
 LOSSES = ("sac_q_loss", "sac_actor_loss", "sac_alpha_loss", "sac_entropy", "sac_q_mean",
@@ -139,8 +139,8 @@ def resumed(tmp_path_factory):
 
 def test_the_points_configs_are_the_separate_runs_and_point_0_is_the_shared_smoke_run():
     assert STUDY.labels() == LABELS and STUDY.fields == ["adapt.stop_epoch"]
-    assert POINTS[0] == smoke_runs.smoke_config(ALGO, smoke_runs.ROUNDING_OVERRIDES)  # test_devices' program too
-    assert POINTS[1] == smoke_runs.smoke_config(ALGO, {**smoke_runs.ROUNDING_OVERRIDES, "adapt.stop_epoch": "1"})
+    assert POINTS[0] == smoke_runs.smoke_config(ALGO)  # test_devices' program too
+    assert POINTS[1] == smoke_runs.smoke_config(ALGO, {"adapt.stop_epoch": "1"})
     assert (POINTS[0].adapt.stop_epoch, POINTS[1].adapt.stop_epoch) == (0, 1)
 
 
@@ -164,6 +164,7 @@ def test_the_study_folder_holds_study_json_its_summary_and_one_run_folder_per_va
         assert point_summary["final_eval_return_mean"] == summary["final_eval_return_mean"][label]
 
 
+@pytest.mark.slow  # point 1's separate run is a program of its own (65 s from an empty cache)
 def test_each_point_equals_its_separate_run_to_float_rounding(vmapped, separate):
     out, _ = vmapped
     for label, d, alone in zip(LABELS, point_dirs(out), separate):
@@ -230,7 +231,7 @@ def test_resuming_a_study_folder_with_another_study_is_refused(resumed, capsys):
     out, _ = resumed
     before = {d: smoke_runs.text(d) for d in point_dirs(out)}
     with pytest.raises(SystemExit) as exit_:
-        cli.main(["train", *smoke_runs.ARGS, "--algo", ALGO, "--set", "env_model=fast", "--vmap", "adapt.stop_epoch=0,2",
+        cli.main(["train", *smoke_runs.ARGS, "--algo", ALGO, "--vmap", "adapt.stop_epoch=0,2",
                   "--resume", "--out", out])
     assert exit_.value.code == 2
     err = capsys.readouterr().err

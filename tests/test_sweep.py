@@ -5,6 +5,7 @@ import dataclasses
 import glob
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -152,9 +153,18 @@ def test_estimate_scales_with_seeds_and_epochs():
     assert learning_s + 10_000 / rates["env_steps_per_s"]["hopper"] < slbo_s < learning_s * 1.05
 
 
-def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
-    path, out = write(tmp_path, SWEEP), str(tmp_path / "out")
+@pytest.fixture(scope="module")
+def one_process_sweep(tmp_path_factory):
+    """SWEEP trained in this process: (its file, its output folder), which the tests read, not change."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    path, out = write(tmp, SWEEP), str(tmp / "one")
     assert cli.main(["sweep", path, "--out", out]) == 0
+    return path, out
+
+
+def test_sweep_runs_each_cell_once_then_skips_and_resumes(one_process_sweep, tmp_path, capsys):
+    path, out = one_process_sweep[0], str(tmp_path / "out")
+    shutil.copytree(one_process_sweep[1], out)
     cells = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]
     for name in cells:
         assert rundir.read_summary(os.path.join(out, name))["complete"]
@@ -203,13 +213,12 @@ def test_sweep_runs_each_cell_once_then_skips_and_resumes(tmp_path, capsys):
     assert open(os.path.join(out, cells[1], "metrics.csv")).read() == before[cells[1]]
 
 
-def test_workers_train_the_same_cells_as_one_process(tmp_path, capsys):
+def test_workers_train_the_same_cells_as_one_process(one_process_sweep, tmp_path, capsys):
     """--workers 2: each cell in an `ampo sweep --cell` process of its own, both at once, each pinned to
     its half of the CPUs (on a machine with 2 or more); every metrics.csv equals the one-process
     sweep's, byte for byte, and the summary is the same."""
-    path = write(tmp_path, SWEEP)
-    one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    assert cli.main(["sweep", path, "--out", one]) == 0
+    (path, one), two = one_process_sweep, str(tmp_path / "two")
+    capsys.readouterr()
     assert cli.main(["sweep", path, "--out", two, "--workers", "2"]) == 0
     text = capsys.readouterr().out
     cells = ["inverted_pendulum-sac-seeds0-1", "inverted_pendulum-sac-seeds5-6"]
@@ -349,6 +358,7 @@ def test_bad_vmap_tables_are_one_line_errors(tmp_path, capsys, table, message):
     assert not os.path.exists(tmp_path / "out")
 
 
+@pytest.mark.slow  # a study's own SAC program (80 s from an empty cache); tests/test_study.py trains studies in make test
 def test_a_study_cell_trains_in_one_program_and_its_points_are_summary_rows_and_curves(tmp_path, capsys):
     path, out = write(tmp_path, STUDY_SWEEP.replace('algos = ["sac", "mbpo"]', 'algos = ["sac"]')), str(tmp_path / "out")
     assert cli.main(["sweep", path, "--out", out]) == 0

@@ -77,7 +77,8 @@ def test_a_program_with_host_callbacks_keeps_the_safe_scheduler():
 
 
 @pytest.mark.parametrize("name, model, unordered", [
-    ("hopper", "gym", False), ("humanoid", "gym", False),  # RK4 and Newton: one chain of factorizations
+    ("hopper", "gym", False),  # RK4 and Newton: one chain of factorizations
+    pytest.param("humanoid", "gym", False, marks=pytest.mark.slow),  # 19 s to trace (env_cases.py)
     ("humanoid", "fast", True), ("hopper", "fast", True),  # Euler's implicit damping beside the solver's
 ])
 def test_env_steps(name, model, unordered):
