@@ -13,7 +13,7 @@ import pytest
 
 from ampo_jax import algorithms, cli, loop, rundir
 from ampo_jax import envs
-from smoke_runs import ARGS, run_epochs
+from smoke_runs import ARGS, run_epochs, smoke_config
 
 
 def _same(a, b):
@@ -58,18 +58,21 @@ def test_adaptation_changes_the_features_and_leaves_the_decoder_bit_identical(am
     assert _same(adapted.buffer, ts.buffer) and _same(adapted.agent, ts.agent)
 
 
-def test_ampo_mmd_writes_the_decayed_decoder_back_only_with_mmd_decay():
+def test_ampo_mmd_writes_the_decayed_decoder_back_only_with_mmd_decay(ampo_run):
     """ampo-mmd's adaptation step: with adapt.mmd_decay (the default) the model's decoder weights are
     the adapted copy's, shrunk by the decay, and its biases and log-variance bounds stay; without it
-    the decoder is bit-identical."""
-    cfg, _, states, _ = run_epochs("ampo-mmd", 1)
+    the decoder is bit-identical. From AMPO's shared run after an epoch (both buffers filled; the
+    same model and data shapes), with ampo-mmd's own adaptation state: only its adaptation step is
+    compiled, not a whole ampo-mmd epoch."""
+    cfg = smoke_config("ampo-mmd")
     assert cfg.adapt.mmd_decay
-    ts = jax.tree.map(lambda x: jnp.asarray(x[0]), states[1])
+    ts = jax.tree.map(lambda x: jnp.asarray(x[0]), ampo_run[2][1])
     window = algorithms.model_window(cfg, 1)
     before = ts.model.params.decoder
     for decay in (True, False):
         c = dataclasses.replace(cfg, adapt=dataclasses.replace(cfg.adapt, mmd_decay=decay))
         program = loop.make_train(c, envs.from_config(c))
+        ts = ts.replace(adapt=program.adaptation.init(jax.random.PRNGKey(1), ts.model.params))
         adapted, stats, ok = jax.jit(program.steps.adapt)(ts, jnp.int32(5), window, jax.random.PRNGKey(0))
         after = adapted.model.params.decoder
         assert bool(ok) and float(stats["adapt_steps"]) == 5

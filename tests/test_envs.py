@@ -98,7 +98,9 @@ def real_transitions(name):
     return random_policy_rollout(make(name), jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, DIMS[name][1]), N_STEPS)
 
 
-@pytest.mark.parametrize("name", ["hopper", "swimmer"])
+# swimmer's unbatched step is a program of its own (23 s from an empty cache): slow; hopper's, with its
+# floor contacts, stays in make test
+@pytest.mark.parametrize("name", ["hopper", pytest.param("swimmer", marks=pytest.mark.slow)])
 def test_vmapped_stepping_equals_sequential_stepping(name):
     """The random rollouts (reset and step vmapped over 5 slots, in one compiled scan) against four of
     their slots stepped one at a time, unbatched, from the same keys with the same actions."""
