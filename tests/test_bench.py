@@ -61,7 +61,9 @@ def test_three_modes_compute_the_same_units():
 
 
 def _explored(algo):
-    cfg = config_lib.resolve("inverted_pendulum", algo, "smoke", {})
+    """``algo``'s smoke program and a state after its initial exploration (the "fast" env model, as the
+    algorithm tests': tests/smoke_runs.py says why)."""
+    cfg = config_lib.resolve("inverted_pendulum", algo, "smoke", {"env_model": "fast"})
     program = loop.make_train(cfg, envs.from_config(cfg))
     ts = jax.jit(lambda k: program.explore(program.init(k)))(jax.random.PRNGKey(0))
     return cfg, program, ts
@@ -100,7 +102,7 @@ def test_model_training_units_are_dynamics_train():
     """A one-pass training driven unit by unit (``training_data``, ``dynamics.pass_rows``, the minibatch
     unit x ``num_minibatches``, ``dynamics.trained_state``) gives ``dynamics.train``'s model (one pass: the best pass
     is the last one)."""
-    cfg = config_lib.resolve("inverted_pendulum", "ampo", "smoke", {"model.max_passes": "1"})
+    cfg = config_lib.resolve("inverted_pendulum", "ampo", "smoke", {"model.max_passes": "1", "env_model": "fast"})
     _, program, ts = _explored("ampo")
     dc, key, size = cfg.model, jax.random.PRNGKey(3), jnp.int32(int(ts.buffer.size))
     trained, m = jax.jit(lambda ts: dynamics.train(ts.model, ts.buffer.data, size, key, dc))(ts)
