@@ -98,9 +98,10 @@ def real_transitions(name):
     return random_policy_rollout(make(name), jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, DIMS[name][1]), N_STEPS)
 
 
-# swimmer's unbatched step is a program of its own (23 s from an empty cache): slow; hopper's, with its
-# floor contacts, stays in make test
-@pytest.mark.parametrize("name", ["hopper", pytest.param("swimmer", marks=pytest.mark.slow)])
+# An env's unbatched step is a program of its own (hopper's: 35 s, swimmer's: 23 s from an empty cache):
+# their cases are slow. In make test, inverted_pendulum's; and tests/test_gym_reference.py checks every
+# slot of the batched rollouts against MuJoCo C stepped one state at a time.
+@pytest.mark.parametrize("name", ["inverted_pendulum", *stepping(["hopper", "swimmer"], slow=True)])
 def test_vmapped_stepping_equals_sequential_stepping(name):
     """The random rollouts (reset and step vmapped over 5 slots, in one compiled scan) against four of
     their slots stepped one at a time, unbatched, from the same keys with the same actions."""
