@@ -19,8 +19,8 @@ import smoke_runs
 # process (``make test``'s ``--dist loadgroup``): the env tests' random rollouts and the MuJoCo C
 # comparison step each env through one program (``envs.reference.rollout``), five files read the
 # shared smoke runs below, and three train SAC at the smoke size on the default env model (the CLI's
-# runs and the sweeps' cells, one set of programs). Two processes compiling the same program at the same time would both pay
-# for it, and each process trains a session fixture it needs once.
+# runs and the sweeps' cells, one set of programs). Two processes compiling the same program at the
+# same time would both pay for it, and each process trains a session fixture it needs once.
 SHARED_PROGRAMS = {
     "test_envs": "envs", "test_gym_reference": "envs",
     **{name: "sac_smoke" for name in ("test_cli", "test_sweep", "test_executors")},

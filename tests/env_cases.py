@@ -2,7 +2,7 @@
 
 Humanoid's step programs (Gym's model: RK4 with a Newton solver over 17 actuated joints) take about
 90 s to compile from an empty cache on 2 cores, as long as the other six envs' together, and every
-test below that steps humanoid compiles or reads one of them. ``make test-slow`` runs those cases;
+test that steps humanoid compiles or reads one of them. ``make test-slow`` runs those cases;
 humanoid's checks that step nothing (its termination thresholds, its model file against Gymnasium's)
 stay in ``make test``."""
 

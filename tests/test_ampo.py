@@ -96,7 +96,7 @@ def test_mbpo_monitoring_critic_measures_w1_without_changing_the_training(mbpo_r
     assert m_watched[0]["eval_return"] == m_plain[0]["eval_return"]
 
 
-@pytest.mark.slow  # ampo-mmd's whole run; the decoder test above runs its epoch in make test
+@pytest.mark.slow  # ampo-mmd's whole run (its own programs); make test runs its adaptation step above
 def test_ampo_mmd_smoke_runs_end_to_end_with_the_adaptation_columns(tmp_path):
     out = str(tmp_path / "mmd")
     assert cli.main(["train", *ARGS, "--algo", "ampo-mmd", "--out", out]) == 0

@@ -2,17 +2,18 @@
 trained in one compiled program, on the seeds' vmapped axis.
 
 The study trained here is AMPO's smoke run (on the "fast" env model, where the bounds below were
-measured) over adapt.stop_epoch = 0, 1: point 0 (the smoke default, 0) is
-the program test_devices.py's unsharded run trains too, so its separate run is compiled once for the
-suite; point 1 adapts in epochs 0 and 1, point 0 in epoch 0 only, so epoch 1 runs the adaptation's
-loop for some members and not others (the per-member predicate of ``loop._adaptation_switch``).
+measured) over adapt.stop_epoch = 0, 1: point 0 (the smoke default, 0) is the shared smoke run's
+program (tests/smoke_runs.py; test_devices.py's unsharded run's too), so its separate run is
+compiled once for the suite; point 1 adapts in epochs 0 and 1, point 0 in epoch 0 only, so epoch 1
+runs the adaptation's loop for some members and not others (the per-member predicate of
+``loop._adaptation_switch``).
 
 A point of the study equals its separate run (``run.train`` of the point's config) to float rounding
 only, not bit for bit: the study compiles a batch of 4 members where a separate run has 2, which XLA
 fuses differently, and a studied field is an array in the program where a separate run has a Python
 constant. Training amplifies the rounding from epoch to epoch. Measured on this smoke study on the
-"fast" env model (2 CPU cores, jax 0.10.2), the largest difference of a point's metric from its separate run's, over both
-points and seeds (relative; eval_return: in steps, of at most 50):
+"fast" env model (2 CPU cores, jax 0.10.2), the largest difference of a point's metric from its
+separate run's, over both points and seeds (relative; eval_return: in steps, of at most 50):
 
   epoch                                              0         1         2         3
   SAC and model losses (LOSSES)                  1.5e-7    9.0e-5    2.0e-3    5.9e-2
