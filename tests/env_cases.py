@@ -11,6 +11,6 @@ import pytest
 SLOW_ENVS = ("humanoid",)
 
 
-def stepping(names, slow: bool = False) -> list:
-    """``names`` as parameters, the ``SLOW_ENVS`` among them (every one with ``slow``) marked slow."""
-    return [pytest.param(n, marks=pytest.mark.slow) if slow or n in SLOW_ENVS else n for n in names]
+def stepping(names) -> list:
+    """``names`` as parameters, the ``SLOW_ENVS`` among them marked slow."""
+    return [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_ENVS else n for n in names]

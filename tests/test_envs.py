@@ -101,7 +101,8 @@ def real_transitions(name):
 # An env's unbatched step is a program of its own (hopper's: 35 s, swimmer's: 23 s from an empty cache):
 # their cases are slow. In make test, inverted_pendulum's; and tests/test_gym_reference.py checks every
 # slot of the batched rollouts against MuJoCo C stepped one state at a time.
-@pytest.mark.parametrize("name", ["inverted_pendulum", *stepping(["hopper", "swimmer"], slow=True)])
+@pytest.mark.parametrize("name", ["inverted_pendulum", pytest.param("hopper", marks=pytest.mark.slow),
+                                  pytest.param("swimmer", marks=pytest.mark.slow)])
 def test_vmapped_stepping_equals_sequential_stepping(name):
     """The random rollouts (reset and step vmapped over 5 slots, in one compiled scan) against four of
     their slots stepped one at a time, unbatched, from the same keys with the same actions."""
