@@ -39,7 +39,7 @@ def child(spec: dict) -> dict:
     """One seed count: exploration, compile, epochs 0 and 1, peak memory."""
     import jax
 
-    from ampo_jax import config as config_lib, envs, loop, memory
+    from ampo_jax import config as config_lib, cost, envs, loop
     from ampo_jax.bench import harness
 
     cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], seeds=spec["seeds"])
@@ -57,7 +57,7 @@ def child(spec: dict) -> dict:
     device = jax.devices()[0]
     return dict(seeds=cfg.seeds, device=f"{device.platform} {device.device_kind}", start_s=start_s,
                 lower_s=program.lower_s, compile_s=program.compile_s, evaluate_compile_s=program.evaluate_compile_s,
-                epoch0_s=epochs[0], epoch1_s=epochs[1], state_bytes=memory.nbytes(ts),
+                epoch0_s=epochs[0], epoch1_s=epochs[1], state_bytes=cost.nbytes(ts),
                 device_peak_bytes=harness.device_peak_bytes(), peak_rss_bytes=harness.peak_rss(),
                 eval_return=[float(x) for x in metrics["eval_return"]])
 

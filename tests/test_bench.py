@@ -246,19 +246,16 @@ def test_targets_come_from_the_reference_file():
 
 def test_reference_file_is_light_and_dated():
     """``ampo_jax.bench.reference`` loads without the measuring modules (nor flax, optax, mujoco);
-    every section says when and where its numbers come from; the sweep calibration covers every env."""
+    every section says when and where its numbers come from."""
     code = ("import sys; from ampo_jax.bench import reference; reference.load(); "
             "print(sorted(m for m in sys.modules if m.startswith(('ampo_jax', 'flax', 'optax', 'mujoco'))))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split() == ["['ampo_jax',", "'ampo_jax.bench',", "'ampo_jax.bench.reference']"]
     data = reference.load()
-    assert {"pytorch_mbpo_hopper", "targets", "sweep_estimate"} <= set(data)
+    assert set(data) == {"pytorch_mbpo_hopper", "targets"}
     for name, table in data.items():
         assert table["date"] and table["machine"] and table["source"], name
-    sweep = data["sweep_estimate"]
-    assert set(sweep["env_steps_per_s"]) == set(sweep["gym_env_steps_per_s"]) == set(envs.ENV_NAMES)
-    assert all(sweep[k] > 0 for k in ("sac_gflops", "model_gflops", "adapt_iter_s_hopper", "compile_s"))
     assert data["pytorch_mbpo_hopper"]["seconds_per_1000_steps"] == 181.5
     with pytest.raises(KeyError, match="sections"):
         reference.section("nope")

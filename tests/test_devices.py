@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-from ampo_jax import cli, run
+from ampo_jax import cli, exits, run
 import smoke_runs
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
@@ -113,7 +113,7 @@ def test_a_device_count_the_machine_lacks_is_one_line_and_writes_nothing(devices
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as exit_:
         cli.main(["train", *smoke_runs.ARGS, "--devices", devices, "--out", str(out)])
-    assert exit_.value.code == cli.EXIT_USAGE
+    assert exit_.value.code == exits.USAGE
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
     assert not out.exists()
@@ -142,12 +142,12 @@ def test_the_default_all_takes_the_most_devices_the_seeds_split_over_and_says_so
 
 
 def test_the_memory_check_is_per_device_on_an_accelerator_and_for_all_seeds_on_a_cpu(monkeypatch):
-    from ampo_jax import envs, memory
+    from ampo_jax import cost, envs
 
     cfg = smoke_runs.smoke_config("mbpo", seeds=4)
     env = envs.from_config(cfg)
-    per_seed = memory.estimate(cfg, env)["total"]
-    monkeypatch.setattr(run.memory, "available", lambda: (int(3 * per_seed / 0.9), "test memory"))
+    per_seed = cost.memory(cfg, env)["total"]
+    monkeypatch.setattr(run.cost, "available_memory", lambda: (int(3 * per_seed / 0.9), "test memory"))
     with pytest.raises(run.MemoryLimitError, match="at most 3 seed"):
         run.check_memory(cfg, env, log=lambda line: None, devices=2)  # a CPU's devices share its memory
     monkeypatch.setattr(run.jax, "devices", lambda: [_Dev()])

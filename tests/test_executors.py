@@ -17,7 +17,8 @@ import time
 
 import pytest
 
-from ampo_jax import cli, executors, run, rundir, sweep
+from ampo_jax import cli, executors, exits, run, rundir, sweep
+from ampo_jax.sweep import locks
 from test_sweep import SWEEP, read_rows, write
 
 for _engine in ("ray", "submitit"):  # imported at collection: their log handlers then bind to pytest's
@@ -65,7 +66,7 @@ def assert_resumable(out, name):
     assert not summary["complete"] and "--resume" in summary["stopped"]
     assert os.listdir(os.path.join(out, name, rundir.CHECKPOINT_DIR)) == [str(done)]
     assert epochs_logged(out, name) == done
-    assert not os.path.exists(sweep.lock_path(out, name))
+    assert not os.path.exists(locks.lock_path(out, name))
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +86,7 @@ def assert_equals_uninterrupted(out, reference):
         summary = rundir.read_summary(os.path.join(out, name))
         assert summary["complete"] and summary["epochs_done"] == EPOCHS
         assert metrics(out, name) == metrics(reference, name)
-        assert not os.path.exists(sweep.lock_path(out, name))
+        assert not os.path.exists(locks.lock_path(out, name))
     rows = read_rows(os.path.join(out, "summary.csv"))
     assert [r["cell"] for r in rows] == CELLS and {r["status"] for r in rows} == {"done"}
     assert {r["epochs_done"] for r in rows} == {str(EPOCHS)}
@@ -107,7 +108,7 @@ def test_ctrl_c_on_local_workers_stops_every_cell_checkpointed_and_the_same_comm
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == cli.EXIT_INTERRUPTED, text[-3000:]
+    assert proc.returncode == exits.INTERRUPTED, text[-3000:]
     assert "the same command resumes the sweep" in text and "failed" not in text
     for name in CELLS:
         assert f"[{name}] interrupted: stopping after the epoch in progress" in text
@@ -149,9 +150,9 @@ def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep,
     driver = threading.Thread(target=drive)
     driver.start()
     try:
-        lock = sweep.lock_path(out, CELLS[0])
+        lock = locks.lock_path(out, CELLS[0])
         wait_until(lambda: epochs_logged(out, CELLS[0]) >= 1 or not driver.is_alive(), "the first cell logged an epoch")
-        holder = sweep._read_lock(lock)
+        holder = locks.read_lock(lock)
         assert holder is not None and epochs_logged(out, CELLS[0]) < EPOCHS, "the cell finished before its preemption"
         with open(f"/proc/{holder['pid']}/stat") as f:
             task_pid = int(f.read().rsplit(")", 1)[1].split()[1])  # the cell process's parent: submitit's task
@@ -216,7 +217,7 @@ def test_two_processes_racing_for_one_cell_train_it_once(tmp_path):
     assert len(trained) == 1 and len(skipped) == 1, texts
     summary = rundir.read_summary(os.path.join(out, CELLS[0]))
     assert summary["complete"] and summary["sessions"] == 1
-    assert not os.path.exists(sweep.lock_path(out, CELLS[0]))
+    assert not os.path.exists(locks.lock_path(out, CELLS[0]))
 
 
 def test_a_lock_of_an_earlier_attempt_of_the_same_engine_job_is_taken_over(tmp_path, monkeypatch):
@@ -225,14 +226,14 @@ def test_a_lock_of_an_earlier_attempt_of_the_same_engine_job_is_taken_over(tmp_p
     path = str(tmp_path / "cell.lock")
     rundir.write_json(path, dict(host="node-17", pid=4242, started="2026-12-15T00:00:00", job="submitit:99_1"))
     monkeypatch.delenv(executors.CELL_JOB_ENV, raising=False)
-    assert sweep.take_lock(path)["host"] == "node-17"  # outside an engine job: another host's lock holds
+    assert locks.take_lock(path)["host"] == "node-17"  # outside an engine job: another host's lock holds
     monkeypatch.setenv(executors.CELL_JOB_ENV, "submitit:99_2")
-    assert sweep.take_lock(path)["job"] == "submitit:99_1"  # another job's: held
+    assert locks.take_lock(path)["job"] == "submitit:99_1"  # another job's: held
     monkeypatch.setenv(executors.CELL_JOB_ENV, "submitit:99_1")
-    assert sweep.take_lock(path) is None  # its own earlier attempt's: taken over
-    assert sweep._read_lock(path)["job"] == "submitit:99_1" and sweep._read_lock(path)["pid"] == os.getpid()
-    assert sweep.take_lock(path)["pid"] == os.getpid()  # and now held by this process, even for the same job
-    sweep.release_lock(path)
+    assert locks.take_lock(path) is None  # its own earlier attempt's: taken over
+    assert locks.read_lock(path)["job"] == "submitit:99_1" and locks.read_lock(path)["pid"] == os.getpid()
+    assert locks.take_lock(path)["pid"] == os.getpid()  # and now held by this process, even for the same job
+    locks.release_lock(path)
     assert os.listdir(tmp_path) == []
 
 

@@ -12,7 +12,7 @@ import chex
 import numpy as np
 import pytest
 
-from ampo_jax import algorithms, buffers, cli, dynamics, loop, memory, model_phase, run
+from ampo_jax import algorithms, buffers, cli, cost, dynamics, exits, loop, model_phase, run
 from ampo_jax import config as C
 from ampo_jax import envs
 from ampo_jax.buffers import Transition
@@ -182,7 +182,7 @@ def test_nan_guard_stops_after_the_epoch_and_names_seed_phase_epoch(tmp_path, mo
 
     monkeypatch.setattr(loop.Trainer, "start", poisoned_start)
     out = str(tmp_path / "nan")
-    assert cli.main(SMOKE + ["--out", out]) == cli.EXIT_NONFINITE
+    assert cli.main(SMOKE + ["--out", out]) == exits.NONFINITE
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "seed 1," in err and "phase model" in err and "epoch 0" in err and "seed 0" not in err
@@ -199,7 +199,7 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_before_anything_is_written(t
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "200 seed(s) of mbpo on hopper need" in err and "at most" in err
     assert not os.path.exists(out)
-    est = memory.estimate(C.resolve("hopper", "mbpo", "paper"), envs.make("hopper"))
+    est = cost.memory(C.resolve("hopper", "mbpo", "paper"), envs.make("hopper"))
     assert est["model_buffer"] == 100_000 * 20 * 4 * (11 + 3 + 1 + 11 + 1) * 4 + 8  # float32 rows, ptr, size
 
 

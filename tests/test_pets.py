@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import config, envs, loop, planner, rundir, run
+from ampo_jax import config, cost, envs, loop, planner, rundir, run
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("pets")
@@ -100,7 +100,7 @@ def test_bad_planner_input_is_one_line_exit_2(args, message, tmp_path, capsys):
 
 def test_planner_buffers_that_do_not_fit_are_refused(monkeypatch):
     cfg = config.resolve("inverted_pendulum", "pets", "smoke", {"planner.population": "200000"})
-    monkeypatch.setattr(run.memory, "available", lambda: (2 ** 30, "test memory"))
+    monkeypatch.setattr(run.cost, "available_memory", lambda: (2 ** 30, "test memory"))
     lines = []
     with pytest.raises(run.MemoryLimitError, match="planner.population"):
         run.check_memory(cfg, envs.from_config(cfg), lines.append)
@@ -109,7 +109,7 @@ def test_planner_buffers_that_do_not_fit_are_refused(monkeypatch):
 
 def test_the_cost_line_names_passes_and_time():
     cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3)
-    line = run.planner_cost(cfg, envs.from_config(cfg))
+    line = cost.planner_line(cfg, envs.from_config(cfg))
     assert "22,575 member forward passes" in line and "per epoch for 3 seed(s)" in line
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from ampo_jax import cli, config, dynamics, envs, loop, rundir, run, slbo, trpo
+from ampo_jax import cli, config, cost, dynamics, envs, exits, loop, rundir, run, slbo, trpo
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("slbo")
@@ -128,7 +128,7 @@ def test_presets():
 
 def test_the_cost_line_names_the_stage_and_its_time():
     cfg = config.resolve("inverted_pendulum", "slbo", "cpu", seeds=3)
-    line = run.stage_cost(cfg, envs.from_config(cfg))
+    line = cost.stage_line(cfg, envs.from_config(cfg))
     assert "100,000 virtual steps" in line and "per stage for 3 seed(s)" in line
     flops = slbo.flops_per_stage(cfg.slbo, cfg.trpo, cfg.model, 4, 1)
     # 500 Adam steps x 7 members x 128 windows x 2 steps x (forward + backward) of a 4 x 200 member
@@ -148,7 +148,7 @@ def test_nan_guard_names_the_seed_and_the_trpo_phase(tmp_path, monkeypatch, caps
 
     monkeypatch.setattr(loop.Trainer, "start", poisoned_start)
     out = tmp_path / "nan"
-    assert cli.main(["train", *smoke_runs.ARGS, "--algo", "slbo", "--out", str(out)]) == cli.EXIT_NONFINITE
+    assert cli.main(["train", *smoke_runs.ARGS, "--algo", "slbo", "--out", str(out)]) == exits.NONFINITE
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "seed 1," in err and "phase trpo" in err and "epoch 0" in err and "seed 0" not in err

@@ -41,7 +41,7 @@ import jax
 import numpy as np
 import pytest
 
-from ampo_jax import cli, config, envs, loop, memory, run, rundir, study
+from ampo_jax import cli, config, cost, envs, loop, run, rundir, study
 import smoke_runs
 
 ALGO = "ampo"
@@ -374,8 +374,8 @@ def test_the_nan_guard_names_the_value_and_the_seed():
 def test_a_study_that_cannot_fit_is_refused_naming_how_many_values_would(monkeypatch, tmp_path, capsys):
     cfg = smoke_runs.smoke_config("mbpo")  # 2 seeds
     env = envs.from_config(cfg)
-    per_seed = memory.estimate(cfg, env)["total"]
-    monkeypatch.setattr(run.memory, "available", lambda: (int(5.5 * per_seed / 0.9), "test memory"))  # 5 members fit
+    per_seed = cost.memory(cfg, env)["total"]
+    monkeypatch.setattr(run.cost, "available_memory", lambda: (int(5.5 * per_seed / 0.9), "test memory"))  # 5 members fit
     lines = []
     got = run.check_memory(cfg, env, log=lines.append, points=2)
     assert got["seeds_total"] == 4 * per_seed and "2 values x 2 seed(s)" in lines[0]

@@ -14,8 +14,8 @@ import threading
 import numpy as np
 import pytest
 
-from ampo_jax import cli, planner, run, rundir, slbo, stats, sweep
-from ampo_jax.bench import reference
+from ampo_jax import cli, cost, envs, executors, planner, run, rundir, slbo, stats, sweep
+from ampo_jax.sweep import locks
 
 SWEEP = """
 description = "two SAC cells"
@@ -80,7 +80,7 @@ def test_every_experiment_file_loads_at_both_sizes():
     files = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "*.toml")))
     assert len(files) == 12
     for path in files:
-        for size in sweep.SIZES:
+        for size in sweep.cells.SIZES:
             _, cells = sweep.load(path, size)
             assert cells and len({c.name for c in cells}) == len(cells)
             if size == "smoke":
@@ -119,34 +119,43 @@ def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_the_cost_rates_are_dated_sourced_and_cover_every_env():
+    rates = cost.rates()
+    assert rates["date"] and rates["machine"] and rates["source"]
+    assert set(rates["env_steps_per_s"]) == set(rates["gym_env_steps_per_s"]) == set(envs.ENV_NAMES)
+    measured = ("sac_gflops", "model_gflops", "planner_gflops", "adapt_iter_s_hopper", "compile_s")
+    assert all(rates[k] > 0 for k in measured)
+    assert set(rates["sources"]) == {*measured, "env_steps_per_s", "gym_env_steps_per_s"}
+
+
 def test_estimate_scales_with_seeds_and_epochs():
     _, cells = sweep.load(os.path.join(os.path.dirname(__file__), "..", "experiments", "main.toml"))
     gym_sac = next(c.config for c in cells if c.name == "hopper-sac")
     # the bounds below were set on the "fast" env model's rates, where env steps are a small part
     cells = [dataclasses.replace(c, config=dataclasses.replace(c.config, env_model="fast")) for c in cells]
     hopper = next(c.config for c in cells if c.name == "hopper-mbpo")
-    compile_s = reference.section("sweep_estimate")["compile_s"]
-    one = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=1), 11, 3, 10) - compile_s
-    two = sweep.estimate_seconds(dataclasses.replace(hopper, seeds=2), 11, 3, 10) - compile_s
+    compile_s = cost.rates()["compile_s"]
+    one = cost.seconds(dataclasses.replace(hopper, seeds=1), 11, 3, 10) - compile_s
+    two = cost.seconds(dataclasses.replace(hopper, seeds=2), 11, 3, 10) - compile_s
     assert two == pytest.approx(2 * one) and one > 0
     sac_cell = next(c.config for c in cells if c.name == "hopper-sac")
-    sac_s = sweep.estimate_seconds(dataclasses.replace(sac_cell, seeds=1), 11, 3, 10) - compile_s
+    sac_s = cost.seconds(dataclasses.replace(sac_cell, seeds=1), 11, 3, 10) - compile_s
     # 10 epochs of 1000 SAC updates at the measured 91 updates/s, plus env steps and evaluation
     assert 10 * 1000 / 91 * 0.8 < sac_s < 10 * 1000 / 91 * 1.4
     # the "gym" model differs by its env steps alone: the epoch's real steps and its evaluation's
-    rates, lc = reference.section("sweep_estimate"), gym_sac.loop
-    gym_s = sweep.estimate_seconds(dataclasses.replace(gym_sac, seeds=1), 11, 3, 10) - compile_s
+    rates, lc = cost.rates(), gym_sac.loop
+    gym_s = cost.seconds(dataclasses.replace(gym_sac, seeds=1), 11, 3, 10) - compile_s
     env_steps = 10 * (lc.epoch_length + lc.eval_max_steps * lc.eval_episodes ** 0.5)
     assert gym_s - sac_s == pytest.approx(env_steps * (1 / rates["gym_env_steps_per_s"]["hopper"]
                                                        - 1 / rates["env_steps_per_s"]["hopper"]))
     assert one > 20 * sac_s  # G3 = 20 and the model on top
     pets = next(c.config for c in cells if c.name == "hopper-pets")
-    pets_s = sweep.estimate_seconds(dataclasses.replace(pets, seeds=1), 11, 3, 1) - compile_s
+    pets_s = cost.seconds(dataclasses.replace(pets, seeds=1), 11, 3, 1) - compile_s
     # an epoch plans 1,000 real steps and 10 x 1,000 evaluation steps at 1.5M member passes each
-    per_plan = planner.flops_per_step(pets.planner, pets.model, 11, 3) / (reference.section("sweep_estimate")["planner_gflops"] * 1e9)
+    per_plan = planner.flops_per_step(pets.planner, pets.model, 11, 3) / (cost.rates()["planner_gflops"] * 1e9)
     assert 11_000 * per_plan < pets_s < 11_000 * per_plan * 1.2
     slbo_cell = next(c.config for c in cells if c.name == "hopper-slbo")
-    slbo_s = sweep.estimate_seconds(dataclasses.replace(slbo_cell, seeds=1), 11, 3, 1) - compile_s
+    slbo_s = cost.seconds(dataclasses.replace(slbo_cell, seeds=1), 11, 3, 1) - compile_s
     # a stage: 10,000 real steps, then its model steps, virtual rollouts and TRPO updates by their FLOPs
     f = slbo.flops_per_stage(slbo_cell.slbo, slbo_cell.trpo, slbo_cell.model, 11, 3)
     learning_s = (f["model"] + f["rollouts"]) / (rates["model_gflops"] * 1e9) + f["trpo"] / (rates["sac_gflops"] * 1e9)
@@ -225,9 +234,9 @@ def test_workers_train_the_same_cells_as_one_process(one_process_sweep, tmp_path
     for name in cells:
         assert f"{name}: worker pid" in text and f"[{name}] " in text  # its output relayed, prefixed
         assert open(os.path.join(two, name, "metrics.csv")).read() == open(os.path.join(one, name, "metrics.csv")).read()
-        assert not os.path.exists(sweep.lock_path(two, name))
-    for share in sweep.cpu_shares(os.sched_getaffinity(0), 2):
-        assert f"on CPUs {sweep._cpu_list(share)}" in text
+        assert not os.path.exists(locks.lock_path(two, name))
+    for share in executors.cpu_shares(os.sched_getaffinity(0), 2):
+        assert f"on CPUs {executors._cpu_list(share)}" in text
     assert open(os.path.join(two, "summary.md")).read() == open(os.path.join(one, "summary.md")).read()
     capsys.readouterr()
     assert cli.main(["sweep", path, "--out", two, "--workers", "2"]) == 0  # all done: no worker starts
@@ -254,7 +263,7 @@ def test_lock_is_taken_by_exactly_one_of_many(tmp_path):
 
     def race():
         barrier.wait()
-        got.append(sweep.take_lock(path))
+        got.append(locks.take_lock(path))
 
     threads = [threading.Thread(target=race) for _ in range(8)]
     for t in threads:
@@ -264,7 +273,7 @@ def test_lock_is_taken_by_exactly_one_of_many(tmp_path):
     assert sum(g is None for g in got) == 1  # one winner; the others see its record
     assert all(g["pid"] == os.getpid() for g in got if g is not None)
     assert sorted(os.listdir(tmp_path)) == ["cell.lock"]  # no private files left behind
-    sweep.release_lock(path)
+    locks.release_lock(path)
     assert not os.path.exists(path)
 
 
@@ -275,7 +284,7 @@ def test_a_live_lock_skips_the_cell_and_a_stale_one_is_taken_over(tmp_path, caps
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         record = dict(host=socket.gethostname(), pid=holder.pid, started="2026-12-15T00:00:00")
-        with open(sweep.lock_path(out, name), "w") as f:
+        with open(locks.lock_path(out, name), "w") as f:
             json.dump(record, f)
         assert cli.main(["sweep", path, "--out", out, "--cell", name]) == 0
         assert f"{name}: being trained by pid {holder.pid}" in capsys.readouterr().out
@@ -287,7 +296,7 @@ def test_a_live_lock_skips_the_cell_and_a_stale_one_is_taken_over(tmp_path, caps
     assert cli.main(["sweep", path, "--out", out, "--cell", name]) == 0
     assert f"{name}: starting" in capsys.readouterr().out
     assert rundir.read_summary(os.path.join(out, name))["complete"]
-    assert not os.path.exists(sweep.lock_path(out, name))
+    assert not os.path.exists(locks.lock_path(out, name))
     assert not os.path.exists(os.path.join(out, "inverted_pendulum-sac-seeds5-6"))  # --cell: that one only
 
 
@@ -302,7 +311,7 @@ seeds = 3
         [1000.0, 900.0, 200.0], [100.0, 900.0, 150.0], [50.0, 60.0, 70.0], [1.0, 2.0, 3.0], None, None)))
     assert list(per_cell)[3:5] == ["hopper-ampo", "hopper-mbpo"]
     values = {name: dict(final_values=v) if v is not None else None for name, v in per_cell.items()}
-    lines = sweep.improvement_lines(cells, values)
+    lines = sweep.summary.improvement_lines(cells, values)
     table = [line for line in lines if line.startswith("| inverted_pendulum")]
     # ampo vs mbpo by hand: of the 9 pairs, 1000 and 900 beat all three but 900 = 900 (a half),
     # 200 beats 100 and 150: (3 + 2.5 + 2) / 9
@@ -336,7 +345,7 @@ def test_a_vmap_table_makes_a_cell_one_study_whose_points_are_cells(tmp_path):
     assert [p.label for p in study_cell.points] == ["sac sac.tau=0.005", "sac sac.tau=0.02"]
     assert [p.config.sac.tau for p in study_cell.points] == [0.005, 0.02]
     assert plain.study is None and not plain.points  # [vmap] algos: the mbpo cell stays plain
-    assert [c.name for c in sweep.result_cells(cells)] == [p.name for p in study_cell.points] + [plain.name]
+    assert [c.name for c in sweep.cells.result_cells(cells)] == [p.name for p in study_cell.points] + [plain.name]
     # a point's config is the config a plain cell with that --set override resolves to
     alone = sweep.load(write(tmp_path, STUDY_SWEEP.split("[vmap]")[0] + 'set = {"sac.tau" = 0.02}\n', "one.toml"))[1]
     assert study_cell.points[1].config == alone[0].config
@@ -382,10 +391,10 @@ def test_a_study_cell_trains_in_one_program_and_its_points_are_summary_rows_and_
 
 
 def test_cpu_shares_split_the_cpus_into_disjoint_equal_runs():
-    assert sweep.cpu_shares({0, 1}, 2) == [{0}, {1}]
-    assert sweep.cpu_shares(range(7), 3) == [{0, 1}, {2, 3}, {4, 5, 6}]
-    assert sweep.cpu_shares({0, 1}, 1) == [] and sweep.cpu_shares({0}, 2) == []  # one process, too few CPUs
-    assert sweep._cpu_list({0, 1, 2, 5, 7, 8}) == "0-2,5,7-8"
+    assert executors.cpu_shares({0, 1}, 2) == [{0}, {1}]
+    assert executors.cpu_shares(range(7), 3) == [{0, 1}, {2, 3}, {4, 5, 6}]
+    assert executors.cpu_shares({0, 1}, 1) == [] and executors.cpu_shares({0}, 2) == []  # one process, too few CPUs
+    assert executors._cpu_list({0, 1, 2, 5, 7, 8}) == "0-2,5,7-8"
 
 
 def test_a_pinned_worker_and_the_threads_it_starts_later_run_on_its_share():
@@ -399,6 +408,6 @@ def test_a_pinned_worker_and_the_threads_it_starts_later_run_on_its_share():
              "t.start(); t.join()\n"
              "print(sorted(os.sched_getaffinity(0)), seen[0])\n")
     proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
-    sweep._pin(proc.pid, {cpu})
+    executors._pin(proc.pid, {cpu})
     out, _ = proc.communicate(timeout=60)
     assert out.split() == [f"[{cpu}]", f"[{cpu}]"]

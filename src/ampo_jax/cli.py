@@ -7,11 +7,8 @@ import os
 import sys
 
 from ampo_jax import config as config_lib
+from ampo_jax import exits
 from ampo_jax.envs import ENV_NAMES
-
-EXIT_USAGE = 2
-EXIT_NONFINITE = 3  # the NaN guard stopped the run
-EXIT_INTERRUPTED = 130  # SIGINT stopped the run after a checkpointed epoch (the shell's 128 + SIGINT)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -19,7 +16,7 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message):
         sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(EXIT_USAGE)
+        raise SystemExit(exits.USAGE)
 
 
 def ab_units() -> tuple:
@@ -196,10 +193,10 @@ def _carry_out(parser, action, usage_errors: tuple, interrupted: str = "ampo: {}
         parser.error(str(err))
     except run.NonFiniteError as err:
         sys.stderr.write(f"ampo: error: {err}\n")
-        return EXIT_NONFINITE
+        return exits.NONFINITE
     except run.Interrupted as err:
         sys.stderr.write(interrupted.format(err) + "\n")
-        return EXIT_INTERRUPTED
+        return exits.INTERRUPTED
     return 0
 
 
@@ -288,7 +285,9 @@ def _bench(parser, args, argv) -> int:
             ab.run_ab(args.out, args.ab, args.unit, env_name=args.env, rounds=args.rounds, calls=args.calls,
                       algo=args.algo, preset=args.preset, overrides=overrides, overwrite=args.overwrite)
         else:
-            bench.run_bench(args.out, quick=args.quick, env_name=args.env, epoch_env=args.epoch_env,
+            from ampo_jax.bench import suite
+
+            suite.run_bench(args.out, quick=args.quick, env_name=args.env, epoch_env=args.epoch_env,
                             overwrite=args.overwrite)
     except bench.BenchError as err:
         parser.error(str(err))

@@ -5,7 +5,7 @@ NAME`` process, the same process ``--workers`` starts: it takes the cell's lock,
 resumes a started one and refuses a changed config. The executors only decide where those processes
 run:
 
-- ``local``: on this machine, one after another or ``--workers N`` at a time (``sweep._run_workers``);
+- ``local``: on this machine, one after another or ``--workers N`` at a time (``run_local``);
 - ``submitit``: one SLURM job array (``executor.batch()``), a job per cell, its resources from the
   sweep file's ``[cluster]`` table. A job that is preempted or reaches its time limit gets submitit's
   signal; ``CellTask.checkpoint`` stops the cell after its epoch (SIGINT, checkpointed) and returns
@@ -24,8 +24,11 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from typing import Any, Callable, Optional
+
+from ampo_jax import exits
 
 EXECUTORS = ("local", "submitit", "ray")
 SUBMITIT_CLUSTERS = ("slurm", "local")
@@ -41,7 +44,7 @@ CLUSTER_KEYS = {
     "submitit_cluster": f"one of {', '.join(SUBMITIT_CLUSTERS)}",  # default: slurm where sbatch exists, else local
 }
 DEFAULTS = {"gpus_per_cell": 0, "cpus_per_cell": 1, "timeout_min": 1440, "signal_delay_s": 90}
-CELL_JOB_ENV = "AMPO_JAX_CELL_JOB"  # the engine's id of the job running a cell (see sweep.take_lock)
+CELL_JOB_ENV = "AMPO_JAX_CELL_JOB"  # the engine's id of the job running a cell (see sweep.locks.take_lock)
 RAY_RETRIES = 3  # Ray's own default for tasks: retried after a system failure, not for an exit code
 OUT_SUBDIR = "submitit"  # OUT/submitit/: submitit's pickles and each job's log
 
@@ -113,9 +116,11 @@ def need(executor: str):
         raise ClusterError(f"--executor {executor} needs {executor}: pip install 'ampo_jax[cluster]'") from None
 
 
-def cell_args(path: str, out_dir: str, size: str, name: str, progress: str, checkpoint_every: int) -> list[str]:
-    """The ``ampo`` arguments that train one cell (absolute paths: a job may start in another folder)."""
-    return ["sweep", os.path.abspath(path), "--out", os.path.abspath(out_dir), "--size", size, "--cell", name,
+def cell_args(path: str, out_dir: str, size: str, name: str, progress: str, checkpoint_every: int,
+              absolute: bool = True) -> list[str]:
+    """The ``ampo`` arguments that train one cell (``absolute`` paths: a job may start in another folder)."""
+    where = os.path.abspath if absolute else str
+    return ["sweep", where(path), "--out", where(out_dir), "--size", size, "--cell", name,
             "--progress", progress, "--checkpoint-every", str(checkpoint_every)]
 
 
@@ -280,6 +285,97 @@ def submitit_executor(submitit, out_dir: str, cluster: dict, name: str):
 
 Classify = Callable[[Any, int], None]
 
+
+def run_local(todo: list, args_of: Callable, workers: int, log: Callable[[str], None], on_done: Classify,
+              label: Callable[[Any], str]) -> bool:
+    """Each cell of ``todo`` in its own ``--cell`` process on this machine, ``workers`` at a time,
+    calling ``on_done(cell, exit code)`` as each finishes. Their output is relayed line by line,
+    prefixed with the cell's name; ``label(cell)`` starts the line that says a worker started. With
+    more than one at once, each worker is pinned to its own share of the CPUs (``cpu_shares``): two
+    processes that each size XLA's thread pool for the whole machine slow each other down (``make
+    run``'s epochs 20% slower, docs/benchmarks.md). A SIGINT is passed on to every running cell once
+    (each stops after its epoch, checkpointed, and exits 130; one killed by the signal while it was
+    still compiling counts as that too; a second SIGINT stops them at once) and no new cell starts.
+    Returns whether a SIGINT came."""
+    todo, running, out_lock = list(todo), {}, threading.Lock()
+    interrupted = False
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    shares = cpu_shares(affinity, min(workers, len(todo)))
+
+    def on_sigint(signum, frame):
+        nonlocal interrupted
+        interrupted = True
+        for proc in running:
+            proc.send_signal(signal.SIGINT)
+
+    # as in run.py: a driver started with SIGINT ignored (nohup, a background job) keeps ignoring it
+    # (and so do its workers, which inherit that)
+    hooked = threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    previous = signal.signal(signal.SIGINT, on_sigint) if hooked else None
+    try:
+        while running or (todo and not interrupted):
+            while todo and len(running) < workers and not interrupted:
+                cell = todo.pop(0)
+                # its own session: a Ctrl-C reaches the driver only, which passes it on exactly once
+                proc = subprocess.Popen([sys.executable, "-m", "ampo_jax", *args_of(cell)], stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
+                slot = min(set(range(len(shares))) - {r[2] for r in running.values()}, default=None)
+                if slot is not None:
+                    _pin(proc.pid, shares[slot])
+                relay = threading.Thread(target=_relay, args=(proc, cell.name, log, out_lock), daemon=True)
+                relay.start()
+                running[proc] = (cell, relay, slot)
+                where = "" if slot is None else f" on CPUs {_cpu_list(shares[slot])}"
+                with out_lock:
+                    log(f"{label(cell)} {cell.name}: worker pid {proc.pid}{where}")
+            time.sleep(0.2)
+            for proc in [p for p in running if p.poll() is not None]:
+                cell, relay, _ = running.pop(proc)
+                relay.join()
+                code = proc.returncode
+                on_done(cell, exits.INTERRUPTED if interrupted and code == -signal.SIGINT else code)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    return interrupted
+
+
+def _relay(proc: subprocess.Popen, name: str, log: Callable[[str], None], lock: threading.Lock) -> None:
+    for line in proc.stdout:
+        with lock:
+            log(f"[{name}] {line.rstrip()}")
+
+
+def cpu_shares(cpus, processes: int) -> list:
+    """The CPUs each of ``processes`` workers running at once is pinned to: ``cpus`` (the ones this
+    process may use) split into that many disjoint, equal, contiguous shares (the remainder to the
+    last); [] (no pinning) for one process or fewer CPUs than processes."""
+    cpus = sorted(cpus)
+    if processes < 2 or len(cpus) < processes:
+        return []
+    n = len(cpus) // processes
+    return [set(cpus[i * n:(i + 1) * n if i < processes - 1 else len(cpus)]) for i in range(processes)]
+
+
+def _pin(pid: int, cpus: set) -> None:
+    """Pin a worker that has just started to ``cpus``: its one thread now, every thread it starts later
+    (XLA sizes its CPU thread pool by the CPUs it may use, when JAX starts)."""
+    try:
+        os.sched_setaffinity(pid, cpus)
+    except OSError:  # exited already (without sched_getaffinity there are no shares to pin to)
+        pass
+
+
+def _cpu_list(cpus) -> str:
+    """{0, 1, 2, 5} -> '0-2,5'."""
+    cpus, runs = sorted(cpus), []
+    for c in cpus:
+        if runs and c == runs[-1][1] + 1:
+            runs[-1][1] = c
+        else:
+            runs.append([c, c])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 def run_submitit(todo: list, args_of: Callable, out_dir: str, cluster: dict, name: str,
                  log: Callable[[str], None], on_done: Classify, poll_s: float = 2.0) -> bool:

@@ -43,7 +43,7 @@ import numpy as np
 from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax import algorithms, loop, memory, planner, rundir, slbo
+from ampo_jax import algorithms, cost, loop, rundir
 from ampo_jax import study as study_lib
 from ampo_jax.loop import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
@@ -87,10 +87,10 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
     vmapped study); refuse a run that cannot fit (over 90% of a device's memory, with the seeds split
     over ``devices`` of them, or of the host's available memory on CPU, where all devices share it),
     naming how many seeds (or a study's values) would."""
-    est = memory.estimate(cfg, env)
+    est = cost.memory(cfg, env)
     members = cfg.seeds * points
     total = est["total"] * members
-    limit, what = memory.available()
+    limit, what = cost.available_memory()
     per_device = jax.devices()[0].platform != "cpu"
     seeds_here = members // devices if per_device else members
     need = est["total"] * seeds_here
@@ -112,46 +112,6 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
             f"(smaller buffers: --set {'planner.population=..., loop.eval_episodes' if row.planner else 'mbpo.rollout_batch_size'}"
             f"=..., loop.replay_capacity=...)")
     return dict(est, seeds_total=total, limit=limit)
-
-
-def _epoch_estimate_s(cfg: config_lib.Config, env) -> float:
-    """``sweep.estimate_seconds`` of one epoch of ``cfg``, without its compile."""
-    from ampo_jax import sweep  # sweep imports run
-
-    return (sweep.estimate_seconds(cfg, env.spec.obs_dim, env.spec.act_dim, 1)
-            - sweep.reference.section("sweep_estimate")["compile_s"])
-
-
-def planner_cost(cfg: config_lib.Config, env) -> str:
-    """The planner's cost line: member forward passes and FLOPs per real step, and a rough time per
-    epoch (its real steps and its evaluation episodes each plan at every step) on 2 CPU cores."""
-    p = cfg.planner
-    flops = planner.flops_per_step(p, cfg.model, env.spec.obs_dim, env.spec.act_dim)
-    epoch_s = _epoch_estimate_s(cfg, env)
-    return (f"planner: ({p.iterations} x {p.population} + 1) sequences x {p.particles} particles x {p.horizon} "
-            f"steps = {planner.forward_passes(p):,} member forward passes ({flops / 1e9:.2g} GFLOP) per real step; "
-            f"{cfg.loop.epoch_length} real steps and {cfg.loop.eval_episodes} eval episodes of up to "
-            f"{cfg.loop.eval_max_steps} steps per epoch: about {rundir.format_duration(epoch_s)} per epoch for "
-            f"{cfg.seeds} seed(s) on 2 CPU cores (a rough estimate)")
-
-
-def _gflop(flops: float) -> str:
-    g = flops / 1e9
-    return f"{g:,.0f}" if g >= 100 else f"{g:.3g}"
-
-
-def stage_cost(cfg: config_lib.Config, env) -> str:
-    """SLBO's cost line: a stage's real steps, model steps, virtual rollout steps and TRPO updates,
-    their FLOPs, and a rough time per stage on 2 CPU cores."""
-    s, m = cfg.slbo, cfg.model
-    f = slbo.flops_per_stage(s, cfg.trpo, m, env.spec.obs_dim, env.spec.act_dim)
-    stage_s = _epoch_estimate_s(cfg, env)
-    return (f"slbo: a stage is {cfg.loop.epoch_length:,} real steps, then {s.iterations} rounds of {s.model_steps} model "
-            f"steps ({m.batch_size} windows of {m.multistep_h}) and {s.policy_updates} TRPO updates on "
-            f"{s.virtual_envs} x {s.rollout_steps} virtual steps: {slbo.rollout_passes(s):,} virtual steps and "
-            f"{' + '.join(_gflop(f[part]) for part in ('model', 'rollouts', 'trpo'))} GFLOP (model training, "
-            f"rollouts, TRPO) per stage; about {rundir.format_duration(stage_s)} per stage for {cfg.seeds} seed(s) "
-            f"on 2 CPU cores (a rough estimate)")
 
 
 def nonfinite_report(metrics: dict, cfg: config_lib.Config, epoch: int,
@@ -379,9 +339,9 @@ def _train(parts: list[Part], st: Optional[study_lib.Study], *, out_dir: Optiona
     env = envs.from_config(cfg)
     mem = check_memory(cfg, env, log, len(seed_devices), len(parts))
     if algorithms.get(cfg.algo).planner:
-        log(planner_cost(cfg, env))
+        log(cost.planner_line(cfg, env))
     if algorithms.get(cfg.algo).stages:
-        log(stage_cost(cfg, env))
+        log(cost.stage_line(cfg, env))
     if not resume:
         if os.path.isdir(home) and overwrite:
             shutil.rmtree(home)

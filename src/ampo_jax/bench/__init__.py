@@ -19,31 +19,19 @@ shared machine only ratios measured side by side mean much; the load is recorded
    cpu presets, the whole plan compiled as one program against one jitted CEM iteration per call
    from Python, with its FLOPs against the same matmul chains.
 
-Parts 2 to 4 run in child processes (``python -m ampo_jax.bench WORKER_JSON``). ``run_bench``
-(``suite``) writes ``bench.json`` and ``bench.md`` (``report``). ``harness`` is the one timing
-harness; ``reference`` loads ``reference.toml``, the reference numbers, targets and the sweep
-estimator's calibration.
+Parts 2 to 4 run in child processes (``python -m ampo_jax.bench WORKER_JSON``).
+``suite.run_bench`` measures them all and writes ``bench.json`` and ``bench.md`` (``report``).
+``harness`` is the one timing harness; ``reference`` loads ``reference.toml``, the reference numbers
+and targets.
 
-This module imports no jax: ``from ampo_jax.bench import reference`` stays light; ``run_bench``
-imports the measuring modules when called.
+This module imports no jax: ``from ampo_jax.bench import reference`` stays light.
 """
 
 from __future__ import annotations
-
-from typing import Callable, Optional
 
 
 class BenchError(ValueError):
     """Bad bench input (one line for the user)."""
 
 
-def run_bench(out_dir: str, quick: bool = False, env_name: str = "hopper", epoch_env: Optional[str] = None,
-              overwrite: bool = False, log: Callable[[str], None] = print) -> dict:
-    """Measure everything and write ``out_dir/bench.json`` and ``bench.md`` (``suite.run_bench``)."""
-    from ampo_jax.bench import suite
-
-    return suite.run_bench(out_dir, quick=quick, env_name=env_name, epoch_env=epoch_env, overwrite=overwrite,
-                           log=log)
-
-
-__all__ = ["BenchError", "run_bench"]
+__all__ = ["BenchError"]

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, memory
+from ampo_jax import adaptation, algorithms, config as config_lib, cost, dynamics, envs, loop
 from ampo_jax.bench import harness, units as units_lib
 from ampo_jax.bench.report import fmt_mib
 
@@ -183,7 +183,7 @@ def worker(spec: dict) -> dict:
     result = dict(seeds=spec["seeds"], lower_s=lower_s, compile_s=compile_s,
                   evaluate_compile_s=compiled.evaluate_compile_s, cached=cached, start_s=start_s,
                   epoch_s=harness.median(times), epoch_s_all=times, xla_memory=xla_mem,
-                  state_bytes=memory.nbytes(ts), peak_rss_bytes=harness.peak_rss() if reset else None,
+                  state_bytes=cost.nbytes(ts), peak_rss_bytes=harness.peak_rss() if reset else None,
                   peak_rss_with_compile_bytes=max(compile_peak, harness.peak_rss()))
     device_peak = harness.device_peak_bytes()
     if device_peak is not None:

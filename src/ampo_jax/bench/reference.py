@@ -1,8 +1,8 @@
-"""The reference numbers, targets and calibration in ``reference.toml`` (no jax: a light import).
+"""The reference numbers and targets of ``ampo bench``, in ``reference.toml`` (no jax: a light import).
 
-Sections: ``pytorch_mbpo_hopper`` (MBPO's PyTorch reference on hopper, quoted by ``ampo bench``),
-``targets`` (what ``ampo bench`` checks its measurements against) and ``sweep_estimate`` (the rates
-``sweep.estimate_seconds`` uses). Each has ``date``, ``machine`` and ``source`` strings.
+Sections: ``pytorch_mbpo_hopper`` (MBPO's PyTorch reference on hopper, quoted by ``ampo bench``) and
+``targets`` (what ``ampo bench`` checks its measurements against). Each has ``date``, ``machine`` and
+``source`` strings. (The rates the cost estimates use are the estimator's: ``ampo_jax.cost``.)
 """
 
 from __future__ import annotations
