@@ -384,10 +384,9 @@ def shuffle_order(key: jax.Array, num_members: int, capacity: int, n) -> jax.Arr
     """A fresh random order of [0, n) per member, [E, capacity] (entries t >= n are unused).
 
     A sort of [E, capacity] random keys per pass costs time that grows with the buffer's capacity
-    whatever n is (measured on 2 CPU cores with the sort: 0.65 s per pass over 5,000 rows at the
-    paper's 305k-row hopper capacity against 0.56 s at a 15k capacity), so the order is a random
-    affine permutation ``t -> (a t + c) mod n`` with a random stride a coprime to n and a random
-    offset c, per member (``_affine_params``, ``_affine_order``): no sort. Each member's bootstrap
+    whatever n is (docs/benchmarks.md, "Throughput and compile time, 2026-12-15"), so the order is a
+    random affine permutation ``t -> (a t + c) mod n`` with a random stride a coprime to n and a
+    random offset c, per member (``_affine_params``, ``_affine_order``): no sort. Each member's bootstrap
     rows are i.i.d. draws, so walking them in any order that changes every pass gives minibatches
     with the same distribution as a uniformly random shuffle. Capacities of 2^20 rows or more fall
     back to the sort.

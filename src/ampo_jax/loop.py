@@ -71,7 +71,8 @@ def real_rows(config: Config, epoch_index, steps_done) -> jax.Array:
     ``steps_done`` real steps of the next (every real step stores one transition). The epoch computes
     it from these unbatched counts instead of reading the per-seed buffer, so that under the seed vmap
     the model training's minibatch and holdout loop counts stay unbatched: a loop with a batched count
-    selects its whole carry at every step (4 seeds' smoke-size trainings: 158 ms instead of 181)."""
+    selects its whole carry at every step (docs/benchmarks.md, "The compiled epoch, seeds, compile
+    time", measures the difference)."""
     steps = config.loop.init_steps + jnp.asarray(epoch_index, jnp.int32) * config.loop.epoch_length + steps_done
     return jnp.minimum(steps, algorithms.replay_capacity(config)).astype(jnp.int32)
 
