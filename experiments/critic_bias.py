@@ -32,7 +32,7 @@ import numpy as np
 
 from ampo_jax import checkpoint, dynamics, envs, rundir, sac
 from ampo_jax import config as config_lib
-from ampo_jax.loop import Trainer
+from ampo_jax.trainer import Trainer
 
 
 def episode_returns(reward, terminated, chained, gamma):

@@ -19,6 +19,7 @@ import numpy as np
 
 from ampo_jax import algorithms, envs, loop
 from ampo_jax import config as C
+from ampo_jax.trainer import Trainer
 from ampo_jax.bench.harness import call_timed, load, ready
 
 ADAPTING = [name for name in algorithms.NAMES if algorithms.get(name).adapts]
@@ -28,7 +29,7 @@ def epoch_seconds(algo, env_name, preset, overrides, epochs, repeats):
     """(compile s, {epoch index: best seconds}) of ``algo``'s epoch program, each call on the state the
     previous one left."""
     cfg = C.resolve(env_name, algo, preset, overrides)
-    trainer = loop.Trainer(cfg, envs.from_config(cfg))
+    trainer = Trainer(cfg, envs.from_config(cfg))
     ts = ready(trainer.start())
     program, compile_s = call_timed(lambda: trainer.compile(ts))  # the epoch and its evaluation
     out = {}

@@ -39,12 +39,13 @@ def child(spec: dict) -> dict:
     """One seed count: exploration, compile, epochs 0 and 1, peak memory."""
     import jax
 
-    from ampo_jax import config as config_lib, cost, envs, loop
+    from ampo_jax import config as config_lib, cost, envs
+    from ampo_jax.trainer import Trainer
     from ampo_jax.bench import harness
 
     cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], seeds=spec["seeds"])
     env = envs.from_config(cfg)
-    trainer = loop.Trainer(cfg, env)
+    trainer = Trainer(cfg, env)
     t = time.perf_counter()
     ts = harness.ready(trainer.start())
     start_s = time.perf_counter() - t

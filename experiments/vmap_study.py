@@ -2,10 +2,10 @@
 
 For each N of ``--values`` (default 1, 2, 4, 8) x ``--seeds`` seeds, on whatever device JAX picks:
 
-- vmapped: one ``loop.Trainer`` with ``study_values`` for N values of ``--key`` (default ``sac.lr``,
+- vmapped: one ``Trainer`` with ``study_values`` for N values of ``--key`` (default ``sac.lr``,
   which sets the actor's, the critics' and the temperature's step sizes), the members points x seeds
   on one vmapped axis;
-- separate: one plain ``loop.Trainer`` per value (that value's config, ``--seeds`` seeds), each
+- separate: one plain ``Trainer`` per value (that value's config, ``--seeds`` seeds), each
   started, compiled and run the same way; their times are summed.
 
 Each run is timed in the parts of ``run.train``'s time: the exploration (``Trainer.start``: its init
@@ -63,7 +63,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ampo_jax import config as config_lib  # noqa: E402
-from ampo_jax import envs, loop, memory, rundir, study  # noqa: E402
+from ampo_jax import cost, envs, loop, rundir, study  # noqa: E402
+from ampo_jax.trainer import Trainer  # noqa: E402
 from ampo_jax.bench.harness import load, machine_info, median, ready  # noqa: E402
 
 # On top of the smoke preset (50 real steps an epoch, 2 model trainings of at most 10 passes, 2
@@ -112,7 +113,7 @@ def warm_up(env_name: str) -> float:
     return time.perf_counter() - t
 
 
-def measure(trainer: loop.Trainer, epochs: int) -> dict:
+def measure(trainer: Trainer, epochs: int) -> dict:
     """Start, compile and run ``epochs`` epochs of ``trainer``; seconds of each part."""
     t0 = time.perf_counter()
     ts = ready(trainer.start())
@@ -146,7 +147,7 @@ def times_line(what: str, out: dict) -> str:
 def vmapped_run(args, sets, values: list[str], log) -> dict:
     st = study.make({args.key: values}, None, "vmap_study")
     configs = study.resolve(st, resolver(args, sets))
-    trainer = loop.Trainer(configs[0], envs.from_config(configs[0]), study_values=study.member_values(configs, st.fields, args.seeds))
+    trainer = Trainer(configs[0], envs.from_config(configs[0]), study_values=study.member_values(configs, st.fields, args.seeds))
     out = measure(trainer, args.epochs)
     log(times_line(f"vmapped {len(values)}", out))
     return dict(out, values=values)
@@ -154,7 +155,7 @@ def vmapped_run(args, sets, values: list[str], log) -> dict:
 
 def separate_run(args, sets, value: str, log) -> dict:
     cfg = resolver(args, sets)({args.key: value})
-    out = measure(loop.Trainer(cfg, envs.from_config(cfg)), args.epochs)
+    out = measure(Trainer(cfg, envs.from_config(cfg)), args.epochs)
     log(times_line(f"separate {args.key}={value}", out))
     return dict(out, value=value)
 
@@ -246,7 +247,7 @@ def main(argv=None, log=print) -> dict:
     res = dict(machine=machine_info(), device=str(jax.devices()[0]), jax=jax.__version__, load_before=load(),
                argv=sys.argv[1:] if argv is None else list(argv), key=args.key, grid=values, seeds=args.seeds,
                epochs=args.epochs, sets=sets, config=config_lib.to_dict(cfg),
-               memory_per_member=memory.estimate(cfg, envs.from_config(cfg)))
+               memory_per_member=cost.memory(cfg, envs.from_config(cfg)))
     t0 = time.perf_counter()
     res["warm_up_s"] = warm_up(args.env)
     separate, vmapped = {}, {}

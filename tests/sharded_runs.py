@@ -18,7 +18,8 @@ import time
 import jax
 import numpy as np
 
-from ampo_jax import envs, loop, run
+from ampo_jax import envs, run
+from ampo_jax.trainer import Trainer
 import smoke_runs
 
 
@@ -34,7 +35,7 @@ def main(out: str) -> None:
     t0 = time.perf_counter()
     cfg = smoke_runs.smoke_config("ampo")
     calls = []
-    trainer = loop.Trainer(cfg, envs.from_config(cfg), lambda *a: calls.append([int(x) for x in a]),
+    trainer = Trainer(cfg, envs.from_config(cfg), lambda *a: calls.append([int(x) for x in a]),
                            devices=jax.devices())
     ts = trainer.start()
     before = leaf_shardings(ts)

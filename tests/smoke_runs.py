@@ -4,7 +4,7 @@
 Most of ``make test``'s time is XLA compiling. A program's compile is paid once per process for a
 jitted function and once per machine through the persistent compilation cache for the same program,
 so every test that trains an algorithm end to end uses the one config below (whether it drives the
-epochs itself through ``loop.Trainer``, calls ``run.train`` or the CLI): each algorithm's init and
+epochs itself through ``Trainer``, calls ``run.train`` or the CLI): each algorithm's init and
 epoch programs are then compiled once for the whole suite, and the exploration and evaluation
 programs (which depend only on the env, the seeds, the replay capacity and the policy's sizes) once
 for every algorithm. The replay capacity is clipped to the run's length, so the number of epochs is
@@ -25,7 +25,8 @@ import os
 import jax
 import numpy as np
 
-from ampo_jax import config, envs, loop, run, rundir
+from ampo_jax import config, envs, run, rundir
+from ampo_jax.trainer import Trainer
 
 ENV, PRESET, SEEDS, EPOCHS = "inverted_pendulum", "smoke", 2, 4
 ENV_MODEL = "fast"
@@ -55,7 +56,7 @@ def run_epochs(algo: str, epochs: int, overrides: dict | None = None) -> SmokeRu
     the trainer, the state (host copy) before each epoch and after the last, and each epoch's metrics
     of seed 0."""
     cfg = smoke_config(algo, overrides)
-    trainer = loop.Trainer(cfg, envs.from_config(cfg))
+    trainer = Trainer(cfg, envs.from_config(cfg))
     ts = trainer.start()
     states, metrics = [], []
     for e in range(epochs):

@@ -5,6 +5,7 @@ import numpy as np
 
 from ampo_jax import config as C
 from ampo_jax import algorithms, envs, loop
+from ampo_jax.trainer import Trainer
 from smoke_runs import smoke_config
 
 
@@ -12,7 +13,7 @@ def test_exploration_stores_true_next_obs_and_terminal_flags():
     # the shared smoke run's exploration (SAC: 100 uniform random steps per seed, 2 seeds)
     cfg = smoke_config("sac")
     env = envs.from_config(cfg)
-    ts = loop.Trainer(cfg, env).start()
+    ts = Trainer(cfg, env).start()
     assert cfg.loop.init_steps == 100 and cfg.seeds == 2
     for seed in range(cfg.seeds):
         buf = jax.tree.map(lambda x: np.asarray(x[seed]), ts.buffer.data)

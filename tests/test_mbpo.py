@@ -16,6 +16,7 @@ from ampo_jax import algorithms, buffers, cli, cost, dynamics, exits, loop, mode
 from ampo_jax import config as C
 from ampo_jax import envs
 from ampo_jax.buffers import Transition
+from ampo_jax.trainer import Trainer
 from smoke_runs import ARGS
 
 
@@ -172,7 +173,7 @@ def test_smoke_preset_runs_end_to_end_for_two_seeds(tmp_path, capsys):
 
 
 def test_nan_guard_stops_after_the_epoch_and_names_seed_phase_epoch(tmp_path, monkeypatch, capsys):
-    start = loop.Trainer.start
+    start = Trainer.start
 
     def poisoned_start(self):  # seed 1's model weights become NaN before the first epoch
         ts = start(self)
@@ -180,7 +181,7 @@ def test_nan_guard_stops_after_the_epoch_and_names_seed_phase_epoch(tmp_path, mo
         features = (dict(ts.model.params.features[0], w=w.at[1].set(jnp.nan)),) + ts.model.params.features[1:]
         return ts.replace(model=ts.model.replace(params=ts.model.params.replace(features=features)))
 
-    monkeypatch.setattr(loop.Trainer, "start", poisoned_start)
+    monkeypatch.setattr(Trainer, "start", poisoned_start)
     out = str(tmp_path / "nan")
     assert cli.main(SMOKE + ["--out", out]) == exits.NONFINITE
     err = capsys.readouterr().err.strip()

@@ -8,6 +8,7 @@ import optax
 import pytest
 
 from ampo_jax import cli, config, cost, dynamics, envs, exits, loop, rundir, run, slbo, trpo
+from ampo_jax.trainer import Trainer
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("slbo")
@@ -138,7 +139,7 @@ def test_the_cost_line_names_the_stage_and_its_time():
 
 
 def test_nan_guard_names_the_seed_and_the_trpo_phase(tmp_path, monkeypatch, capsys):
-    start = loop.Trainer.start
+    start = Trainer.start
 
     def poisoned_start(self):  # seed 1's value function becomes NaN before the first stage
         ts = start(self)
@@ -146,7 +147,7 @@ def test_nan_guard_names_the_seed_and_the_trpo_phase(tmp_path, monkeypatch, caps
         value = (dict(value[0], w=value[0]["w"].at[1].set(jnp.nan)),) + tuple(value[1:])
         return ts.replace(slbo=ts.slbo.replace(trpo=ts.slbo.trpo.replace(value=value)))
 
-    monkeypatch.setattr(loop.Trainer, "start", poisoned_start)
+    monkeypatch.setattr(Trainer, "start", poisoned_start)
     out = tmp_path / "nan"
     assert cli.main(["train", *smoke_runs.ARGS, "--algo", "slbo", "--out", str(out)]) == exits.NONFINITE
     err = capsys.readouterr().err.strip()

@@ -42,6 +42,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import cli, config, cost, envs, loop, run, rundir, study
+from ampo_jax.trainer import Trainer
 import smoke_runs
 
 ALGO = "ampo"
@@ -82,7 +83,7 @@ def vmapped(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("study") / "study")
     seen = {"trainers": [], "compiled": [], "xla": []}
     phase = ["start"]
-    init, compile_ = loop.Trainer.__init__, loop.Trainer.compile
+    init, compile_ = Trainer.__init__, Trainer.compile
 
     def counting_init(self, *args, **kwargs):
         seen["trainers"].append(self)
@@ -103,8 +104,8 @@ def vmapped(tmp_path_factory):
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(loop.Trainer, "__init__", counting_init)
-            mp.setattr(loop.Trainer, "compile", counting_compile)
+            mp.setattr(Trainer, "__init__", counting_init)
+            mp.setattr(Trainer, "compile", counting_compile)
             run.train_study(STUDY, POINTS, out, log=quiet)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)

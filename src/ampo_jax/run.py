@@ -45,7 +45,7 @@ from ampo_jax import config as config_lib
 from ampo_jax import envs
 from ampo_jax import algorithms, cost, loop, rundir
 from ampo_jax import study as study_lib
-from ampo_jax.loop import Trainer
+from ampo_jax.trainer import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
 
 
@@ -290,7 +290,7 @@ def train(cfg: config_lib.Config, out_dir: str, *, overwrite: bool = False, resu
     the setting it was started with (in config.json) and its metrics.csv stays exact.
 
     ``devices`` (``"all"`` or a count of the local devices, ``select_devices``) splits the seeds
-    evenly over that many devices (``loop.Trainer``); a run may resume on another count than it started on. Its metrics
+    evenly over that many devices (``Trainer``); a run may resume on another count than it started on. Its metrics
     then agree with an uninterrupted run's to float rounding only: a device's block of seeds is
     compiled as a program of its own, and XLA fuses it differently."""
     return _train([Part(cfg, out_dir, sweep=sweep)], None, overwrite=overwrite, resume=resume,

@@ -22,7 +22,7 @@ model training held at ``UNIT_COUNTS["training_pass"]`` passes, shuffles and the
 ``rollout_step`` (``ModelPhase.rollout`` at batch F), ``env_step``, ``sac_update`` (the epoch's G3
 scans) and ``adapt_iteration`` (``Steps.adapt``); they all start from one saved state (the preset's
 random exploration and one rollout step), made once per ``ab`` run by a process with the package's
-default flags. ``epoch`` is one whole epoch program (``loop.Trainer``) of ``algo`` at ``preset`` with
+default flags. ``epoch`` is one whole epoch program (``Trainer``) of ``algo`` at ``preset`` with
 ``overrides``, epoch 0 after the exploration, evaluation left out.
 """
 
@@ -164,11 +164,12 @@ def measure(spec: dict) -> dict:
 
     from ampo_jax import config as config_lib, envs, loop, xla
     from ampo_jax.bench import harness
+    from ampo_jax.trainer import Trainer
 
     name, calls = spec["unit"], spec["calls"]
     if name == "epoch":
         cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], spec.get("overrides") or {}, seeds=1)
-        trainer = loop.Trainer(cfg, envs.from_config(cfg))
+        trainer = Trainer(cfg, envs.from_config(cfg))
         ts = harness.ready(trainer.start())
         t = time.perf_counter()
         compiled = xla.compile(trainer.epoch.trace(ts, jax.numpy.int32(0)))

@@ -24,6 +24,7 @@ import numpy as np
 from ampo_jax import adaptation, algorithms, config as config_lib, cost, dynamics, envs, loop
 from ampo_jax.bench import harness, units as units_lib
 from ampo_jax.bench.report import fmt_mib
+from ampo_jax.trainer import CompiledEpoch, Trainer
 
 
 def epoch_config(env_name: str, seeds: int) -> config_lib.Config:
@@ -149,8 +150,8 @@ def per_step_epoch(cfg: config_lib.Config, env, ts, epoch_index: int) -> dict:
     return PerStepEpoch(cfg, env, epoch_index).time(ts)
 
 
-def compile_epoch(trainer: loop.Trainer, ts) -> tuple:
-    """(``loop.CompiledEpoch``, lower s, compile s) of the trainer's epoch program (its evaluation's
+def compile_epoch(trainer: Trainer, ts) -> tuple:
+    """(``CompiledEpoch``, lower s, compile s) of the trainer's epoch program (its evaluation's
     compile is ``evaluate_compile_s``)."""
     compiled = trainer.compile(ts)
     return compiled, compiled.lower_s, compiled.compile_s
@@ -162,7 +163,7 @@ def worker(spec: dict) -> dict:
     per-step epoch of the same config (one seed)."""
     cfg = epoch_config(spec["env"], spec["seeds"])
     env = envs.from_config(cfg)
-    trainer = loop.Trainer(cfg, env)
+    trainer = Trainer(cfg, env)
     t = time.perf_counter()
     ts = harness.ready(trainer.start())
     start_s = time.perf_counter() - t
