@@ -249,7 +249,7 @@ def _sweep(parser, args, argv) -> int:
         if args.dry_run:
             spec, cells = sweep.load(args.file, args.size)
             sweep.check_executor(spec, args.executor, cluster)
-            print(sweep.format_plan(sweep.plan(cells, args.out)))
+            print(sweep.format_plan(sweep.plan_rows(cells, args.out)))
         else:
             sweep.run_sweep(args.file, args.out, size=args.size, progress=args.progress,
                             checkpoint_every=args.checkpoint_every, workers=args.workers, cell=args.cell,

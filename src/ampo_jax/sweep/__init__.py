@@ -58,7 +58,7 @@ from typing import Callable, Optional
 from ampo_jax import executors, exits, run, rundir
 from ampo_jax.sweep import locks
 from ampo_jax.sweep.cells import Cell, SweepError, load
-from ampo_jax.sweep.plan import format_plan, plan, status
+from ampo_jax.sweep.plan import format_plan, plan_rows, status
 from ampo_jax.sweep.summary import write_summary
 
 
@@ -193,7 +193,7 @@ def run_sweep(path: str, out_dir: str, *, size: str = "full", progress: str = "a
         raise SweepError(f"--out {out_dir!r} exists and is not a directory")
     os.makedirs(out_dir, exist_ok=True)
     if cell is None:
-        rows = plan(cells, out_dir)
+        rows = plan_rows(cells, out_dir)
         rundir.write_json(os.path.join(out_dir, rundir.PLAN), {
             "file": os.path.abspath(path), "size": size, "description": spec.get("description", ""),
             "cells": rows})

@@ -20,7 +20,7 @@ def status(cell_dir: str) -> tuple[str, int]:
     return "new", 0
 
 
-def plan(cells: list[Cell], out_dir: str) -> list[dict]:
+def plan_rows(cells: list[Cell], out_dir: str) -> list[dict]:
     """Each cell's status, memory and estimated remaining time."""
     rows = []
     for cell in cells:
