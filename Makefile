@@ -39,7 +39,8 @@ run: $(STAMP)
 	$(BIN)/ampo plot runs/main_smoke
 
 # Throughput per phase (eager / per-step jit / compiled), seeds scaling, compile times
-# (docs/benchmarks.md); about 15 min on 2 cores. Time it alone. `ampo bench --quick` takes about 4.
+# (docs/benchmarks.md); 15 min on a 2-core AMD EPYC, 55 min on an older one (Zen 1). Time it alone.
+# `ampo bench --quick` takes about 4.
 bench: $(STAMP)
 	$(BIN)/ampo bench --out runs/bench --overwrite
 
