@@ -1,8 +1,9 @@
 """What a run costs before it runs: the memory one seed's state takes and what the machine holds
 (``memory``, ``available_memory``), and a rough wall-clock time (``seconds``, the cost lines of the
 planner and of SLBO's stages) from FLOP counts at rates measured on a 2-core CPU (``rates``: the
-``cost_rates.toml`` beside this module, each rate with its date, machine and source). ``ampo train``
-prints the memory and the cost lines and refuses a run that cannot fit; ``ampo sweep`` plans with both.
+``cost_rates.toml`` beside this module, each rate with its date, machine and source). ``ampo
+train`` prints the memory and the cost lines and refuses a run that cannot fit; ``ampo sweep``
+plans with both.
 """
 
 from __future__ import annotations

@@ -292,8 +292,8 @@ def run_local(todo: list, args_of: Callable, workers: int, log: Callable[[str], 
     calling ``on_done(cell, exit code)`` as each finishes. Their output is relayed line by line,
     prefixed with the cell's name; ``label(cell)`` starts the line that says a worker started. With
     more than one at once, each worker is pinned to its own share of the CPUs (``cpu_shares``): two
-    processes that each size XLA's thread pool for the whole machine slow each other down (``make
-    run``'s epochs 20% slower, docs/benchmarks.md). A SIGINT is passed on to every running cell once
+    processes that each size XLA's thread pool for the whole machine slow each other down
+    (docs/benchmarks.md, "Sweep workers pinned to their CPUs"). A SIGINT is passed on to every running cell once
     (each stops after its epoch, checkpointed, and exits 130; one killed by the signal while it was
     still compiling counts as that too; a second SIGINT stops them at once) and no new cell starts.
     Returns whether a SIGINT came."""
@@ -376,6 +376,7 @@ def _cpu_list(cpus) -> str:
         else:
             runs.append([c, c])
     return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
 
 def run_submitit(todo: list, args_of: Callable, out_dir: str, cluster: dict, name: str,
                  log: Callable[[str], None], on_done: Classify, poll_s: float = 2.0) -> bool:
