@@ -160,8 +160,8 @@ def test_per_step_plan_is_the_plan():
     model = dynamics.init(key, env.spec.obs_dim, env.spec.act_dim, dc)
     obs = jax.jit(env.reset)(key).obs
     warm = planner.shift(jax.random.uniform(key, (pc.horizon, env.spec.act_dim), minval=-0.5, maxval=0.5))
-    whole = jax.jit(planner.make_plan(pc, env.termination_fn, dc.num_elites))(model, obs, warm, key)
-    programs = [jax.jit(f) for f in plans.per_step_programs(pc, env.termination_fn, dc.num_elites)]
+    whole = jax.jit(planner.make_plan(pc, env, dc.num_elites))(model, obs, warm, key)
+    programs = [jax.jit(f) for f in plans.per_step_programs(pc, env, dc.num_elites)]
     mine, calls = plans.per_step_plan(*programs, model, obs, warm, key)
     assert 0 < calls == int(whole[2]["plan_iterations"]) < pc.iterations
     assert set(mine[2]) == set(whole[2])

@@ -6,6 +6,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import mujoco
+from mujoco import mjx
 import numpy as np
 import pytest
 
@@ -394,3 +395,51 @@ def test_contact_cost_is_mujocos_from_cfrc_ext_and_the_reward_subtracts_it(name)
             expected_reward = forward + 1 - 0.5 * np.sum(a ** 2) - got
             np.testing.assert_allclose(float(state.reward), expected_reward, rtol=1e-4, atol=1e-4)
     assert max(costs) > 0
+
+
+def test_known_rewards_exist_where_the_pets_code_defines_a_task_cost():
+    known = {name for name, (cls, _) in envs.ENVS.items() if cls.known_reward_source}
+    assert known == {"inverted_pendulum", "halfcheetah"}
+    with pytest.raises(NotImplementedError, match="hopper has no known reward"):
+        make("hopper").known_reward(jnp.zeros(11), jnp.zeros(3), jnp.zeros(11))
+
+
+def test_pendulum_known_reward_is_the_pets_cartpole_cost_at_the_pole_tip():
+    """On real transitions: exp(-|tip - (0, 0.6)|^2 / 0.6^2) - 0.01 |ctrl|^2, the pole's tip placed by
+    MuJoCo C's kinematics at each next state (the point 0.6 up the pole in the pole's frame), ctrl =
+    3 x action; upright over the rail's centre with no force it is 1, and it falls off-centre."""
+    env = make("inverted_pendulum")
+    traj = real_transitions("inverted_pendulum")
+    _, actions = rollout_inputs(jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, 1), N_STEPS)
+    next_obs, actions = traj.next_obs.reshape(-1, 4), np.asarray(actions).reshape(-1, 1)
+    m = env.mj_model
+    d, pole = mujoco.MjData(m), m.body("pole").id
+    expected = []
+    for s, a in zip(next_obs[::7], actions[::7]):
+        d.qpos[:] = s[:2]
+        mujoco.mj_kinematics(m, d)
+        tip = d.xpos[pole] + d.xmat[pole].reshape(3, 3) @ np.array([0.0, 0.0, 0.6])
+        expected.append(np.exp(-((tip[0] - 0.0) ** 2 + (tip[2] - 0.6) ** 2) / 0.36) - 0.01 * float(3 * a[0]) ** 2)
+    got = np.asarray(env.known_reward(None, jnp.asarray(actions[::7]), jnp.asarray(next_obs[::7])))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert np.ptp(got) > 0.05  # the transitions do tilt the pole and move the cart
+    upright = jnp.array([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0]])
+    r = np.asarray(env.known_reward(None, jnp.zeros((2, 1)), upright))
+    np.testing.assert_allclose(r[0], 1.0)
+    assert r[1] < r[0] - 0.4
+    np.testing.assert_allclose(env.known_reward(None, jnp.ones(1), upright[0]), 1.0 - 0.09, rtol=1e-6)
+
+
+def test_halfcheetah_known_reward_tracks_the_env_reward_on_real_transitions():
+    """The PETS code's cost reads the forward velocity after the step (obs index 8, qvel[0]); the
+    env's reward is the step's mean forward velocity. Same control cost, so on real transitions the two
+    move together, and they differ only by the velocity's change within the step."""
+    env = make("halfcheetah")
+    traj = real_transitions("halfcheetah")
+    _, actions = rollout_inputs(jax.random.key(ROLLOUT_KEY), mixed_biases(N_ENVS, 6), N_STEPS)
+    got = np.asarray(env.known_reward(jnp.asarray(traj.obs), actions, jnp.asarray(traj.next_obs)))
+    assert got.shape == traj.reward.shape
+    assert np.corrcoef(got.ravel(), traj.reward.ravel())[0, 1] > 0.9
+    data = mjx.make_data(env.sys)
+    data = data.replace(qvel=jnp.arange(1.0, 10.0))
+    assert float(env._obs(data)[8]) == 1.0  # obs index 8 is qvel[0], the root's forward velocity

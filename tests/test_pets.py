@@ -1,6 +1,9 @@
 """PETS in the compiled loop: the shared smoke run (2 seeds, 4 epochs), the warm start across real
 steps and episodes, resume, presets and refusals."""
 
+import importlib.util
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +13,7 @@ from ampo_jax import config, cost, envs, loop, planner, rundir, run
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("pets")
+_TRUE_MODEL = os.path.join(os.path.dirname(__file__), os.pardir, "experiments", "pets_true_model.py")
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +71,9 @@ def test_run_writes_the_planner_columns(uninterrupted):
     assert tuple(header) == rundir.metric_columns(True, False, learner="planner")
     assert "sac_q_loss" not in header and "rollout_length" not in header
     assert len(text(uninterrupted).splitlines()) == 1 + smoke_runs.EPOCHS * smoke_runs.SEEDS
+    # the smoke preset plans inverted_pendulum with its known reward, and the column says so
+    assert CFG.planner.reward == "known"
+    assert set(rundir.read_metrics(uninterrupted)[rundir.PLAN_REWARD_COLUMN]) == {1.0}
 
 
 def test_resume_after_a_crash_equals_the_uninterrupted_run(uninterrupted, tmp_path):
@@ -77,7 +84,7 @@ def test_resume_after_a_crash_equals_the_uninterrupted_run(uninterrupted, tmp_pa
 
 def test_presets():
     paper = config.resolve("hopper", "pets", "paper")
-    assert paper.planner == planner.PlannerConfig()  # the PETS code's planner
+    assert paper.planner == planner.PlannerConfig()  # the PETS code's planner; hopper: the learned reward
     assert paper.mbpo.model_train_freq == paper.loop.epoch_length == 1000
     assert (paper.model.ensemble_size, paper.model.num_elites) == (7, 5)
     cpu = config.resolve("inverted_pendulum", "pets", "cpu")
@@ -85,6 +92,10 @@ def test_presets():
     assert (p.population, p.num_elites, p.iterations, p.horizon, p.particles) == (100, 10, 3, 15, 5)
     assert cpu.loop.epoch_length == 1000 and cpu.epochs == 20  # the paper's 20,000 steps
     assert planner.forward_passes(p) == 22575
+    for preset in ("paper", "cpu", "smoke"):  # the known reward where the PETS code has a task cost
+        assert [config.resolve(e, "pets", preset).planner.reward for e in ("inverted_pendulum", "halfcheetah", "ant")] \
+            == ["known", "known", "learned"]
+    assert config.resolve("inverted_pendulum", "pets", "cpu", {"pets.reward": "learned"}).planner.reward == "learned"
 
 
 @pytest.mark.parametrize("args, message", [
@@ -92,6 +103,9 @@ def test_presets():
     (["--set", "planner.particles=7"], "planner.particles (7) must be a multiple of model.num_elites (5)"),
     (["--set", "planner.num_elites=99"], "planner.num_elites (99) must be <= planner.population (16)"),
     (["--set", "planner.propagation=ts9"], "unknown planner.propagation 'ts9'; valid: ts-inf, ts-1"),
+    (["--set", "pets.reward=true"], "unknown planner.reward 'true'; valid: learned, known"),
+    (["--env", "hopper", "--set", "pets.reward=known"], "planner.reward 'known' is not defined for hopper; "
+                                                         "a known task reward exists for inverted_pendulum, halfcheetah"),
 ])
 def test_bad_planner_input_is_one_line_exit_2(args, message, tmp_path, capsys):
     err = smoke_runs.refusal("pets", args, tmp_path / "run", capsys)
@@ -113,14 +127,46 @@ def test_the_cost_line_names_passes_and_time():
     assert "22,575 member forward passes" in line and "per epoch for 3 seed(s)" in line
 
 
+def true_model_episode(steps: int) -> dict:
+    """experiments/pets_true_model.py's episode at the cpu preset's planner (known reward)."""
+    spec = importlib.util.spec_from_file_location("pets_true_model", _TRUE_MODEL)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    cfg = config.resolve("inverted_pendulum", "pets", "cpu")
+    return script.episode(cfg.planner, cfg.model.num_elites, steps)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason="PETS' survival-only objective leaves the cart to drift to the rail's end at the cpu "
-                          "preset, even with the true physics as the model (docs/results.md); issue 20 is blocked on it")
-def test_pets_balances_the_pendulum_within_3000_steps(tmp_path):
-    """experiments/pets.toml: the cpu preset, 3 seeds, 3 epochs of 1,000 real steps after 300 random
-    ones; the mean eval return over the seeds reaches 900 (of 1,000) by the last epoch (docs/results.md
-    has the curve and the time: about 35 min on 2 cores)."""
-    cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3, epochs=3)
+def test_the_planner_with_the_true_physics_balances_the_pole_near_the_centre():
+    """The cpu preset's planner, the env's own physics as its model, the known reward: the pole stays
+    up and the cart within 0.5 of the rail's centre (the script's 1,000-step run is in docs/results.md;
+    here 150 steps, about 4 min)."""
+    r = true_model_episode(150)
+    assert not r["fell"] and r["steps"] == 150
+    assert r["max_abs_x"] < 0.5, r
+
+
+@pytest.mark.slow
+def test_pets_balances_the_pendulum_within_2000_planned_steps(tmp_path):
+    """The cpu preset (known reward), 3 seeds, 2 epochs of 1,000 planned real steps after 300 random
+    ones: the mean eval return over the seeds reaches 900 (of 1,000) by the last epoch (docs/results.md
+    has the curve and the time)."""
+    cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3, epochs=2)
+    assert cfg.planner.reward == "known"
+    rows = run.train(cfg, str(tmp_path / "run"), log=print)
+    means = [np.mean([r["eval_return"] for r in rows if r["epoch"] == e]) for e in range(2)]
+    assert max(means) >= 900, means
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="with the learned survival reward (1 per step, mbrl-lib's setting) every surviving "
+                          "sequence ties, and the cart drifts to the rail's end at the cpu preset, even with the "
+                          "true physics as the model; the known reward (the PETS code's) balances it (docs/results.md)")
+def test_pets_with_the_learned_reward_balances_the_pendulum_within_3000_steps(tmp_path):
+    """The negative result: the cpu preset with ``pets.reward=learned``, 3 seeds, 3 epochs of 1,000
+    real steps after 300 random ones; the mean eval return does not reach 900 (docs/results.md has
+    the run: 542 at best, 42 min on 2 cores)."""
+    cfg = config.resolve("inverted_pendulum", "pets", "cpu", {"pets.reward": "learned"}, seeds=3, epochs=3)
     rows = run.train(cfg, str(tmp_path / "run"), log=print)
     means = [np.mean([r["eval_return"] for r in rows if r["epoch"] == e]) for e in range(3)]
     assert max(means) >= 900, means

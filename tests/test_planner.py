@@ -149,11 +149,41 @@ def test_ensemble_step_runs_each_block_through_its_elite():
         np.testing.assert_allclose(r[block], mean[member, :, 0], atol=1e-5)
 
 
+class ToyTask:
+    """A 1-d task: a state above 1 ends the episode; the known reward is -s'^2 - a^2."""
+
+    @staticmethod
+    def termination_fn(next_obs):
+        return next_obs[..., 0] > 1.0
+
+    @staticmethod
+    def known_reward(obs, act, next_obs):
+        return -jnp.square(next_obs[..., 0]) - jnp.square(act[..., 0])
+
+
+def test_objective_scores_by_the_learned_reward_until_termination_or_by_the_known_reward_throughout():
+    """Through the perfect model s' = s + a that predicts reward 1 per step: "learned" counts the steps
+    before the state passes 1, "known" sums the known reward of every step, never terminating."""
+    step = lambda obs, act, key: (obs + act, jnp.ones(obs.shape[:-1]))
+    seqs = jnp.array([[[0.5], [0.5], [0.5], [0.5]], [[-0.2], [0.1], [0.0], [0.3]]])  # [N 2, H 4, A 1]
+    obs, key = jnp.array([0.2]), jax.random.PRNGKey(0)
+    scores = {}
+    for reward in planner.REWARDS:
+        f, term = planner.objective(PlannerConfig(reward=reward), ToyTask, step)
+        scores[reward] = np.asarray(planner.sequence_returns(f, term, obs, seqs, key, members=1, particles=1))
+    np.testing.assert_allclose(scores["learned"], [2.0, 4.0])  # 0.7, 1.2: counted, then over 1
+    for n, seq in enumerate(np.asarray(seqs)[..., 0]):
+        states = 0.2 + np.cumsum(seq)
+        np.testing.assert_allclose(scores["known"][n], -np.sum(states ** 2 + seq ** 2), rtol=1e-6)
+
+
 def test_config_refuses_bad_values():
     with pytest.raises(ValueError, match="horizon"):
         PlannerConfig(horizon=0)
     with pytest.raises(ValueError, match="propagation"):
         PlannerConfig(propagation="ts-2")
+    with pytest.raises(ValueError, match="unknown planner.reward 'true'; valid: learned, known"):
+        PlannerConfig(reward="true")
 
 
 def test_forward_passes():

@@ -13,7 +13,7 @@ import difflib
 from typing import Any, Mapping, Sequence
 
 from ampo_jax import adaptation, algorithms, dynamics, planner, sac, slbo, trpo
-from ampo_jax.envs import ENV_NAMES, MODELS as ENV_MODELS
+from ampo_jax.envs import ENV_NAMES, ENVS, MODELS as ENV_MODELS
 
 ALGOS = algorithms.NAMES
 # paper: the AMPO paper's settings (for mbpo too: the paper compares both under them; for pets the
@@ -146,7 +146,19 @@ MBPO_OWN = {
 # model training per epoch (a PETS trial: an episode's worth of steps); cpu: a planner about 66 times
 # cheaper per step, an epoch of 1000 steps (a trial) with the model trained every 250 and 2
 # evaluation episodes (an evaluation step costs a training step's plan per episode).
-PAPER_PETS = {env: dict(mbpo=dict(model_train_freq=facts["epoch_length"])) for env, facts in PAPER_ENV.items()}
+# The planner's reward per env (planner.REWARDS), in every preset: "known" where the PETS code
+# defines a task cost (the env's known_reward_source), "learned" elsewhere, as mbrl-lib plans.
+PETS_REWARD = {
+    "inverted_pendulum": "known",  # the PETS code's cartpole cost: its cartpole is this model file
+    "halfcheetah": "known",  # the PETS code's halfcheetah cost
+    "swimmer": "learned",  # mbrl-lib (a reward head, the env's termination); likewise below
+    "hopper": "learned",
+    "walker2d": "learned",
+    "ant": "learned",
+    "humanoid": "learned",
+}
+PAPER_PETS = {env: dict(mbpo=dict(model_train_freq=facts["epoch_length"]), planner=dict(reward=PETS_REWARD[env]))
+              for env, facts in PAPER_ENV.items()}
 CPU_PETS = dict(
     loop=dict(epoch_length=1000, eval_episodes=2),
     mbpo=dict(model_train_freq=250),
@@ -192,7 +204,7 @@ SMOKE_MODEL_BASED = dict(
     adapt=dict(steps=(2,), stop_epoch=0, batch_size=16, critic_hidden=16),
 )
 # Shorthands accepted by --set: one name setting several fields.
-ALIASES = {"sac.lr": ("sac.actor_lr", "sac.critic_lr", "sac.alpha_lr")}
+ALIASES = {"sac.lr": ("sac.actor_lr", "sac.critic_lr", "sac.alpha_lr"), "pets.reward": ("planner.reward",)}
 
 
 def _one_of(what: str, value: Any, allowed: Sequence[str]) -> None:
@@ -306,6 +318,10 @@ def _validate_planner(cfg: Config) -> None:
     if p.particles % cfg.model.num_elites:
         raise ConfigError(f"planner.particles ({p.particles}) must be a multiple of model.num_elites "
                           f"({cfg.model.num_elites}): each elite propagates the same number of particles")
+    known = [name for name, (cls, _) in ENVS.items() if cls.known_reward_source]
+    if p.reward == "known" and cfg.env not in known:
+        raise ConfigError(f"planner.reward 'known' is not defined for {cfg.env}; a known task reward exists for "
+                          f"{', '.join(known)} (elsewhere use planner.reward=learned)")
 
 
 def _check_preset(algo: str, preset: str) -> None:

@@ -46,7 +46,7 @@ from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import EnvState, MjxEnv
 from ampo_jax.model_phase import finite
-from ampo_jax.rundir import ADAPT_METRICS, PHASES, PLAN_METRICS, SAC_METRICS, TRPO_METRICS
+from ampo_jax.rundir import ADAPT_METRICS, PHASES, PLAN_METRICS, PLAN_REWARD_COLUMN, SAC_METRICS, TRPO_METRICS
 
 
 class TrainState(struct.PyTreeNode):
@@ -132,7 +132,7 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
     row = algorithms.get(config.algo)
     agent = sac.make_agent(config.sac, obs_dim, act_dim) if row.learner == "sac" else None
     model = model_phase.make_model_phase(config, env, agent) if row.model_based else None
-    plan = planner.make_plan(config.planner, env.termination_fn, config.model.num_elites) if row.planner else None
+    plan = planner.make_plan(config.planner, env, config.model.num_elites) if row.planner else None
     variant = algorithms.adaptation_variant(config)
     adapter = (adaptation.make_adaptation(config.adapt, variant, config.model.weight_decays)
                if variant is not None else None)
@@ -465,6 +465,7 @@ def _epoch_metrics(config: Config, ts: TrainState, sums: dict) -> dict:
         plan_means = sums["plan"] / config.loop.epoch_length
         ok["plan"] = sums["plan_ok"]
         metrics.update({name: plan_means[i] for i, name in enumerate(PLAN_METRICS)})
+        metrics[PLAN_REWARD_COLUMN] = jnp.float32(config.planner.reward == "known")
     return dict(metrics, **_guard_flags(ok))
 
 

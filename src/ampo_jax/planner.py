@@ -15,6 +15,8 @@ returns its first action (Chua et al. 2018; docs/design.md, "PETS: planning thro
   for the whole horizon; with ``ts-1`` the particles are re-dealt over the members at every step.
   A particle whose predicted state ends the episode (the env's termination function) counts that
   step's reward and nothing after it. A sequence whose score is not finite scores ``NAN_RETURN``.
+- ``objective``: which reward that is (``PlannerConfig.reward``): the model's learned one with the
+  env's termination, or the task's known reward (``MjxEnv.known_reward``) with none, as PETS plans.
 
 The functions take the model as a ``MemberStep``, so the tests drive them with toy models and the
 loop with the ensemble's elites (``ensemble_step``). ``cem``'s loop is made of ``cem_start``,
@@ -35,6 +37,10 @@ import jax.numpy as jnp
 from ampo_jax import dynamics
 
 PROPAGATIONS = ("ts-inf", "ts-1")
+# What a sequence is scored by (``objective``): "learned", the model's predicted reward until the
+# env's termination function ends a particle (mbrl-lib's setting); "known", the task's known reward
+# of each predicted transition and no termination (the PETS code's: it never learns the reward).
+REWARDS = ("learned", "known")
 NAN_RETURN = -1e6  # the score of a sequence whose predicted return is not finite (the PETS code's cost 1e6)
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # every env's actions are scaled to [-1, 1] (envs.MjxEnv.action_to_ctrl)
 
@@ -56,6 +62,7 @@ class PlannerConfig:
     particles: int = 20  # sample paths per sequence; a multiple of the model's elites
     propagation: str = "ts-inf"  # ts-inf: a particle keeps its member; ts-1: re-dealt every step
     min_variance: float = 0.001  # CEM stops early once every variance is below this
+    reward: str = "learned"  # one of REWARDS; config's presets choose it per env
 
     def __post_init__(self):
         for name in ("horizon", "population", "num_elites", "iterations", "particles"):
@@ -65,6 +72,8 @@ class PlannerConfig:
             raise ValueError(f"planner.alpha must be in [0, 1), got {self.alpha}")
         if self.propagation not in PROPAGATIONS:
             raise ValueError(f"unknown planner.propagation {self.propagation!r}; valid: {', '.join(PROPAGATIONS)}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"unknown planner.reward {self.reward!r}; valid: {', '.join(REWARDS)}")
 
 
 def ensemble_step(model: dynamics.ModelState) -> MemberStep:
@@ -79,6 +88,25 @@ def ensemble_step(model: dynamics.ModelState) -> MemberStep:
         return obs + sample[..., 1:], sample[..., 0]
 
     return step
+
+
+def never_terminates(next_obs: jax.Array) -> jax.Array:
+    """The termination function of the known reward: no predicted state ends a particle."""
+    return jnp.zeros(next_obs.shape[:-1], bool)
+
+
+def objective(config: PlannerConfig, env, step: MemberStep) -> tuple[MemberStep, Callable]:
+    """The ``(step, termination_fn)`` a plan scores sequences with: for ``reward="learned"`` the
+    model's ``step`` and the env's termination function; for ``"known"`` ``step`` with its reward
+    replaced by ``env.known_reward(obs, action, next_obs)`` and ``never_terminates``."""
+    if config.reward == "learned":
+        return step, env.termination_fn
+
+    def known(obs, act, key):
+        nxt, _ = step(obs, act, key)
+        return nxt, env.known_reward(obs, act, nxt)
+
+    return known, never_terminates
 
 
 def particle_returns(step: MemberStep, termination_fn: Callable, obs: jax.Array, seqs: jax.Array,
@@ -217,11 +245,13 @@ def plan(step: MemberStep, termination_fn: Callable, obs: jax.Array, warm: jax.A
     return plan_outputs(score, mean, stats, k_return)
 
 
-def make_plan(config: PlannerConfig, termination_fn: Callable, members: int) -> Callable:
-    """``plan`` through the ensemble's elites: ``(model, obs, warm, key) -> (action, warm, metrics)``."""
+def make_plan(config: PlannerConfig, env, members: int) -> Callable:
+    """``plan`` through the ensemble's elites, scored by ``objective``: ``(model, obs, warm, key) ->
+    (action, warm, metrics)``."""
 
     def act(model: dynamics.ModelState, obs, warm, key):
-        return plan(ensemble_step(model), termination_fn, obs, warm, key, config, members)
+        step, termination_fn = objective(config, env, ensemble_step(model))
+        return plan(step, termination_fn, obs, warm, key, config, members)
 
     return act
 

@@ -68,6 +68,8 @@ ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_
 PHASES = ("env", "model", "rollout", "adapt", "sac", "plan", "trpo", "eval")  # the NaN guard names the phase that went bad
 
 PLAN_METRICS = ("plan_return", "plan_iterations", "plan_elite_spread")  # a planner's (pets), per-step means
+# pets: 1 where plan_return is in the task's known reward (planner.reward=known), 0 in the model's learned one
+PLAN_REWARD_COLUMN = "plan_known_reward"
 # slbo's, means over a stage's TRPO updates (columns trpo_<name>): KL(old || new), the surrogate's
 # gain, the policy's entropy, the accepted share of the full step, the value loss, the virtual
 # episodes' return
@@ -91,7 +93,7 @@ def metric_columns(model_based: bool, adaptation_phase: bool, learner: str = "sa
     data within one episode) is an empty cell."""
     if learner == "planner":
         model = tuple(m for m in MODEL_METRICS if m not in ROLLOUT_METRICS)
-        return BASE_COLUMNS + PLAN_METRICS + model
+        return BASE_COLUMNS + PLAN_METRICS + (PLAN_REWARD_COLUMN,) + model
     if learner == "trpo":
         return BASE_COLUMNS + tuple(f"trpo_{m}" for m in TRPO_METRICS) + STAGE_MODEL_METRICS
     return METRIC_COLUMNS + (MODEL_METRICS if model_based else ()) + (ADAPT_METRICS if adaptation_phase else ())

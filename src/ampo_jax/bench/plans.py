@@ -38,14 +38,14 @@ PRESETS = ("paper", "cpu")  # the pets presets timed, in bench.md's order
 SEED = 1  # the ensemble's, the reset's and the plan's key
 
 
-def per_step_programs(pc: planner.PlannerConfig, termination_fn: Callable, members: int) -> tuple:
+def per_step_programs(pc: planner.PlannerConfig, env, members: int) -> tuple:
     """The per-step mode's functions (to jit): ``start(warm, key) -> (carry, k_return, go)`` (``plan``'s
     key split, ``cem_start``), ``iterate(model, obs, carry) -> (carry, go)`` (one ``cem_iteration``),
     ``finish(model, obs, carry, k_return) -> plan's (action, warm, metrics)``; ``go`` is
     ``cem_continues`` of the new carry."""
 
     def score(model, obs):
-        return planner.plan_score(planner.ensemble_step(model), termination_fn, obs, pc, members)
+        return planner.plan_score(*planner.objective(pc, env, planner.ensemble_step(model)), obs, pc, members)
 
     def start(warm, key):
         k_cem, k_return = jax.random.split(key)
@@ -91,9 +91,9 @@ def plan_row(cfg: config_lib.Config, env, repeats: int, matmul: dict) -> dict:
     model = dynamics.init(key, obs_dim, act_dim, dc)
     obs = harness.ready(jax.jit(env.reset)(key).obs)
     warm = planner.initial_plan(pc, act_dim)
-    compiled, compile_s = harness.compile_timed(planner.make_plan(pc, env.termination_fn, dc.num_elites),
+    compiled, compile_s = harness.compile_timed(planner.make_plan(pc, env, dc.num_elites),
                                                 model, obs, warm, key)
-    start, iterate, finish = per_step_programs(pc, env.termination_fn, dc.num_elites)
+    start, iterate, finish = per_step_programs(pc, env, dc.num_elites)
     start, start_s = harness.compile_timed(start, warm, key)
     carry, k_return, _ = start(warm, key)
     iterate, iterate_s = harness.compile_timed(iterate, model, obs, carry)

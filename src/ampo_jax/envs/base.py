@@ -173,6 +173,16 @@ class MjxEnv:
     def _terminated_obs(self, next_obs: jax.Array) -> jax.Array:
         raise NotImplementedError
 
+    # Where the task's known reward comes from, for a planner that scores imagined transitions
+    # without a learned reward (``planner.objective``); None: the task has none.
+    known_reward_source: Optional[str] = None
+
+    def known_reward(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        """[...]: the task's known reward of the transitions ``(obs, action, next_obs)`` (actions in
+        [-1, 1], batched over leading axes), a pure function of them; only where
+        ``known_reward_source`` is set."""
+        raise NotImplementedError(f"{self.name} has no known reward")
+
     # ----- shared machinery ---------------------------------------------------------------------
     def termination_fn(self, next_obs: jax.Array) -> jax.Array:
         """bool[...]: whether reaching ``next_obs: [..., obs_dim]`` ends the episode: a non-finite

@@ -198,6 +198,13 @@ class HalfCheetah(_Task):
     def _terminated_obs(self, next_obs):
         return jnp.zeros(next_obs.shape[:-1], bool)
 
+    known_reward_source = "the PETS code's halfcheetah cost (kchua/handful-of-trials), negated"
+
+    def known_reward(self, obs, action, next_obs):
+        """The PETS code's halfcheetah cost, negated: the forward velocity after the step (qvel[0], obs
+        index 8) - 0.1 |action|^2 (the ctrl range is [-1, 1], so actions are ctrl units)."""
+        return next_obs[..., 8] - 0.1 * jnp.sum(jnp.square(action), axis=-1)
+
 
 class Ant(_Task):
     """Ant with MBPO's truncated 27-d obs = [qpos[2:], qvel] (no contact forces), 8-d action.
@@ -290,6 +297,20 @@ class InvertedPendulum(_Task):
 
     def _terminated_obs(self, next_obs):
         return jnp.abs(next_obs[..., 1]) > 0.2
+
+    known_reward_source = "the PETS code's cartpole cost (kchua/handful-of-trials), negated, for the upright pole"
+    pole_length = 0.6  # the hinge to the pole's tip (the cpole geom's fromto)
+
+    def known_reward(self, obs, action, next_obs):
+        """The PETS code's cartpole cost, negated: exp(-|tip - (0, L)|^2 / L^2) - 0.01 |ctrl|^2 after the
+        step, the pole's tip at (x + L sin(angle), L cos(angle)) (angle 0 upright, positive tilting
+        towards +x), L = ``pole_length``, ctrl = 3 action (the +-3 ctrlrange). It is 1 only with the
+        pole upright over the rail's centre, so it prefers the cart at x = 0, which surviving alone
+        does not."""
+        x, angle, L = next_obs[..., 0], next_obs[..., 1], self.pole_length
+        tip_x, tip_z = x + L * jnp.sin(angle), L * jnp.cos(angle)
+        ctrl = self._ctrl_half_range * action
+        return jnp.exp(-(tip_x ** 2 + (tip_z - L) ** 2) / L ** 2) - 0.01 * jnp.sum(jnp.square(ctrl), axis=-1)
 
 
 class FixedSwimmer(_Task):
