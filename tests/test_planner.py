@@ -7,11 +7,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import dynamics, planner
-from ampo_jax.planner import PlannerConfig
-
-
-def never(next_obs):
-    return jnp.zeros(next_obs.shape[:-1], bool)
+from ampo_jax.planner import PlannerConfig, never_terminates as never
 
 
 def cem_config(**kw):

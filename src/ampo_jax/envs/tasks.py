@@ -309,7 +309,7 @@ class InvertedPendulum(_Task):
         does not."""
         x, angle, L = next_obs[..., 0], next_obs[..., 1], self.pole_length
         tip_x, tip_z = x + L * jnp.sin(angle), L * jnp.cos(angle)
-        ctrl = self._ctrl_half_range * action
+        ctrl = self.action_to_ctrl(action)
         return jnp.exp(-(tip_x ** 2 + (tip_z - L) ** 2) / L ** 2) - 0.01 * jnp.sum(jnp.square(ctrl), axis=-1)
 
 
