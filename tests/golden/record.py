@@ -1,7 +1,9 @@
 """Record (or check) the golden ``metrics.csv`` files that prove a restructuring changed no number.
 
 Each case is a 2-seed, 2-epoch smoke run of one algorithm on one env, trained by the ``ampo`` CLI
-exactly as a user would. ``python tests/golden/record.py`` writes ``tests/golden/<case>.csv``;
+exactly as a user would: every algorithm on inverted_pendulum (PETS and SLBO included), MBPO with the
+multi-step loss, MBPO on hopper, and one 2-value vmapped study (its point folders' metrics.csv files
+in one golden file, each after a ``# <point folder>`` line). ``python tests/golden/record.py`` writes ``tests/golden/<case>.csv``;
 ``python tests/golden/record.py --check`` trains the same cases and compares byte for byte (the slow
 test ``tests/test_golden.py`` does this). Recording also writes ``tests/golden/versions.json``: the
 jax, jaxlib, mujoco and mujoco-mjx versions, backend and CPU architecture the files were made with
@@ -24,7 +26,11 @@ import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CASES = [("inverted_pendulum", algo) for algo in
-         ("sac", "mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop")] + [("hopper", "mbpo")]
+         ("sac", "mbpo", "ampo", "ampo-mmd", "ampo-sw", "ampo-adda", "ampo-nostop", "pets", "slbo")] + [
+    ("hopper", "mbpo"), ("inverted_pendulum", "mbpo-multistep"), ("inverted_pendulum", "ampo-study")]
+# cases that are an algorithm plus arguments (the case's name: <algo>-<suffix>)
+EXTRA = {"mbpo-multistep": ("mbpo", ["--set", "model.loss=nll+multistep"]),
+         "ampo-study": ("ampo", ["--vmap", "adapt.stop_epoch=0,2"])}
 
 
 VERSIONS = os.path.join(HERE, "versions.json")
@@ -50,12 +56,23 @@ def case_name(env: str, algo: str) -> str:
 
 
 def train_case(env: str, algo: str, out: str) -> bytes:
-    """metrics.csv of ``ampo train --preset smoke --seeds 2 --epochs 2`` for one case."""
+    """metrics.csv of ``ampo train --preset smoke --seeds 2 --epochs 2`` for one case (a study: its
+    points' files, each after a line naming its folder)."""
+    algo, extra = EXTRA.get(algo, (algo, []))
     cmd = [sys.executable, "-m", "ampo_jax", "train", "--env", env, "--algo", algo, "--preset", "smoke",
-           "--seeds", "2", "--epochs", "2", "--progress", "off", "--checkpoint-every", "0", "--out", out]
+           "--seeds", "2", "--epochs", "2", "--progress", "off", "--checkpoint-every", "0", "--out", out, *extra]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    with open(os.path.join(out, "metrics.csv"), "rb") as f:
-        return f.read()
+    if os.path.exists(os.path.join(out, "metrics.csv")):
+        with open(os.path.join(out, "metrics.csv"), "rb") as f:
+            return f.read()
+    points = sorted(d for d in os.listdir(out) if os.path.exists(os.path.join(out, d, "metrics.csv")))
+    if not points:
+        raise FileNotFoundError(f"{out}: no metrics.csv, nor a point folder holding one")
+    got = b""
+    for d in points:
+        with open(os.path.join(out, d, "metrics.csv"), "rb") as f:
+            got += f"# {d}\n".encode() + f.read()
+    return got
 
 
 def main() -> int:
