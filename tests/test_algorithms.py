@@ -43,7 +43,8 @@ def test_the_table_decides_what_the_config_says_an_algorithm_is():
         assert (cfg.model_based, cfg.adapts) == (model_based, adapts), name
         assert algorithms.get(name).monitored == (name == "mbpo")
         assert algorithms.get(name).rollouts == (model_based and name not in ("pets", "slbo"))
-        assert algorithms.get(name).learner == {"pets": "planner", "slbo": "trpo"}.get(name, "sac")
+        assert algorithms.get(name).learner == {"pets": "planning", "slbo": "stages"}.get(name, "dyna")
+        assert algorithms.get(name).chunked == (model_based and name != "slbo")
     for name in ("pets", "slbo"):
         assert algorithms.rollout_length(C.resolve("hopper", name, "paper"), 10) == 0
     assert algorithms.chunks_per_epoch(C.resolve("hopper", "slbo", "paper")) == 1  # a stage trains once, after collecting

@@ -151,7 +151,7 @@ def test_live_progress_lines_name_each_chunk_phase_the_env_steps_and_the_etas():
     for epoch in range(cfg.epochs):
         live.start_epoch(math.nan if epoch == 0 else 1.0)  # the run's mean epoch time, from epoch 2 on
         for steps in (0, half):
-            for phase in (loop.PHASE_MODEL, loop.PHASE_SAC):
+            for phase in (loop.PHASE_MODEL, loop.PHASE_REAL):
                 live(np.int32(epoch), np.int32(steps), np.int32(phase))
                 time.sleep(0.001)  # time passes: the ETAs extrapolate from it
     assert_live_lines(lines, cfg.epochs)

@@ -201,7 +201,7 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_before_anything_is_written(t
     assert len(err.splitlines()) == 1 and "200 seed(s) of mbpo on hopper need" in err and "at most" in err
     assert not os.path.exists(out)
     est = cost.memory(C.resolve("hopper", "mbpo", "paper"), envs.make("hopper"))
-    assert est["model_buffer"] == 100_000 * 20 * 4 * (11 + 3 + 1 + 11 + 1) * 4 + 8  # float32 rows, ptr, size
+    assert est["buffers"]["model buffer"] == 100_000 * 20 * 4 * (11 + 3 + 1 + 11 + 1) * 4 + 8  # float32 rows, ptr, size
 
 
 def test_vmapped_model_training_runs_each_seed_alone_and_equals_it(monkeypatch):

@@ -1,6 +1,7 @@
 """PETS in the compiled loop: the shared smoke run (2 seeds, 4 epochs), the warm start across real
 steps and episodes, resume, presets and refusals."""
 
+import dataclasses
 import importlib.util
 import os
 
@@ -9,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import config, cost, envs, loop, planner, rundir, run
+from ampo_jax import config, cost, envs, learners, loop, planner, rundir, run
+from ampo_jax.learners.base import RunState
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("pets")
@@ -33,7 +35,8 @@ def test_the_epoch_compiles_once_and_carries_no_agent(pets_run):
     cfg, trainer, states, metrics = pets_run
     assert pets_run.epoch_programs == 1
     ts = states[-1]
-    assert ts.agent is None and ts.model_buffer is None
+    own = {f.name for f in dataclasses.fields(ts)} - {f.name for f in dataclasses.fields(RunState)}
+    assert own == {"model", "plan"}  # no agent, no model buffer
     assert ts.plan.shape == (cfg.seeds, cfg.planner.horizon, 1)
     assert [int(s.buffer.size[0]) for s in states[1:]] == [150, 200, 250, 300]
     for m in metrics:
@@ -68,7 +71,7 @@ def test_warm_start_is_the_shifted_solution_and_resets_with_the_episode(pets_run
 
 def test_run_writes_the_planner_columns(uninterrupted):
     header = text(uninterrupted).splitlines()[0].split(",")
-    assert tuple(header) == rundir.metric_columns(True, False, learner="planner")
+    assert tuple(header) == learners.get("pets").columns(CFG)
     assert "sac_q_loss" not in header and "rollout_length" not in header
     assert len(text(uninterrupted).splitlines()) == 1 + smoke_runs.EPOCHS * smoke_runs.SEEDS
     # the smoke preset plans inverted_pendulum with its known reward, and the column says so
@@ -123,7 +126,7 @@ def test_planner_buffers_that_do_not_fit_are_refused(monkeypatch):
 
 def test_the_cost_line_names_passes_and_time():
     cfg = config.resolve("inverted_pendulum", "pets", "cpu", seeds=3)
-    line = cost.planner_line(cfg, envs.from_config(cfg))
+    line = cost.cost_line(cfg, envs.from_config(cfg))
     assert "22,575 member forward passes" in line and "per epoch for 3 seed(s)" in line
 
 

@@ -156,19 +156,15 @@ def test_formatting():
 
 
 def test_metric_columns_are_todays_for_sac_mbpo_and_ampo():
-    from ampo_jax import config
+    from ampo_jax import config, learners
 
-    assert rundir.metric_columns(False, False) == BASE == golden_header("inverted_pendulum-sac")
-    assert rundir.metric_columns(True, False) == BASE + MODEL
-    assert rundir.metric_columns(True, True) == BASE + MODEL + ADAPT == golden_header("inverted_pendulum-ampo")
-    assert golden_header("inverted_pendulum-mbpo") == BASE + MODEL  # the W1 monitor is off by default
-    # and the flags that select them, as run.py reads them from the config
-    flags = {}
-    for algo, overrides in (("sac", {}), ("mbpo", {"adapt.monitor": "true"}), ("mbpo", {}), ("ampo", {})):
-        cfg = config.resolve("inverted_pendulum", algo, "smoke", overrides)
-        flags[algo, bool(overrides)] = (cfg.model_based, cfg.adaptation_phase)
-    assert flags == {("sac", False): (False, False), ("mbpo", True): (True, True),
-                     ("mbpo", False): (True, False), ("ampo", False): (True, True)}
+    def columns(algo, overrides=None):
+        return learners.get(algo).columns(config.resolve("inverted_pendulum", algo, "smoke", overrides))
+
+    assert columns("sac") == BASE == golden_header("inverted_pendulum-sac")
+    assert columns("mbpo") == BASE + MODEL == golden_header("inverted_pendulum-mbpo")  # the W1 monitor is off by default
+    assert columns("mbpo", {"adapt.monitor": "true"}) == BASE + MODEL + ADAPT
+    assert columns("ampo") == BASE + MODEL + ADAPT == golden_header("inverted_pendulum-ampo")
 
 
 def test_metric_names_are_the_epoch_programs_of_before():

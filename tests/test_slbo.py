@@ -1,14 +1,17 @@
 """SLBO in the compiled loop: the shared smoke run (2 seeds, 4 stages), the OU noise, the virtual
 rollouts, the entropy schedule, resume, presets and refusals."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
 
-from ampo_jax import cli, config, cost, dynamics, envs, exits, loop, rundir, run, slbo, trpo
+from ampo_jax import cli, config, cost, dynamics, envs, exits, learners, loop, rundir, run, slbo, trpo
 from ampo_jax.trainer import Trainer
+from ampo_jax.learners.base import RunState
 import smoke_runs
 
 CFG = smoke_runs.smoke_config("slbo")
@@ -31,7 +34,8 @@ def test_a_stage_compiles_once_collects_then_trains(slbo_run):
     cfg, trainer, states, metrics = slbo_run
     assert slbo_run.epoch_programs == 1
     ts = states[-1]
-    assert ts.agent is None and ts.model_buffer is None and ts.plan is None
+    own = {f.name for f in dataclasses.fields(ts)} - {f.name for f in dataclasses.fields(RunState)}
+    assert own == {"model", "slbo"}  # no SAC agent, no model buffer, no plan
     # no warm-up: each stage adds exactly its epoch_length real transitions, before it trains
     assert [int(s.buffer.size[0]) for s in states] == [0, 50, 100, 150, 200]
     assert [int(s.env_steps[0]) for s in states] == [0, 50, 100, 150, 200]
@@ -103,7 +107,7 @@ def test_the_entropy_bonus_stops_at_the_stage_given():
 
 def test_run_writes_the_stage_columns(uninterrupted):
     header = text(uninterrupted).splitlines()[0].split(",")
-    assert tuple(header) == rundir.metric_columns(True, False, learner="trpo")
+    assert tuple(header) == learners.get("slbo").columns(CFG)
     assert "sac_q_loss" not in header and "trpo_kl" in header
     assert len(text(uninterrupted).splitlines()) == 1 + smoke_runs.EPOCHS * smoke_runs.SEEDS
 
@@ -129,7 +133,7 @@ def test_presets():
 
 def test_the_cost_line_names_the_stage_and_its_time():
     cfg = config.resolve("inverted_pendulum", "slbo", "cpu", seeds=3)
-    line = cost.stage_line(cfg, envs.from_config(cfg))
+    line = cost.cost_line(cfg, envs.from_config(cfg))
     assert "100,000 virtual steps" in line and "per stage for 3 seed(s)" in line
     flops = slbo.flops_per_stage(cfg.slbo, cfg.trpo, cfg.model, 4, 1)
     # 500 Adam steps x 7 members x 128 windows x 2 steps x (forward + backward) of a 4 x 200 member
@@ -153,7 +157,7 @@ def test_nan_guard_names_the_seed_and_the_trpo_phase(tmp_path, monkeypatch, caps
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "seed 1," in err and "phase trpo" in err and "epoch 0" in err and "seed 0" not in err
-    assert text(str(out)).strip() == ",".join(rundir.metric_columns(True, False, learner="trpo"))  # no rows
+    assert text(str(out)).strip() == ",".join(learners.get("slbo").columns(CFG))  # no rows
 
 
 @pytest.mark.parametrize("args, message", [

@@ -6,7 +6,7 @@ measured) over adapt.stop_epoch = 0, 1: point 0 (the smoke default, 0) is the sh
 program (tests/smoke_runs.py; test_devices.py's unsharded run's too), so its separate run is
 compiled once for the suite; point 1 adapts in epochs 0 and 1, point 0 in epoch 0 only, so epoch 1
 runs the adaptation's loop for some members and not others (the per-member predicate of
-``loop._adaptation_switch``).
+``learners.dyna.adaptation_switch``).
 
 A point of the study equals its separate run (``run.train`` of the point's config) to float rounding
 only, not bit for bit: the study compiles a batch of 4 members where a separate run has 2, which XLA

@@ -1,9 +1,10 @@
 """What each algorithm is, and the per-epoch schedules every part of the project derives from it.
 
-``ALGORITHMS`` is the one table of algorithms: name -> which phases its epoch runs. The loop composes
-its epoch from these rows (``loop.make_train``), config resolves presets by them, sweep, plot, bench
-and the experiment scripts read them; nothing else lists algorithms. Adding an algorithm is adding
-a row here (and the module of any new phase it needs).
+``ALGORITHMS`` is the one table of algorithms: name -> its learner (``learners``) and which phases
+its epoch runs. The loop composes its epoch from the row's learner (``loop.make_train``), config
+resolves presets by the rows, sweep, plot, bench and the experiment scripts read them; nothing else
+lists algorithms. Adding an algorithm is adding a row here (and the module of a new learner or phase
+it needs).
 
 The schedules (``rollout_length``, ``adapt_steps``, ``adapting``) are the one place that turns a
 config and an epoch index into the rollout length k, the adaptation steps G2 and whether adaptation
@@ -35,34 +36,35 @@ class Variant(NamedTuple):
 
 class Algorithm(NamedTuple):
     """One row of the table. model_based: trains the dynamics ensemble (MBPO's model phase);
-    learner: what acts and learns, one of ``LEARNERS``: ``"sac"`` (a SAC agent), ``"planner"`` (PETS'
-    CEM through the model, ``planner``: no agent, no rollouts, no model pool) or ``"trpo"`` (SLBO's
-    stages: TRPO on virtual rollouts from start states, ``slbo``); adaptation: the variant of its
-    adaptation phase, None if it has none; presets: the ``config`` presets it has; adapts: the
+    learner: what acts and learns, one of ``LEARNERS``, the module of that name in ``learners``:
+    ``"dyna"`` (a SAC agent on real data and, model-based, on branched model rollouts),
+    ``"planning"`` (PETS' CEM through the model: no agent, no rollouts, no model pool) or
+    ``"stages"`` (SLBO's stages: TRPO on virtual rollouts from start states); adaptation: the variant
+    of its adaptation phase, None if it has none; presets: the ``config`` presets it has; adapts: the
     adaptation changes the model's features (False for mbpo's monitoring critic)."""
 
     name: str
     model_based: bool
     adaptation: Optional[Variant] = None
     description: str = ""
-    learner: str = "sac"
+    learner: str = "dyna"
     presets: tuple = ("paper", "mbpo", "smoke")
 
     @property
-    def planner(self) -> bool:
-        """Acts by planning through the model (pets)."""
-        return self.learner == "planner"
-
-    @property
-    def stages(self) -> bool:
-        """Trains in SLBO's stages (slbo): an epoch collects real data, then alternates model steps
-        and TRPO updates on model rollouts from start states."""
-        return self.learner == "trpo"
+    def sac(self) -> bool:
+        """Learns a SAC agent (reads the ``sac`` settings)."""
+        return self.learner == "dyna"
 
     @property
     def rollouts(self) -> bool:
-        """Learns a SAC agent from branched model rollouts (MBPO and the AMPO variants)."""
-        return self.model_based and self.learner == "sac"
+        """Learns from branched model rollouts (MBPO and the AMPO variants)."""
+        return self.model_based and self.sac
+
+    @property
+    def chunked(self) -> bool:
+        """Trains its model at the start of every ``mbpo.model_train_freq`` real steps (so it needs
+        real data before the first), where SLBO's stages train after collecting."""
+        return self.model_based and self.learner != "stages"
 
     @property
     def adapts(self) -> bool:
@@ -88,12 +90,12 @@ ALGORITHMS = {a.name: a for a in (
               description="adaptation with the real-data extractor frozen (ADDA)"),
     Algorithm("ampo-nostop", model_based=True, adaptation=Variant("wgan", stops=False),
               description="ampo with adaptation never stopped"),
-    Algorithm("pets", model_based=True, learner="planner", presets=("paper", "cpu", "smoke"),
+    Algorithm("pets", model_based=True, learner="planning", presets=("paper", "cpu", "smoke"),
               description="PETS: the same ensemble, CEM planning through it at every real step"),
-    Algorithm("slbo", model_based=True, learner="trpo", presets=("paper", "cpu", "smoke"),
+    Algorithm("slbo", model_based=True, learner="stages", presets=("paper", "cpu", "smoke"),
               description="SLBO: the ensemble on the multi-step loss, TRPO on its rollouts from start states"),
 )}
-LEARNERS = ("sac", "planner", "trpo")
+LEARNERS = ("dyna", "planning", "stages")
 NAMES = tuple(ALGORITHMS)
 
 
@@ -176,10 +178,9 @@ def adapting(cfg: "Config", epoch):
 
 
 def chunks_per_epoch(cfg: "Config") -> int:
-    """Model trainings per epoch: epoch_length / E for model-based algorithms, else (and for SLBO's
-    stages, which train after collecting) one chunk."""
-    row = get(cfg.algo)
-    return cfg.loop.epoch_length // cfg.mbpo.model_train_freq if row.model_based and not row.stages else 1
+    """Model trainings per epoch: epoch_length / E for a chunked learner (``Algorithm.chunked``),
+    else (model-free, or SLBO's stages, which train after collecting) one chunk."""
+    return cfg.loop.epoch_length // cfg.mbpo.model_train_freq if get(cfg.algo).chunked else 1
 
 
 def replay_capacity(cfg: "Config") -> int:

@@ -1,8 +1,8 @@
 """Checkpoints of a run (orbax-checkpoint): the full training state of all seeds, and the rows so far.
 
 One checkpoint is ``RUN/checkpoints/<epochs done>/`` with two items:
-  state  the vmapped ``TrainState`` of all seeds: every parameter and optimizer state, the model's
-         normalizer, both buffers, the env states, RNG keys and counters (``loop.TrainState``)
+  state  the vmapped training state of all seeds: every parameter and optimizer state, the model's
+         normalizer, both buffers, the env states, RNG keys and counters (the learner's subclass of ``learners.base.RunState``)
   meta   JSON: epochs done, the ``metrics.csv`` and ``times.csv`` rows written so far, the run's
          identity (config, source hash, versions) and its host-side clocks
 

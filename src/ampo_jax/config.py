@@ -301,16 +301,17 @@ def validate(cfg: Config) -> None:
     _check_preset(cfg.algo, cfg.preset)
     if cfg.model_based:
         _validate_model_based(cfg)
-    if algorithms.get(cfg.algo).planner:
-        _validate_planner(cfg)
-    if algorithms.get(cfg.algo).stages:
-        batch = cfg.slbo.virtual_envs * cfg.slbo.rollout_steps
-        if batch < cfg.trpo.value_batch:
-            raise ConfigError(f"a TRPO batch of slbo.virtual_envs x slbo.rollout_steps = {batch} samples is smaller "
-                              f"than one value minibatch (trpo.value_batch = {cfg.trpo.value_batch})")
+    LEARNER_CHECKS.get(algorithms.get(cfg.algo).learner, lambda cfg: None)(cfg)
 
 
-def _validate_planner(cfg: Config) -> None:
+def _validate_stages(cfg: Config) -> None:
+    batch = cfg.slbo.virtual_envs * cfg.slbo.rollout_steps
+    if batch < cfg.trpo.value_batch:
+        raise ConfigError(f"a TRPO batch of slbo.virtual_envs x slbo.rollout_steps = {batch} samples is smaller "
+                          f"than one value minibatch (trpo.value_batch = {cfg.trpo.value_batch})")
+
+
+def _validate_planning(cfg: Config) -> None:
     """What involves two fields (``planner.PlannerConfig`` checks each field alone)."""
     p = cfg.planner
     if p.num_elites > p.population:
@@ -337,8 +338,8 @@ def _validate_model_based(cfg: Config) -> None:
                  "model.max_passes"):
         if get_field(cfg, name) < 1:
             raise ConfigError(f"{name} must be a positive integer, got {get_field(cfg, name)}")
-    stages = algorithms.get(cfg.algo).stages  # slbo trains after collecting: no E, no warm-up needed
-    if not stages and cfg.loop.epoch_length % m.model_train_freq:
+    chunked = algorithms.get(cfg.algo).chunked  # slbo trains after collecting: no E, no warm-up needed
+    if chunked and cfg.loop.epoch_length % m.model_train_freq:
         raise ConfigError(f"loop.epoch_length ({cfg.loop.epoch_length}) must be a multiple of "
                           f"mbpo.model_train_freq ({m.model_train_freq})")
     schedule = m.rollout_schedule
@@ -347,13 +348,52 @@ def _validate_model_based(cfg: Config) -> None:
                           f"{','.join(map(str, schedule))}")
     if not 0 <= m.real_ratio <= 1:
         raise ConfigError(f"mbpo.real_ratio must be in [0, 1], got {m.real_ratio}")
-    if not stages and cfg.loop.init_steps < 1:
+    if chunked and cfg.loop.init_steps < 1:
         raise ConfigError(f"{cfg.algo} needs real data before its first model training: loop.init_steps "
                           f"must be >= 1, got {cfg.loop.init_steps}")
     if not cfg.model.hidden_sizes or min(cfg.model.hidden_sizes) < 1:
         raise ConfigError(f"model.hidden_sizes must be positive layer widths, got {cfg.model.hidden_sizes}")
     if cfg.adaptation_phase and cfg.adapt.stop_epoch < 0:
         raise ConfigError(f"adapt.stop_epoch must be >= 0, got {cfg.adapt.stop_epoch}")
+
+
+def _dyna_presets(cfg: Config, env: str, algo: str, preset: str) -> Config:
+    """SAC's paper settings, or MBPO's and the adaptation's (ampo-mmd's own, MBPO's own preset)."""
+    if not algorithms.get(algo).model_based:
+        cfg = _apply_dict(cfg, PAPER_SAC)
+    else:
+        cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
+        cfg = _apply_dict(cfg, {"adapt": PAPER_ADAPT[env]})
+        if algo == "ampo-mmd":
+            cfg = _apply_dict(cfg, PAPER_MMD.get(env, {}))
+        if preset == "mbpo":
+            cfg = _apply_dict(cfg, MBPO_OWN.get(env, {}))
+    if preset == "smoke":
+        cfg = _apply_dict(cfg, SMOKE)
+        if algorithms.get(algo).model_based:
+            cfg = _apply_dict(cfg, SMOKE_MODEL_BASED)
+    return cfg
+
+
+def _planning_presets(cfg: Config, env: str, algo: str, preset: str) -> Config:
+    cfg = _apply_dict(cfg, PAPER_PETS[env])
+    if preset == "cpu":
+        facts = PAPER_ENV[env]
+        cfg = _apply_dict(cfg, dict(CPU_PETS, epochs=max(1, facts["epochs"] * facts["epoch_length"] // 1000)))
+    return _apply_dict(_apply_dict(cfg, SMOKE), SMOKE_PETS) if preset == "smoke" else cfg
+
+
+def _stages_presets(cfg: Config, env: str, algo: str, preset: str) -> Config:
+    cfg = _apply_dict(cfg, PAPER_SLBO)
+    if preset == "cpu":
+        cfg = _apply_dict(cfg, CPU_SLBO)
+    return _apply_dict(_apply_dict(cfg, SMOKE), SMOKE_SLBO) if preset == "smoke" else cfg
+
+
+# What each kind of learner (``algorithms.LEARNERS``) adds: its preset layers on top of the env's
+# facts, and its checks of settings that involve two fields.
+LEARNER_PRESETS = {"dyna": _dyna_presets, "planning": _planning_presets, "stages": _stages_presets}
+LEARNER_CHECKS = {"planning": _validate_planning, "stages": _validate_stages}
 
 
 def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, str] | None = None,
@@ -370,32 +410,7 @@ def resolve(env: str, algo: str, preset: str = "paper", overrides: Mapping[str, 
         "loop": {"epoch_length": facts["epoch_length"], "init_steps": facts["init_steps"]},
         "sac": {"target_entropy": facts["target_entropy"]},
     })
-    row = algorithms.get(algo)
-    if row.planner:
-        cfg = _apply_dict(cfg, PAPER_PETS[env])
-        if preset == "cpu":
-            cfg = _apply_dict(cfg, dict(CPU_PETS, epochs=max(1, facts["epochs"] * facts["epoch_length"] // 1000)))
-    elif row.stages:
-        cfg = _apply_dict(cfg, PAPER_SLBO)
-        if preset == "cpu":
-            cfg = _apply_dict(cfg, CPU_SLBO)
-    elif row.model_based:
-        cfg = _apply_dict(cfg, PAPER_MODEL_BASED[env])
-        cfg = _apply_dict(cfg, {"adapt": PAPER_ADAPT[env]})
-        if algo == "ampo-mmd":
-            cfg = _apply_dict(cfg, PAPER_MMD.get(env, {}))
-        if preset == "mbpo":
-            cfg = _apply_dict(cfg, MBPO_OWN.get(env, {}))
-    else:
-        cfg = _apply_dict(cfg, PAPER_SAC)
-    if preset == "smoke":
-        cfg = _apply_dict(cfg, SMOKE)
-        if row.planner:
-            cfg = _apply_dict(cfg, SMOKE_PETS)
-        elif row.stages:
-            cfg = _apply_dict(cfg, SMOKE_SLBO)
-        elif row.model_based:
-            cfg = _apply_dict(cfg, SMOKE_MODEL_BASED)
+    cfg = LEARNER_PRESETS[algorithms.get(algo).learner](cfg, env, algo, preset)
     cfg = _apply_dict(cfg, {k: v for k, v in top.items() if v is not None})
     valid = field_names(cfg)
     for key, text in (overrides or {}).items():

@@ -3,7 +3,7 @@
 Run directory contract (docs/usage.md, "The run folder"; its files, columns, writers and readers: ``rundir``):
   config.json   the fully resolved config, versions of python/jax/jaxlib/flax/optax/mujoco, device,
                 the command, and for a sweep cell its name and label (``sweep``)
-  metrics.csv   one row per seed per epoch (columns ``rundir.metric_columns``), flushed every epoch: a pure
+  metrics.csv   one row per seed per epoch (columns: the learner's ``columns``), flushed every epoch: a pure
                 function of the config and the code, so a resumed run's equals an uninterrupted one's
   times.csv     one row per epoch: its wall-clock seconds and the run's wall time so far
   tb/           TensorBoard event files: each metric per seed (``name/seed_S``) and its seed mean
@@ -43,7 +43,7 @@ import numpy as np
 from ampo_jax import checkpoint
 from ampo_jax import config as config_lib
 from ampo_jax import envs
-from ampo_jax import algorithms, cost, loop, rundir
+from ampo_jax import cost, learners, rundir
 from ampo_jax import study as study_lib
 from ampo_jax.trainer import Trainer
 from ampo_jax.rundir import RunDirError  # cli catches it as run.RunDirError
@@ -96,9 +96,7 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
     need = est["total"] * seeds_here
     runs = f"{points} values x {cfg.seeds} seed(s)" if points > 1 else f"{cfg.seeds} seed(s)"
     mib = rundir.format_bytes
-    row = algorithms.get(cfg.algo)
-    model = f", model buffer {mib(est['model_buffer'])}" if row.rollouts else ""
-    model += f", planner buffers {mib(est['planner_buffers'])}" if row.planner else ""
+    model = "".join(f", {name} {mib(size)}" for name, size in est["buffers"].items())
     where = f" over {devices} devices: {mib(need)} per device" if devices > 1 else f": {mib(total)}"
     log(f"memory per seed: real buffer {mib(est['real_buffer'])}{model}, all state {mib(est['state'])} + "
         f"working {mib(est['working'])}; {runs}{where} of {mib(limit)} {what}")
@@ -109,8 +107,7 @@ def check_memory(cfg: config_lib.Config, env, log: Callable[[str], None] = print
         raise MemoryLimitError(
             f"{runs} of {cfg.algo} on {cfg.env} need {mib(need)}{' per device' if per_device else ''} "
             f"({mib(per_seed)} per seed) but only {mib(limit)} of {what} is there; at most {fit} fit "
-            f"(smaller buffers: --set {'planner.population=..., loop.eval_episodes' if row.planner else 'mbpo.rollout_batch_size'}"
-            f"=..., loop.replay_capacity=...)")
+            f"(smaller buffers: --set {learners.get(cfg.algo).memory_hint}=..., loop.replay_capacity=...)")
     return dict(est, seeds_total=total, limit=limit)
 
 
@@ -206,14 +203,7 @@ class _Progress:
         self.last = now
         epoch, steps_done = int(epoch), int(steps_done)
         length, epochs = self.cfg.loop.epoch_length, self.cfg.epochs
-        critic = ", adaptation" if self.cfg.adapts else ", W1 critic" if self.cfg.adaptation_phase else ""
-        learner = algorithms.get(self.cfg.algo).learner
-        if learner == "trpo":
-            what = "model steps, TRPO on model rollouts" if int(phase) == loop.PHASE_MODEL else "env steps, policy + OU noise"
-        else:
-            planning = learner == "planner"
-            what = "model training" + ("" if planning else ", rollouts") + critic
-            what = what if int(phase) == loop.PHASE_MODEL else "env steps, planning" if planning else "env steps, SAC updates"
+        what = learners.get(self.cfg.algo).doing(self.cfg, int(phase))
         done = steps_done / length
         epoch_eta = (now - self.epoch_start) * (1 - done) / done if done > 0 else math.nan
         later = self.epoch_s * (epochs - epoch - 1)
@@ -338,10 +328,9 @@ def _train(parts: list[Part], st: Optional[study_lib.Study], *, out_dir: Optiona
         rundir.check_out_dir(home, overwrite)
     env = envs.from_config(cfg)
     mem = check_memory(cfg, env, log, len(seed_devices), len(parts))
-    if algorithms.get(cfg.algo).planner:
-        log(cost.planner_line(cfg, env))
-    if algorithms.get(cfg.algo).stages:
-        log(cost.stage_line(cfg, env))
+    line = cost.cost_line(cfg, env)
+    if line:
+        log(line)
     if not resume:
         if os.path.isdir(home) and overwrite:
             shutil.rmtree(home)
@@ -504,7 +493,7 @@ def _run_epochs(s: _Session, checkpoint_every: int, resume: bool) -> Optional[st
     from tensorboardX import SummaryWriter
 
     cfg, lc = s.cfg, s.cfg.loop
-    columns = rundir.metric_columns(cfg.model_based, cfg.adaptation_phase, algorithms.get(cfg.algo).learner)
+    columns = learners.get(cfg.algo).columns(cfg)
     series = [c for c in columns if c not in rundir.HOST_COLUMNS]
     labels = [p.label for p in s.parts]
     stopped = None

@@ -5,7 +5,7 @@ docs/usage.md, "The run folder". A run folder (``ampo train --out DIR``, or one 
 
   config.json   the fully resolved config, versions of python/jax/jaxlib/flax/optax/mujoco, device,
                 the command, and for a sweep cell its name and label (``sweep``)
-  metrics.csv   one row per seed per epoch (columns ``metric_columns``), appended and flushed every
+  metrics.csv   one row per seed per epoch (columns: the learner's ``columns``, ``learners``), appended and flushed every
                 epoch; an empty cell is a value that does not exist in that epoch
   times.csv     one row per epoch (``TIME_COLUMNS``): its wall-clock seconds and the run's wall time
   tb/           TensorBoard event files
@@ -83,20 +83,6 @@ METRIC_COLUMNS = BASE_COLUMNS + tuple(f"sac_{m}" for m in SAC_METRICS)
 HOST_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total")
 # times.csv: wall-clock per epoch, apart from metrics.csv, which is a pure function of config and code
 TIME_COLUMNS = ("epoch", "env_steps", "epoch_time_s", "wall_time_s")
-
-
-def metric_columns(model_based: bool, adaptation_phase: bool, learner: str = "sac") -> tuple:
-    """The columns of ``metrics.csv``: the SAC ones (a planner's for ``learner="planner"``, TRPO's for
-    ``"trpo"``), then the model's for a model-based algorithm (without the rollout ones for a planner;
-    the losses and the compounding error for slbo), then the adaptation phase's for an epoch that has
-    one. A value that does not exist in an epoch (no training episode ended, no h-step window of real
-    data within one episode) is an empty cell."""
-    if learner == "planner":
-        model = tuple(m for m in MODEL_METRICS if m not in ROLLOUT_METRICS)
-        return BASE_COLUMNS + PLAN_METRICS + (PLAN_REWARD_COLUMN,) + model
-    if learner == "trpo":
-        return BASE_COLUMNS + tuple(f"trpo_{m}" for m in TRPO_METRICS) + STAGE_MODEL_METRICS
-    return METRIC_COLUMNS + (MODEL_METRICS if model_based else ()) + (ADAPT_METRICS if adaptation_phase else ())
 
 
 def cell(value: float):

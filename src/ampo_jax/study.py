@@ -208,7 +208,7 @@ def used(cfg: config_lib.Config, field: str) -> bool:
     row = algorithms.get(cfg.algo)
     group, _, name = field.partition(".")
     if group == "sac":
-        return row.learner == "sac"
+        return row.sac
     if group == "model":
         return row.model_based
     variant = algorithms.adaptation_variant(cfg)

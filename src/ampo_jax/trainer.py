@@ -15,7 +15,8 @@ import jax.numpy as jnp
 from ampo_jax import compat, study, xla
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
-from ampo_jax.loop import TrainState, make_train
+from ampo_jax.learners.base import RunState, shared_part
+from ampo_jax.loop import make_train
 
 
 def seed_keys(base_seed: int, num_seeds: int) -> jax.Array:
@@ -23,15 +24,7 @@ def seed_keys(base_seed: int, num_seeds: int) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(base_seed + i) for i in range(num_seeds)])
 
 
-EXPLORED = ("env_state", "buffer", "key", "episode_return", "env_steps")  # what explore reads and writes
-
-
-def explored_part(ts: TrainState) -> TrainState:
-    """``ts`` with only the ``EXPLORED`` fields (the agent, the model, its buffer and the adaptation
-    state None). Explored on its own, its program depends only on the env, the exploration steps and
-    the replay capacity, so one compile serves every algorithm of a sweep through the persistent
-    cache."""
-    return ts.replace(**{f.name: None for f in dataclasses.fields(ts) if f.name not in EXPLORED})
+EXPLORED = tuple(f.name for f in dataclasses.fields(RunState))  # what explore reads and writes
 
 
 class CompiledEpoch(NamedTuple):
@@ -87,7 +80,7 @@ class Trainer:
         axis = SEED_AXIS if sharded else None
         program = make_train(config, env, progress, axis)
         self.policy_state = program.policy_state
-        self.explore = self._over_seeds(program.explore, (0,), donate=True)  # on explored_part(ts)
+        self.explore = self._over_seeds(program.explore, (0,), donate=True)  # on shared_part(ts): one program for every algorithm
         self.evaluate = self._over_seeds(program.evaluate_metrics, (0, 0))
         if not study_values:
             self.study_values = ()
@@ -128,7 +121,7 @@ class Trainer:
     def start(self) -> Any:
         keys = jnp.tile(seed_keys(self.config.seed, self.config.seeds), (self.points, 1))
         ts = self.init(jax.device_put(keys, self.sharding), *self.study_values)
-        explored = self.explore(explored_part(ts))
+        explored = self.explore(shared_part(ts))
         return ts.replace(**{name: getattr(explored, name) for name in EXPLORED})
 
     def state_shapes(self) -> Any:
