@@ -224,7 +224,7 @@ def test_vmapped_model_training_runs_each_seed_alone_and_equals_it(monkeypatch):
         real = buffers.add(buffers.init(n, jax.tree.map(lambda x: x[0], data)), data)
         traced = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, learning_rate=lr))
         model = dynamics.init(k_init, 4, 1, traced.model)
-        return model_phase.train(traced, model, real, jnp.int32(n), k_train)
+        return model_phase.train(traced.model, model, real, jnp.int32(n), k_train)
 
     alone = [jax.device_get(jax.jit(one)(keys[i], lrs[i])) for i in range(seeds)]
     passes = [int(a[1]["passes"]) for a in alone]

@@ -16,10 +16,9 @@ This module imports no jax at import time, so ``plot`` stays light.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ampo_jax.config import Config
+Config = Any  # a ``config.Config``, read by field: config imports this table, so this module imports no config
 
 
 class Variant(NamedTuple):
@@ -106,7 +105,7 @@ def get(name: str) -> Algorithm:
     return ALGORITHMS[name]
 
 
-def adaptation_variant(cfg: "Config") -> Optional[Variant]:
+def adaptation_variant(cfg: Config) -> Optional[Variant]:
     """The variant of the adaptation phase ``cfg``'s epoch runs, or None: an adapting algorithm's own;
     mbpo's monitoring critic only while ``adapt.monitor`` is on."""
     variant = get(cfg.algo).adaptation
@@ -140,7 +139,7 @@ def schedule_value(schedule, epoch):
     return (x + (t * (y - x)) // (b - a)).astype(jnp.int32)
 
 
-def rollout_length(cfg: "Config", epoch):
+def rollout_length(cfg: Config, epoch):
     """k(e): model rollout steps in epoch ``epoch`` (``mbpo.rollout_schedule``); 0 without rollouts."""
     if not get(cfg.algo).rollouts:
         if isinstance(epoch, int):
@@ -151,13 +150,13 @@ def rollout_length(cfg: "Config", epoch):
     return schedule_value(cfg.mbpo.rollout_schedule, epoch)
 
 
-def adapt_steps(cfg: "Config", epoch):
+def adapt_steps(cfg: Config, epoch):
     """G2(e): adaptation iterations per model training in epoch ``epoch`` (``adapt.steps``), whether
     or not adaptation runs then (``adapting``)."""
     return schedule_value(cfg.adapt.schedule, epoch)
 
 
-def adapting(cfg: "Config", epoch):
+def adapting(cfg: Config, epoch):
     """Whether the adaptation phase runs in epoch ``epoch``: while ``epoch <= adapt.stop_epoch`` for a
     variant that stops, always for one that does not, never without an adaptation phase."""
     variant = adaptation_variant(cfg)
@@ -177,36 +176,36 @@ def adapting(cfg: "Config", epoch):
 # ----------------------------------------------------------------------------------------------
 
 
-def chunks_per_epoch(cfg: "Config") -> int:
+def chunks_per_epoch(cfg: Config) -> int:
     """Model trainings per epoch: epoch_length / E for a chunked learner (``Algorithm.chunked``),
     else (model-free, or SLBO's stages, which train after collecting) one chunk."""
     return cfg.loop.epoch_length // cfg.mbpo.model_train_freq if get(cfg.algo).chunked else 1
 
 
-def replay_capacity(cfg: "Config") -> int:
+def replay_capacity(cfg: Config) -> int:
     """The real buffer's slots: ``loop.replay_capacity``, but never more than the run takes env steps."""
     total = cfg.loop.init_steps + cfg.epochs * cfg.loop.epoch_length
     return max(1, min(cfg.loop.replay_capacity, total))
 
 
-def real_batch_size(cfg: "Config") -> int:
+def real_batch_size(cfg: Config) -> int:
     """Real transitions in each SAC batch: ``int(batch * real_ratio)`` (MBPO's split); all for SAC."""
     if not get(cfg.algo).rollouts:
         return cfg.sac.batch_size
     return int(cfg.sac.batch_size * cfg.mbpo.real_ratio)
 
 
-def max_rollout_length(cfg: "Config") -> int:
+def max_rollout_length(cfg: Config) -> int:
     return max(cfg.mbpo.rollout_schedule[2:])
 
 
-def model_buffer_capacity(cfg: "Config") -> int:
+def model_buffer_capacity(cfg: Config) -> int:
     """Rollouts of ``retain_epochs`` epochs at the largest k: F * k_max * (epoch_length / E) * retain."""
     m = cfg.mbpo
     return m.rollout_batch_size * max_rollout_length(cfg) * chunks_per_epoch(cfg) * m.retain_epochs
 
 
-def model_window(cfg: "Config", k):
+def model_window(cfg: Config, k):
     """The model pool SAC samples from: the newest F * k * (epoch_length / E) * retain rollout samples
     (MBPO sizes its pool this way for the current k). ``k`` an int or a traced int32 scalar."""
     m = cfg.mbpo

@@ -18,15 +18,10 @@ import jax
 from ampo_jax import algorithms, learners
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
-from ampo_jax.learners.base import env_rate
+from ampo_jax.learners.base import env_rate, nbytes
 from ampo_jax.loop import make_train
 
 RATES_FILE = "cost_rates.toml"
-
-
-def nbytes(tree) -> int:
-    """Bytes of a pytree's arrays (or ``jax.ShapeDtypeStruct`` leaves)."""
-    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
 
 
 def memory(config: Config, env: MjxEnv) -> dict:

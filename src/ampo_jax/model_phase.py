@@ -1,6 +1,6 @@
 """MBPO's model phase: train the ensemble on all real data, roll the policy out in it, serve the pool.
 
-``make_model_phase(config, env, agent)`` binds the config once and returns a ``ModelPhase`` of pure
+``make_model_phase(model_config, mbpo, epoch_length, env, agent)`` binds the settings once and returns a ``ModelPhase`` of pure
 functions over the model state and the two buffers (the real one, and the model buffer that holds
 the rollouts):
 
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from ampo_jax import buffers, dynamics
 from ampo_jax.buffers import BufferState, Transition
-from ampo_jax.config import Config
+from ampo_jax.config import MBPOConfig
 from ampo_jax.envs import MjxEnv
 from ampo_jax.sac import Agent
 
@@ -92,18 +92,18 @@ def _fit(model_config, model: dynamics.ModelState, data, rows, key):
     return jax.custom_batching.sequential_vmap(fit)(traced, model, data, rows, key)
 
 
-def train(config: Config, model: dynamics.ModelState, real: BufferState, rows, key):
+def train(model_config: dynamics.DynamicsConfig, model: dynamics.ModelState, real: BufferState, rows, key):
     """Model training on the real buffer's first ``rows`` transitions until early stopping (warm
     start). -> (model, stats {train_loss (elites' mean NLL), val_loss, passes}, ok)."""
-    model, m = _fit(config.model, model, real.data, rows, key)
+    model, m = _fit(model_config, model, real.data, rows, key)
     stats = dict(train_loss=jnp.mean(m["train_nll"][m["elites"]]), val_loss=m["elite_holdout_mse"],
                  passes=m["passes"].astype(jnp.float32))
     return model, stats, finite((stats["train_loss"], stats["val_loss"], model.params))
 
 
-def rollout_start(config: Config, real: BufferState, model_buffer: BufferState, key) -> RolloutCarry:
+def rollout_start(mbpo: MBPOConfig, real: BufferState, model_buffer: BufferState, key) -> RolloutCarry:
     """F start states drawn uniformly from the real buffer, all alive, zero counts."""
-    F = config.mbpo.rollout_batch_size
+    F = mbpo.rollout_batch_size
     k_start, key = jax.random.split(key)
     start = jax.random.randint(k_start, (F,), 0, jnp.maximum(real.size, 1))
     zero = jnp.zeros((), jnp.int32)
@@ -129,7 +129,7 @@ def rollout_step(env: MjxEnv, agent: Agent, model: dynamics.ModelState, agent_st
         bad=c.bad + jnp.sum(c.alive & ~ok))
 
 
-def rollout(config: Config, env: MjxEnv, agent: Agent, model, agent_state, real: BufferState,
+def rollout(mbpo: MBPOConfig, env: MjxEnv, agent: Agent, model, agent_state, real: BufferState,
             model_buffer: BufferState, k, key):
     """k-step branched rollouts of the stochastic policy in the model from F real start states.
 
@@ -141,7 +141,7 @@ def rollout(config: Config, env: MjxEnv, agent: Agent, model, agent_state, real:
     -> (model buffer, stats {stored, terminal}, ok).
     """
     c = jax.lax.fori_loop(0, k, lambda i, c: rollout_step(env, agent, model, agent_state, c),
-                          rollout_start(config, real, model_buffer, key))
+                          rollout_start(mbpo, real, model_buffer, key))
     stats = dict(stored=c.stored.astype(jnp.float32), terminal=c.terminal.astype(jnp.float32))
     return c.buffer, stats, c.bad == 0
 
@@ -159,12 +159,13 @@ def _real_if_empty(model_buffer: BufferState, window, simulated, fill):
     return jax.tree.map(lambda f, s: jnp.where(empty, f, s), fill, simulated)
 
 
-def input_samplers(config: Config, model, real: BufferState, model_buffer: BufferState, window, batch: int):
+def input_samplers(model_config: dynamics.DynamicsConfig, model, real: BufferState, model_buffer: BufferState,
+                   window, batch: int):
     """(sample_real, sample_sim): ``key -> [E, batch, in]`` standardized model inputs per member,
     from the real buffer and from the model pool (the newest ``window`` rollout samples; real data
     while it is empty, as ``sample_pool``) respectively. Each member's minibatch is drawn without
     replacement (``buffers.sample_distinct``), as in the reference code."""
-    E = config.model.ensemble_size
+    E = model_config.ensemble_size
 
     def inputs(b):
         x = dynamics.normalize(model.normalizer, dynamics.model_inputs(b.obs, b.act))
@@ -182,12 +183,12 @@ def input_samplers(config: Config, model, real: BufferState, model_buffer: Buffe
     return sample_real, sample_sim
 
 
-def compounding_error(config: Config, model, real: BufferState):
+def compounding_error(mbpo: MBPOConfig, epoch_length: int, model, real: BufferState):
     """AMPO's h-step compounding error (``dynamics.compounding_error``) on the last epoch's real
     data: the mean over ``compounding_windows`` evenly spaced h-step windows that lie within one
     episode (NaN if none does)."""
-    h, W, buf = config.mbpo.compounding_horizon, config.mbpo.compounding_windows, real
-    span = jnp.minimum(buf.size, config.loop.epoch_length)
+    h, W, buf = mbpo.compounding_horizon, mbpo.compounding_windows, real
+    span = jnp.minimum(buf.size, epoch_length)
     first = buf.ptr - span  # the oldest transition of the span, as an unwrapped index
     offsets = (jnp.arange(W) * jnp.maximum(span - h, 0)) // max(W - 1, 1)
     idx = (first + offsets[:, None] + jnp.arange(h)) % buf.capacity  # [W, h]
@@ -200,12 +201,14 @@ def compounding_error(config: Config, model, real: BufferState):
     return jnp.where(count > 0, jnp.sum(jnp.where(valid, err, 0.0)) / jnp.maximum(count, 1), jnp.nan)
 
 
-def make_model_phase(config: Config, env: MjxEnv, agent: Agent) -> ModelPhase:
-    """The model phase with ``config``, the env (its termination function) and the agent (its
-    stochastic policy) bound; the functions' remaining arguments are those after these."""
+def make_model_phase(model_config: dynamics.DynamicsConfig, mbpo: MBPOConfig, epoch_length: int, env: MjxEnv,
+                     agent: Agent) -> ModelPhase:
+    """The model phase with the model's and MBPO's settings, the epoch's length (the compounding
+    error's span), the env (its termination function) and the agent (its stochastic policy; None
+    without rollouts) bound; the functions' remaining arguments are those after these."""
     bind = functools.partial
     return ModelPhase(
-        train=bind(train, config), rollout=bind(rollout, config, env, agent),
-        rollout_start=bind(rollout_start, config), rollout_step=bind(rollout_step, env, agent),
-        sample_pool=sample_pool, input_samplers=bind(input_samplers, config),
-        compounding_error=bind(compounding_error, config))
+        train=bind(train, model_config), rollout=bind(rollout, mbpo, env, agent),
+        rollout_start=bind(rollout_start, mbpo), rollout_step=bind(rollout_step, env, agent),
+        sample_pool=sample_pool, input_samplers=bind(input_samplers, model_config),
+        compounding_error=bind(compounding_error, mbpo, epoch_length))

@@ -136,6 +136,11 @@ def accumulate(sums: dict, more: dict) -> dict:
     return dict(sums, **{k: sums[k] & v if k.endswith("_ok") else sums[k] + v for k, v in more.items()})
 
 
+def nbytes(tree) -> int:
+    """Bytes of a pytree's arrays (or ``jax.ShapeDtypeStruct`` leaves)."""
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
+
+
 def mlp_params(sizes) -> int:
     """Weights of a dense stack of ``sizes`` (biases left out): the FLOP counts' unit."""
     return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))

@@ -21,8 +21,8 @@ from ampo_jax import adaptation, algorithms, buffers, dynamics, model_phase, sac
 from ampo_jax.buffers import Transition
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
-from ampo_jax.learners.base import Learner, Pieces, RunState, env_rate, extend, mlp_params, real_rows, \
-    transition_example, PHASE_MODEL
+from ampo_jax.learners.base import Learner, Pieces, RunState, env_rate, extend, mlp_params, nbytes, \
+    real_rows, transition_example, PHASE_MODEL
 from ampo_jax.model_phase import finite
 from ampo_jax.rundir import ADAPT_METRICS, METRIC_COLUMNS, MODEL_METRICS, SAC_METRICS
 
@@ -71,7 +71,8 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
     obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
     row = algorithms.get(config.algo)
     agent = sac.make_agent(config.sac, obs_dim, act_dim)
-    model = model_phase.make_model_phase(config, env, agent) if row.model_based else None
+    model = (model_phase.make_model_phase(config.model, config.mbpo, config.loop.epoch_length, env, agent)
+             if row.model_based else None)
     variant = algorithms.adaptation_variant(config)
     adapter = (adaptation.make_adaptation(config.adapt, variant, config.model.weight_decays)
                if variant is not None else None)
@@ -248,8 +249,6 @@ def columns(cfg: Config) -> tuple:
 
 def working_bytes(cfg: Config, env: MjxEnv, shapes) -> dict:
     """A rollout step's F-row arrays; the model buffer."""
-    from ampo_jax.cost import nbytes
-
     if not algorithms.get(cfg.algo).rollouts:
         return dict(working=0, buffers={})
     work = 4 * 8 * cfg.mbpo.rollout_batch_size * (2 * env.spec.obs_dim + env.spec.act_dim + 2)

@@ -43,7 +43,7 @@ class Schedule(NamedTuple):
 
 def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
     act_dim = env.spec.act_dim
-    model = model_phase.make_model_phase(config, env, None)
+    model = model_phase.make_model_phase(config.model, config.mbpo, config.loop.epoch_length, env, None)
     plan = planner.make_plan(config.planner, env, config.model.num_elites)
     fresh = lambda: planner.initial_plan(config.planner, act_dim)  # noqa: E731
     chunks = config.loop.epoch_length // config.mbpo.model_train_freq

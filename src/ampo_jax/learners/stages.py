@@ -40,7 +40,7 @@ class Schedule(NamedTuple):
 
 def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
     sc, tc, lc = config.slbo, config.trpo, config.loop
-    model = model_phase.make_model_phase(config, env, None)
+    model = model_phase.make_model_phase(config.model, config.mbpo, config.loop.epoch_length, env, None)
 
     def init(base: RunState, agent_key, model_key) -> StageState:
         obs_dim, act_dim = env.spec.obs_dim, env.spec.act_dim
