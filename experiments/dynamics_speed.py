@@ -24,7 +24,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ampo_jax import dynamics as dyn  # noqa: E402
+from ampo_jax import dynamics as dyn
+from ampo_jax import model_training as mt  # noqa: E402
 from ampo_jax.bench.harness import call_timed, compile_timed, cpu_name, load, median, ready, time_calls, xla_flops  # noqa: E402
 from ampo_jax.buffers import Transition  # noqa: E402
 
@@ -39,7 +40,7 @@ def train_speed(res, args, f32):
     data = Transition(obs=f32(n, OBS), act=f32(n, ACT), reward=f32(n), next_obs=f32(n, OBS),
                       terminated=jnp.zeros((n,)))
     size = jnp.int32(n)
-    compiled, res["train_compile_s"] = compile_timed(functools.partial(dyn.train, config=cfg), state, data, size,
+    compiled, res["train_compile_s"] = compile_timed(functools.partial(mt.train, config=cfg), state, data, size,
                                                      jax.random.PRNGKey(1))
     ready(compiled(state, data, size, jax.random.PRNGKey(1)))  # warm-up
     (_, m), dt = call_timed(lambda: compiled(state, data, size, jax.random.PRNGKey(2)))

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, planner, sac
+from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, model_training, planner, sac
 from ampo_jax.bench import epochs, harness, phases, plans, reference, report, units
 
 
@@ -99,22 +99,22 @@ def test_adaptation_iterations_are_adapts_loop():
 
 
 def test_model_training_units_are_dynamics_train():
-    """A one-pass training driven unit by unit (``training_data``, ``dynamics.pass_rows``, the minibatch
-    unit x ``num_minibatches``, ``dynamics.trained_state``) gives ``dynamics.train``'s model (one pass: the best pass
+    """A one-pass training driven unit by unit (``training_data``, ``model_training.pass_rows``, the minibatch
+    unit x ``num_minibatches``, ``model_training.trained_state``) gives ``model_training.train``'s model (one pass: the best pass
     is the last one)."""
     cfg = config_lib.resolve("inverted_pendulum", "ampo", "smoke", {"model.max_passes": "1", "env_model": "fast"})
     _, program, ts = _explored("ampo")
     dc, key, size = cfg.model, jax.random.PRNGKey(3), jnp.int32(int(ts.buffer.size))
-    trained, m = jax.jit(lambda ts: dynamics.train(ts.model, ts.buffer.data, size, key, dc))(ts)
+    trained, m = jax.jit(lambda ts: model_training.train(ts.model, ts.buffer.data, size, key, dc))(ts)
     assert int(m["passes"]) == 1
     d = jax.jit(lambda data: units.training_data(data, size, key, dc))(ts.buffer.data)
-    k_shuffle = jax.random.split(dynamics.training_keys(key)[1])[1]
-    rows = jax.jit(lambda d: dynamics.pass_rows(d, k_shuffle, dc))(d)
+    k_shuffle = jax.random.split(model_training.training_keys(key)[1])[1]
+    rows = jax.jit(lambda d: model_training.pass_rows(d, k_shuffle, dc))(d)
     step = jax.jit(units.make_units(cfg, program, 0).model_step)
     c = (ts.model.params, ts.model.opt_state)
-    for b in range(int(dynamics.num_minibatches(d, dc))):
+    for b in range(int(model_training.num_minibatches(d, dc))):
         c = step(c, jnp.int32(b), d.x, d.y, rows, d.n_train)
-    mine = jax.jit(lambda c, d: dynamics.trained_state(*c, d, dc)[0])(c, d)
+    mine = jax.jit(lambda c, d: model_training.trained_state(*c, d, dc)[0])(c, d)
     for a, b in zip(jax.tree.leaves((mine.params, mine.normalizer)), jax.tree.leaves((trained.params,
                                                                                        trained.normalizer))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

@@ -146,7 +146,7 @@ def test_live_progress_lines_name_each_chunk_phase_the_env_steps_and_the_etas():
     test below and tests/test_devices.py see them come from inside a compiled epoch)."""
     cfg = smoke_runs.smoke_config("mbpo", {"adapt.monitor": "true"})
     lines = []
-    live = run._Progress(cfg, lines.append, every_s=0.0)
+    live = run.Progress(cfg, lines.append, every_s=0.0)
     half = cfg.loop.epoch_length // 2
     for epoch in range(cfg.epochs):
         live.start_epoch(math.nan if epoch == 0 else 1.0)  # the run's mean epoch time, from epoch 2 on
@@ -157,7 +157,7 @@ def test_live_progress_lines_name_each_chunk_phase_the_env_steps_and_the_etas():
     assert_live_lines(lines, cfg.epochs)
     assert "epoch ETA" in lines[2] and "run ETA" not in lines[2]  # epoch 1: no mean epoch time yet
     lines.clear()
-    slow = run._Progress(cfg, lines.append, every_s=3600.0)
+    slow = run.Progress(cfg, lines.append, every_s=3600.0)
     slow.start_epoch(1.0)
     slow(np.int32(0), np.int32(half), np.int32(loop.PHASE_MODEL))
     assert lines == []  # at most one line per every_s

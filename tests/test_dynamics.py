@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from ampo_jax import dynamics as dyn
+from ampo_jax import model_training as mt
 from ampo_jax.buffers import Transition
 
 OBS, ACT, N = 2, 1, 1024  # pendulum (theta, omega), torque; buffer capacity
 CFG = dyn.DynamicsConfig(hidden_sizes=(32,) * 4, batch_size=64, max_passes=400, history_length=400)
-TRAIN = jax.jit(dyn.train, static_argnames="config")
+TRAIN = jax.jit(mt.train, static_argnames="config")
 
 
 def pendulum(n, seed=0):
@@ -174,7 +175,7 @@ def test_warm_start_continues_from_trained_params_and_refits_normalizer(pendulum
 
 
 def test_bootstrap_samples_with_replacement_differently_per_member():
-    idx = np.asarray(dyn.bootstrap_indices(jax.random.PRNGKey(0), 7, 4096, jnp.int32(3000)))[:, :3000]
+    idx = np.asarray(mt.bootstrap_indices(jax.random.PRNGKey(0), 7, 4096, jnp.int32(3000)))[:, :3000]
     assert idx.min() >= 0 and idx.max() < 3000
     uniq = np.array([len(np.unique(r)) for r in idx]) / 3000
     np.testing.assert_allclose(uniq, 1 - math.exp(-1), atol=0.02)  # with replacement: ~63% distinct
@@ -233,7 +234,7 @@ def test_train_vmapped_over_seeds_equals_separate_runs():
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     sizes = jnp.array([300, 900], jnp.int32)  # seeds may even differ in fill level
     def one_seed(k, n):
-        return dyn.train(dyn.init(k, OBS, ACT, cfg), data, n, k, cfg)
+        return mt.train(dyn.init(k, OBS, ACT, cfg), data, n, k, cfg)
     batched = jax.device_get(jax.jit(jax.vmap(one_seed))(keys, sizes))
     single = jax.jit(one_seed)
     for i in range(2):
@@ -343,18 +344,18 @@ def test_paper_size_model_fits_pendulum_to_holdout_mse_below_2e_4():
     cfg = dyn.DynamicsConfig(history_length=0)
     st = dyn.init(jax.random.PRNGKey(0), OBS, ACT, cfg)
     data = pendulum(8192)
-    st, m = jax.jit(dyn.train, static_argnames="config")(st, data, jnp.int32(8192), jax.random.PRNGKey(1), config=cfg)
+    st, m = jax.jit(mt.train, static_argnames="config")(st, data, jnp.int32(8192), jax.random.PRNGKey(1), config=cfg)
     assert bool(m["stopped_early"]) and float(m["elite_holdout_mse"]) < 2e-4
 
 
 @pytest.mark.parametrize("n", [1, 2, 7, 1000, 1024, 4096, 65_521, 100_000, 305_000])
 def test_shuffle_order_is_a_fresh_permutation_of_the_used_rows(n):
     capacity = max(n, 1000) + 17
-    orders = np.asarray(dyn.shuffle_order(jax.random.PRNGKey(n), 7, capacity, jnp.int32(n)))
+    orders = np.asarray(mt.shuffle_order(jax.random.PRNGKey(n), 7, capacity, jnp.int32(n)))
     assert orders.shape == (7, capacity) and orders.min() >= 0 and orders.max() < n
     for member in orders:
         np.testing.assert_array_equal(np.sort(member[:n]), np.arange(n))
     if n >= 1000:  # members and passes walk their rows in different orders
         assert len({tuple(o[:50]) for o in orders}) == 7
-        again = np.asarray(dyn.shuffle_order(jax.random.PRNGKey(n + 1), 7, capacity, jnp.int32(n)))
+        again = np.asarray(mt.shuffle_order(jax.random.PRNGKey(n + 1), 7, capacity, jnp.int32(n)))
         assert not np.array_equal(again[:, :n], orders[:, :n])

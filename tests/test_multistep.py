@@ -15,6 +15,7 @@ import pytest
 
 from ampo_jax import cli
 from ampo_jax import dynamics as dyn
+from ampo_jax import model_training as mt
 from ampo_jax.buffers import Transition
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "golden"))
@@ -24,8 +25,8 @@ import smoke_runs  # noqa: E402
 OBS, ACT, H = 3, 1, 3
 TINY = dyn.DynamicsConfig(ensemble_size=2, num_elites=1, hidden_sizes=(8, 8), weight_decays=(1e-4,) * 3,
                           batch_size=4, holdout_ratio=0.0, loss="multistep", multistep_h=H)
-PREPARE = jax.jit(dyn.prepare, static_argnames="config")
-WINDOWS = jax.jit(dyn.windows, static_argnames="config")
+PREPARE = jax.jit(mt.prepare, static_argnames="config")
+WINDOWS = jax.jit(mt.windows, static_argnames="config")
 
 
 def f32(x):
@@ -177,7 +178,7 @@ def test_multistep_only_trains_the_means_by_the_multistep_loss_and_the_variance_
 
 LIN = dyn.DynamicsConfig(ensemble_size=3, num_elites=2, hidden_sizes=(16, 16), weight_decays=(1e-5,) * 3,
                          batch_size=32, multistep_h=2)
-TRAIN_STEPS = jax.jit(dyn.train_steps, static_argnames="config")
+TRAIN_STEPS = jax.jit(mt.train_steps, static_argnames="config")
 
 
 def linear_system(n=400, episode=20, seed=0):
@@ -198,7 +199,7 @@ def test_nll_plus_multistep_lowers_the_two_step_open_loop_error_below_nll_alone(
     data, size, key = linear_system(), jnp.int32(400), jax.random.PRNGKey(1)
     state = dyn.init(jax.random.PRNGKey(0), OBS, ACT, LIN)
     both = dataclasses.replace(LIN, loss="nll+multistep")
-    d = PREPARE(data, size, dyn.training_keys(key)[0], config=both)
+    d = PREPARE(data, size, mt.training_keys(key)[0], config=both)
     rows = jnp.broadcast_to(jnp.arange(0, 398, dtype=jnp.int32), (3, 398))  # every 2-step window
     win = WINDOWS(d, rows, jnp.ones(398, bool), config=both)
     error = jax.jit(lambda params, normalizer: jnp.mean(dyn.multistep_loss(params, normalizer, *win, d.target_std)))
@@ -231,9 +232,9 @@ def test_train_steps_takes_exactly_n_adam_steps_across_passes_without_recompilin
         cache.append(TRAIN_STEPS._cache_size())
     assert cache[0] == cache[1]  # a traced step count: the second count adds no entry
     # its first pass is train's first pass: the same preparation and shuffle
-    d = PREPARE(data, size, dyn.training_keys(jax.random.PRNGKey(1))[0], config=LIN)
-    k_pass = jax.random.split(dyn.training_keys(jax.random.PRNGKey(1))[1])[1]
-    p, _, _, _ = jax.jit(lambda p, o, d: dyn.train_pass(p, o, d, k_pass, LIN))(state.params, state.opt_state, d)
+    d = PREPARE(data, size, mt.training_keys(jax.random.PRNGKey(1))[0], config=LIN)
+    k_pass = jax.random.split(mt.training_keys(jax.random.PRNGKey(1))[1])[1]
+    p, _, _, _ = jax.jit(lambda p, o, d: mt.train_pass(p, o, d, k_pass, LIN))(state.params, state.opt_state, d)
     new, _ = TRAIN_STEPS(state, data, size, jnp.int32(per_pass), jax.random.PRNGKey(1), config=LIN)
     for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(new.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -270,7 +271,7 @@ def test_default_nll_loss_trains_bit_for_bit_as_before_the_option():
     data = Transition(obs=jnp.asarray(obs), act=jnp.asarray(act), reward=jnp.asarray(obs[:, 0]),
                       next_obs=jnp.asarray(nxt), terminated=jnp.zeros(300))
     state = dyn.init(jax.random.PRNGKey(1), 3, 1, cfg)
-    new, m = jax.jit(dyn.train, static_argnames="config")(state, data, jnp.int32(250), jax.random.PRNGKey(2),
+    new, m = jax.jit(mt.train, static_argnames="config")(state, data, jnp.int32(250), jax.random.PRNGKey(2),
                                                           config=cfg)
     h = hashlib.sha256()
     for leaf in jax.tree.leaves(new):

@@ -9,7 +9,7 @@ import numpy as np
 import optax
 import pytest
 
-from ampo_jax import cli, config, cost, dynamics, envs, exits, learners, loop, rundir, run, slbo, trpo
+from ampo_jax import cli, config, cost, dynamics, envs, exits, learners, rundir, run, slbo, trpo
 from ampo_jax.trainer import Trainer
 from ampo_jax.learners.base import RunState
 import smoke_runs

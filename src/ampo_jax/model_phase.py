@@ -4,7 +4,7 @@
 functions over the model state and the two buffers (the real one, and the model buffer that holds
 the rollouts):
 
-- ``train``: ``dynamics.train`` on the real buffer's first ``rows`` transitions (early stopping, warm
+- ``train``: ``model_training.train`` on the real buffer's first ``rows`` transitions (early stopping, warm
   start), with the epoch's scalar statistics and a finiteness flag;
 - ``rollout``: k-step branched rollouts of the stochastic policy from F real start states into the
   model buffer (``rollout_start`` and ``rollout_step`` are its carry and loop body, a
@@ -25,7 +25,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import buffers, dynamics
+from ampo_jax import buffers, dynamics, model_training
 from ampo_jax.buffers import BufferState, Transition
 from ampo_jax.config import MBPOConfig
 from ampo_jax.envs import MjxEnv
@@ -78,16 +78,16 @@ def one_seed_at_a_time() -> bool:
 
 
 def _fit(model_config, model: dynamics.ModelState, data, rows, key):
-    """``dynamics.train``, one seed at a time under vmap where ``one_seed_at_a_time``. A study's
+    """``model_training.train``, one seed at a time under vmap where ``one_seed_at_a_time``. A study's
     traced fields of ``model_config`` (a vmapped learning rate) go in as arguments: a function that
     runs sequentially under vmap cannot close over batched values."""
     if not one_seed_at_a_time():
-        return dynamics.train(model, data, rows, key, model_config)
+        return model_training.train(model, data, rows, key, model_config)
     traced = {f.name: getattr(model_config, f.name) for f in dataclasses.fields(model_config)
               if isinstance(getattr(model_config, f.name), jax.Array)}
 
     def fit(values, model, data, rows, key):
-        return dynamics.train(model, data, rows, key, dataclasses.replace(model_config, **values))
+        return model_training.train(model, data, rows, key, dataclasses.replace(model_config, **values))
 
     return jax.custom_batching.sequential_vmap(fit)(traced, model, data, rows, key)
 

@@ -7,7 +7,7 @@ model") is:
 1. ``loop.epoch_length`` real steps with the stochastic policy plus Ornstein-Uhlenbeck noise
    (``ou_step``; the noise's state carries over between stages and is never reset);
 2. ``iterations`` rounds, each ``model_steps`` Adam steps of the ensemble on the multi-step loss
-   (``dynamics.steps_on`` on the stage's data, prepared once; ``model.loss = multistep``), then ``policy_updates`` TRPO updates
+   (``model_training.steps_on`` on the stage's data, prepared once; ``model.loss = multistep``), then ``policy_updates`` TRPO updates
    (``trpo.update``), each on a fresh batch of ``virtual_envs`` model rollouts of ``rollout_steps``
    steps from start states of the real env's reset distribution (``virtual_rollout``).
 

@@ -92,7 +92,7 @@ def phase_program(name: str, cfg, env, program, ts) -> tuple[Callable, tuple, in
     import jax
     import jax.numpy as jnp
 
-    from ampo_jax import algorithms, dynamics, loop
+    from ampo_jax import algorithms, loop, model_training
     from ampo_jax.bench import units as units_lib
 
     n = UNIT_COUNTS[name]
@@ -104,8 +104,8 @@ def phase_program(name: str, cfg, env, program, ts) -> tuple[Callable, tuple, in
         dc = cfg.model
         d = jax.jit(functools.partial(units_lib.training_data, config=dc))(ts.buffer.data, rows,
                                                                           jax.random.PRNGKey(5))
-        per_pass = int(dynamics.num_minibatches(d, dc))
-        order = jax.jit(functools.partial(dynamics.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
+        per_pass = int(model_training.num_minibatches(d, dc))
+        order = jax.jit(functools.partial(model_training.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
 
         def model_phase(ts, x, y, order, n_train):
             def body(i, c):

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ampo_jax import adaptation, algorithms, config as config_lib, cost, dynamics, envs, loop
+from ampo_jax import adaptation, algorithms, config as config_lib, cost, dynamics, envs, loop, model_training
 from ampo_jax.bench import harness, units as units_lib
 from ampo_jax.bench.report import fmt_mib
 from ampo_jax.trainer import CompiledEpoch, Trainer
@@ -36,7 +36,7 @@ def epoch_config(env_name: str, seeds: int) -> config_lib.Config:
 
 class PerStepEpoch:
     """The compiled epoch's work driven from Python, each unit one jitted call (carries donated), with
-    the schedules of ``algorithms`` at ``epoch_index``: per chunk a model training (``dynamics.prepare``,
+    the schedules of ``algorithms`` at ``epoch_index``: per chunk a model training (``model_training.prepare``,
     then per pass a shuffle, ``num_minibatches`` minibatch steps and a holdout check whose result the
     host waits for), k rollout steps, G2 adaptation iterations and the closing MMD check (while
     ``algorithms.adapting``), then the chunk's real steps (env step and G3 SAC updates each); then the
@@ -55,15 +55,15 @@ class PerStepEpoch:
         self.step = {name: jax.jit(getattr(units, name), donate_argnums=0) for name in units_lib.UNITS}
         dc = cfg.model
 
-        def shuffle(d, key):  # one pass's key and rows, as dynamics.train draws them
+        def shuffle(d, key):  # one pass's key and rows, as model_training.train draws them
             key, k_shuffle = jax.random.split(key)
-            return key, dynamics.pass_rows(d, k_shuffle, dc)
+            return key, model_training.pass_rows(d, k_shuffle, dc)
 
         self.prepare = jax.jit(lambda data, size, key: units_lib.training_data(data, size, key, dc))
         self.shuffle = jax.jit(shuffle)
         self.holdout = jax.jit(dynamics.holdout_mse)
         # the final params: the per-step epoch does not restore each member's best pass
-        self.finish = jax.jit(lambda params, opt_state, d: dynamics.trained_state(params, opt_state, d, dc)[0])
+        self.finish = jax.jit(lambda params, opt_state, d: model_training.trained_state(params, opt_state, d, dc)[0])
         if program.model is not None:  # the model buffer moves into the rollout's carry
             self.rollout_start = jax.jit(program.model.rollout_start, donate_argnums=1)
         self.adapt_check = jax.jit(self._adapt_check)
@@ -84,8 +84,8 @@ class PerStepEpoch:
         """A model training of ``max_passes`` passes (patience = cap: every training runs its cap)."""
         dc = self.cfg.model
         d = self.prepare(ts.buffer.data, size, key)
-        k_loop = dynamics.training_keys(key)[1]
-        num_batches = int(dynamics.num_minibatches(d, dc))  # the while loop's trip count, read by the host
+        k_loop = model_training.training_keys(key)[1]
+        num_batches = int(model_training.num_minibatches(d, dc))  # the while loop's trip count, read by the host
         c = (ts.model.params, ts.model.opt_state)
         for _ in range(dc.max_passes):
             k_loop, rows = self.shuffle(d, k_loop)

@@ -245,7 +245,7 @@ def model_loss(params: dict, x, y, m: dict):
 
 def training_data(data: dict, m: dict) -> dict:
     """A training's data: the holdout split, the normalizer of the training inputs, each member's
-    bootstrap of the training rows (``dynamics.prepare`` on the filled rows)."""
+    bootstrap of the training rows (``model_training.prepare`` on the filled rows)."""
     n = data["obs"].shape[0]
     n_hold = min(int(n * m["holdout_ratio"]), m["max_holdout"], n - 1)
     n_train = n - n_hold

@@ -6,7 +6,7 @@ are timed in this order: model training on the exploration data (a run's first t
 unit (``units``) runs eager, per-step jit and compiled, where compiled is the phase as the epoch
 runs it through the components' public functions:
 
-- model training: a ``fori_loop`` of ``dynamics.minibatch_step`` (the loop inside each pass), and a
+- model training: a ``fori_loop`` of ``model_training.minibatch_step`` (the loop inside each pass), and a
   whole ``ModelPhase.train`` at a fixed number of passes (shuffles and holdout checks included);
 - rollout: ``ModelPhase.rollout`` (its ``fori_loop`` of rollout steps);
 - env steps: a ``lax.scan`` of real steps;
@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from ampo_jax import adaptation, algorithms, buffers, config as config_lib, dynamics, envs, loop, sac
 from ampo_jax.bench import harness, units as units_lib
 from ampo_jax.bench.report import PHASE_NAMES, fmt_s
+from ampo_jax import model_training
 
 # Units per mode (eager, per-step, compiled) and passes of the timed whole model training. --quick
 # leaves eager out: its op-by-op warm-up alone (every primitive compiles on first use) takes minutes.
@@ -188,8 +189,8 @@ class PhaseBench:
         rows = int(ts.buffer.size)
         d = jax.jit(functools.partial(units_lib.training_data, config=dc))(
             ts.buffer.data, jnp.int32(rows), jax.random.PRNGKey(5))
-        per_pass = int(dynamics.num_minibatches(d, dc))
-        order = jax.jit(functools.partial(dynamics.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
+        per_pass = int(model_training.num_minibatches(d, dc))
+        order = jax.jit(functools.partial(model_training.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
         unit = self.units.model_step
 
         def model_unit(c, i, x, y, order, n_train):

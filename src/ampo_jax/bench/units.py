@@ -6,15 +6,15 @@ it draws, or the minibatch index of a model-training step):
 
 - ``env_step(ts, i)``: the agent's stochastic action, then ``steps.env_step`` (MJX step, store);
 - ``sac_update(ts, i)``: ``steps.sac_batch`` (real and model data), then ``agent.update``;
-- ``model_step((params, opt_state), b, x, y, rows, n_train)``: ``dynamics.minibatch_step``;
+- ``model_step((params, opt_state), b, x, y, rows, n_train)``: ``model_training.minibatch_step``;
 - ``rollout_step(carry, i, model, agent_state)``: ``ModelPhase.rollout_step`` on a ``RolloutCarry``;
 - ``adapt_iteration(carry, i, ts, key)``: ``Adaptation.iteration`` on an ``IterationCarry``, with the
   model phase's input samplers.
 
-A model training is driven as ``dynamics.train`` runs it: ``training_data`` (``dynamics.prepare`` on
-``dynamics.training_keys``), per pass ``dynamics.pass_rows`` (each member's fresh shuffle of its
+A model training is driven as ``model_training.train`` runs it: ``training_data`` (``model_training.prepare`` on
+``model_training.training_keys``), per pass ``model_training.pass_rows`` (each member's fresh shuffle of its
 bootstrap rows) and ``num_minibatches`` minibatch steps, then ``dynamics.holdout_mse``;
-``dynamics.trained_state`` makes the model state (the refit normalizer, the elites).
+``model_training.trained_state`` makes the model state (the refit normalizer, the elites).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import Callable, NamedTuple
 
 import jax
 
-from ampo_jax import dynamics
+from ampo_jax import dynamics, model_training
 from ampo_jax.bench.report import PHASES
 from ampo_jax.config import Config
 
@@ -55,7 +55,7 @@ def make_units(cfg: Config, program, window) -> Units:
         return ts.replace(agent=agent_state)
 
     def model_step(c, b, x, y, rows, n_train):  # c = (params, opt_state); b: the minibatch of the pass
-        return dynamics.minibatch_step(*c, x, y, rows, b, n_train, cfg.model)[:2]
+        return model_training.minibatch_step(*c, x, y, rows, b, n_train, cfg.model)[:2]
 
     def rollout_step(c, i, model_state, agent_state):  # c: a RolloutCarry, the model buffer included
         return model.rollout_step(model_state, agent_state, c)
@@ -67,6 +67,6 @@ def make_units(cfg: Config, program, window) -> Units:
     return Units(env_step, sac_update, model_step, rollout_step, adapt_iteration)
 
 
-def training_data(data, size, key, config: dynamics.DynamicsConfig) -> dynamics.TrainingData:
-    """``dynamics.prepare`` as ``dynamics.train(state, data, size, key, config)`` calls it."""
-    return dynamics.prepare(data, size, dynamics.training_keys(key)[0], config)
+def training_data(data, size, key, config: dynamics.DynamicsConfig) -> model_training.TrainingData:
+    """``model_training.prepare`` as ``model_training.train(state, data, size, key, config)`` calls it."""
+    return model_training.prepare(data, size, model_training.training_keys(key)[0], config)

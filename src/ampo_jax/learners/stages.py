@@ -11,7 +11,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import dynamics, model_phase, rundir, slbo
+from ampo_jax import dynamics, model_phase, model_training, rundir, slbo
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
 from ampo_jax.learners.base import Learner, Pieces, RunState, env_rate, extend, real_rows, PHASE_MODEL
@@ -57,7 +57,7 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
         rows = real_rows(config, sched.epoch, lc.epoch_length)
         key, k_starts, k_prepare, k_rounds = jax.random.split(ts.key, 4)
         starts = jax.vmap(env.reset)(jax.random.split(k_starts, sc.start_states)).obs  # [S, obs_dim]
-        data = dynamics.prepare(ts.buffer.data, rows, dynamics.training_keys(k_prepare)[0], config.model)
+        data = model_training.prepare(ts.buffer.data, rows, model_training.training_keys(k_prepare)[0], config.model)
         entropy_coef = slbo.entropy_coefficient(sched.epoch, sc, tc)
 
         def update(carry, k):
@@ -68,7 +68,7 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
         def round_(carry, k):
             model_state, state = carry
             k_model, k_policy = jax.random.split(k)
-            model_state, model_stats = dynamics.steps_on(model_state, data, sc.model_steps, k_model, config.model)
+            model_state, model_stats = model_training.steps_on(model_state, data, sc.model_steps, k_model, config.model)
             state = slbo.with_model_statistics(state, model_state)
             (state, _), (stats, ok) = jax.lax.scan(update, (state, model_state), jax.random.split(k_policy, sc.policy_updates))
             return (model_state, state), (model_stats, stats.mean(axis=0), jnp.all(ok))
