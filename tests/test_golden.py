@@ -1,5 +1,6 @@
-"""Proof that a restructuring moved no number: every algorithm's smoke run equals its recorded
-``metrics.csv`` byte for byte (``tests/golden/record.py`` records and checks; about 8 minutes)."""
+"""Proof that a restructuring moved no number: every algorithm's smoke run, MBPO with the multi-step
+loss and a 2-value vmapped study equal their recorded ``metrics.csv`` byte for byte
+(``tests/golden/record.py`` records and checks; about 25 minutes on a 2-core AMD EPYC)."""
 
 import os
 import sys
@@ -14,6 +15,8 @@ import record  # noqa: E402
 # The files in the repository were last recorded on a 2-core AMD EPYC (2026-12-22, after the model
 # training began running vmapped seeds one at a time: every model-based case moved by rounding,
 # at most 5e-3 relative, the sac case not at all); an Intel Xeon rounds some of them differently.
+# The pets, slbo, mbpo-multistep and study files were added on an older AMD EPYC (Zen 1, 2026-12-24),
+# where the other files, recorded again at the same commit, came out byte for byte the same.
 _HAVE, _RECORDED = record.installed_versions(), record.recorded_versions()
 _DIFF = ", ".join(f"{k} {_HAVE.get(k)} (recorded {v})" for k, v in _RECORDED.items() if _HAVE.get(k) != v)
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(_DIFF), reason=f"golden files are exact for other versions: {_DIFF}")]
