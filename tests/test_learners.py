@@ -18,9 +18,9 @@ OWN_FIELDS = {"dyna": {"agent", "model", "model_buffer", "adapt"}, "planning": {
 
 
 def test_every_row_names_a_learner_and_every_learner_has_presets():
-    assert set(learners.KINDS) == set(algorithms.LEARNERS) == set(config.LEARNER_PRESETS)
-    assert set(config.LEARNER_CHECKS) <= set(algorithms.LEARNERS)
-    assert {row.learner for row in algorithms.ALGORITHMS.values()} == set(algorithms.LEARNERS)
+    kinds = {row.learner for row in algorithms.ALGORITHMS.values()}
+    assert kinds == set(learners.KINDS) == set(config.LEARNER_PRESETS) == set(OWN_FIELDS)
+    assert set(config.LEARNER_CHECKS) <= kinds
     for kind, learner in learners.KINDS.items():
         assert all(callable(f) for f in learner if not isinstance(f, str)), kind
 

@@ -35,7 +35,7 @@ class Variant(NamedTuple):
 
 class Algorithm(NamedTuple):
     """One row of the table. model_based: trains the dynamics ensemble (MBPO's model phase);
-    learner: what acts and learns, one of ``LEARNERS``, the module of that name in ``learners``:
+    learner: what acts and learns, the module of that name in ``learners`` (``learners.KINDS``):
     ``"dyna"`` (a SAC agent on real data and, model-based, on branched model rollouts),
     ``"planning"`` (PETS' CEM through the model: no agent, no rollouts, no model pool) or
     ``"stages"`` (SLBO's stages: TRPO on virtual rollouts from start states); adaptation: the variant
@@ -94,7 +94,6 @@ ALGORITHMS = {a.name: a for a in (
     Algorithm("slbo", model_based=True, learner="stages", presets=("paper", "cpu", "smoke"),
               description="SLBO: the ensemble on the multi-step loss, TRPO on its rollouts from start states"),
 )}
-LEARNERS = ("dyna", "planning", "stages")
 NAMES = tuple(ALGORITHMS)
 
 

@@ -390,7 +390,7 @@ def _stages_presets(cfg: Config, env: str, algo: str, preset: str) -> Config:
     return _apply_dict(_apply_dict(cfg, SMOKE), SMOKE_SLBO) if preset == "smoke" else cfg
 
 
-# What each kind of learner (``algorithms.LEARNERS``) adds: its preset layers on top of the env's
+# What each kind of learner (``learners.KINDS``) adds: its preset layers on top of the env's
 # facts, and its checks of settings that involve two fields.
 LEARNER_PRESETS = {"dyna": _dyna_presets, "planning": _planning_presets, "stages": _stages_presets}
 LEARNER_CHECKS = {"planning": _validate_planning, "stages": _validate_stages}

@@ -84,9 +84,9 @@ def make_train(config: Config, env: MjxEnv, progress: Optional[Callable] = None,
 
     def init(key: jax.Array):
         key, env_key, agent_key, model_key = jax.random.split(key, 4)
-        base = RunState(env_state=env.reset(env_key), buffer=buffers.init(algorithms.replay_capacity(config),
-                                                                      transition_example(obs_dim, act_dim)),
-                        key=key, episode_return=jnp.zeros(()), env_steps=jnp.zeros((), jnp.int32))
+        buffer = buffers.init(algorithms.replay_capacity(config), transition_example(obs_dim, act_dim))
+        base = RunState(env_state=env.reset(env_key), buffer=buffer, key=key, episode_return=jnp.zeros(()),
+                        env_steps=jnp.zeros((), jnp.int32))
         return pieces.init(base, agent_key, model_key)
 
     report = _reporter(config.model_based, progress, seed_axis)
