@@ -13,7 +13,9 @@ the rollouts):
   real data where the pool is empty;
 - ``input_samplers``: per-member minibatches of standardized model inputs from the real buffer and
   from the pool, for the adaptation phase;
-- ``compounding_error``: AMPO's h-step compounding error on the last epoch's real data.
+- ``compounding_error``: AMPO's h-step compounding error on the last epoch's real data;
+
+and ``epoch_metrics``, the phase's per-epoch metrics from its chunks' statistics.
 """
 
 from __future__ import annotations
@@ -199,6 +201,24 @@ def compounding_error(mbpo: MBPOConfig, epoch_length: int, model, real: BufferSt
     err = dynamics.compounding_error(model, obs_traj, d.act[idx], h)  # [W]
     count = jnp.sum(valid)
     return jnp.where(count > 0, jnp.sum(jnp.where(valid, err, 0.0)) / jnp.maximum(count, 1), jnp.nan)
+
+
+def epoch_metrics(chunk_stats: dict, k, model_buffer: BufferState, window, rollouts: bool) -> dict:
+    """The model phase's per-epoch metrics (``rundir.MODEL_METRICS`` but the compounding error): the last
+    training's losses, the mean passes, and with rollouts k, the pool's size, the share of stored
+    samples that ended."""
+    metrics = dict(
+        model_train_loss=chunk_stats["train_loss"][-1],
+        model_val_loss=chunk_stats["val_loss"][-1],
+        model_passes=jnp.mean(chunk_stats["passes"]),
+    )
+    if rollouts:
+        stored = jnp.sum(chunk_stats["rollout_stored"])
+        metrics.update(
+            rollout_length=k.astype(jnp.float32),
+            model_buffer_size=buffers.recent_size(model_buffer, window).astype(jnp.float32),
+            rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0))
+    return metrics
 
 
 def make_model_phase(model_config: dynamics.DynamicsConfig, mbpo: MBPOConfig, epoch_length: int, env: MjxEnv,

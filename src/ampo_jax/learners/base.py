@@ -68,6 +68,12 @@ def real_rows(config: Config, epoch_index, steps_done) -> jax.Array:
     return jnp.minimum(steps, algorithms.replay_capacity(config)).astype(jnp.int32)
 
 
+class EpochIndex(NamedTuple):
+    """The schedule of a learner whose pieces need only the epoch's index."""
+
+    epoch: jax.Array
+
+
 class Pieces(NamedTuple):
     """One learner's epoch as the loop composes it (``Learner.make``). The epoch is ``chunks``
     chunks of ``epoch_length / chunks`` real steps, each:

@@ -142,7 +142,7 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
             # the compounding error of the model as the epoch's last training left it, before any
             # adaptation: the one whose rollouts SAC learned from, comparable with MBPO's
             trained_model = ts.model if adapt is None else ts.model.replace(params=trained)
-            out.update(model_metrics(stats, plan.k, ts.model_buffer, plan.window, rollouts),
+            out.update(model_phase.epoch_metrics(stats, plan.k, ts.model_buffer, plan.window, rollouts),
                        compounding_error=model.compounding_error(trained_model, ts.buffer))
         if adapt is not None:
             # the last adaptation of the epoch; adapt_steps counts the epoch's extractor steps
@@ -216,24 +216,6 @@ def adaptation_switch(adapt: Callable, ts: DynaState, active, steps, window, key
     off_ts, off_stats, _ = off(ts)
     pick = functools.partial(jax.tree.map, lambda on, off: jnp.where(active, on, off))
     return pick(on_ts, off_ts), pick(on_stats, off_stats), ok | ~active
-
-
-def model_metrics(chunk_stats: dict, k, model_buffer: buffers.BufferState, window, rollouts: bool) -> dict:
-    """The model phase's per-epoch metrics (``rundir.MODEL_METRICS`` but the compounding error): the last
-    training's losses, the mean passes, and with rollouts k, the pool's size, the share of stored
-    samples that ended."""
-    metrics = dict(
-        model_train_loss=chunk_stats["train_loss"][-1],
-        model_val_loss=chunk_stats["val_loss"][-1],
-        model_passes=jnp.mean(chunk_stats["passes"]),
-    )
-    if rollouts:
-        stored = jnp.sum(chunk_stats["rollout_stored"])
-        metrics.update(
-            rollout_length=k.astype(jnp.float32),
-            model_buffer_size=buffers.recent_size(model_buffer, window).astype(jnp.float32),
-            rollout_terminal_frac=jnp.sum(chunk_stats["rollout_terminal"]) / jnp.maximum(stored, 1.0))
-    return metrics
 
 
 # ----------------------------------------------------------------------------------------------

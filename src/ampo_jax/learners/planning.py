@@ -9,11 +9,10 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ampo_jax import dynamics, model_phase, planner, rundir
+from ampo_jax import algorithms, dynamics, model_phase, planner, rundir
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
-from ampo_jax.learners.base import Learner, Pieces, RunState, env_rate, extend, real_rows, PHASE_MODEL
-from ampo_jax.learners.dyna import model_metrics
+from ampo_jax.learners.base import EpochIndex, Learner, Pieces, RunState, env_rate, extend, real_rows, PHASE_MODEL
 from ampo_jax.rundir import BASE_COLUMNS, MODEL_METRICS, PLAN_METRICS, PLAN_REWARD_COLUMN, ROLLOUT_METRICS
 
 
@@ -37,23 +36,19 @@ class Components(NamedTuple):
     plan: Callable  # (model, obs, warm, key) -> (action, warm, metrics)
 
 
-class Schedule(NamedTuple):
-    epoch: jax.Array
-
-
 def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
     act_dim = env.spec.act_dim
     model = model_phase.make_model_phase(config.model, config.mbpo, config.loop.epoch_length, env, None)
     plan = planner.make_plan(config.planner, env, config.model.num_elites)
     fresh = lambda: planner.initial_plan(config.planner, act_dim)  # noqa: E731
-    chunks = config.loop.epoch_length // config.mbpo.model_train_freq
+    chunks = algorithms.chunks_per_epoch(config)
     chunk_len = config.loop.epoch_length // chunks
 
     def init(base: RunState, agent_key, model_key) -> PlanningState:
         return extend(base, PlanningState, model=dynamics.init(model_key, env.spec.obs_dim, act_dim, config.model),
                       plan=fresh())
 
-    def before(ts: PlanningState, sched: Schedule, c, aux):
+    def before(ts: PlanningState, sched: EpochIndex, c, aux):
         key, k_model, _ = jax.random.split(ts.key, 3)
         trained, stats, model_ok = model.train(ts.model, ts.buffer, real_rows(config, sched.epoch, c * chunk_len),
                                                k_model)
@@ -82,12 +77,12 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
         means = sums["plan"] / config.loop.epoch_length
         out = {name: means[i] for i, name in enumerate(PLAN_METRICS)}
         out[PLAN_REWARD_COLUMN] = jnp.float32(config.planner.reward == "known")
-        out.update(model_metrics(stats, None, None, None, rollouts=False),
+        out.update(model_phase.epoch_metrics(stats, None, None, None, rollouts=False),
                    compounding_error=model.compounding_error(ts.model, ts.buffer))
         return out, dict(model=sums["model_ok"], plan=sums["plan_ok"])
 
     memory = lambda n: jnp.stack([fresh()] * n)  # noqa: E731  each eval episode with its own warm start
-    return Pieces(init=init, chunks=chunks, schedule=Schedule, act=act, learn=learn, sums0=sums0,
+    return Pieces(init=init, chunks=chunks, schedule=EpochIndex, act=act, learn=learn, sums0=sums0,
                   metrics=metrics, policy=(planner.batched(plan), memory), policy_state=lambda ts: ts.model,
                   steps=Steps(env_step, plan_step), components=Components(model, plan), before=before)
 

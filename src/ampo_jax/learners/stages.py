@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from ampo_jax import dynamics, model_phase, model_training, rundir, slbo
 from ampo_jax.config import Config
 from ampo_jax.envs import MjxEnv
-from ampo_jax.learners.base import Learner, Pieces, RunState, env_rate, extend, real_rows, PHASE_MODEL
+from ampo_jax.learners.base import EpochIndex, Learner, Pieces, RunState, env_rate, extend, real_rows, PHASE_MODEL
 from ampo_jax.model_phase import finite
 from ampo_jax.rundir import BASE_COLUMNS, STAGE_MODEL_METRICS, TRPO_METRICS
 
@@ -34,10 +34,6 @@ class Components(NamedTuple):
     model: model_phase.ModelPhase
 
 
-class Schedule(NamedTuple):
-    epoch: jax.Array
-
-
 def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
     sc, tc, lc = config.slbo, config.trpo, config.loop
     model = model_phase.make_model_phase(config.model, config.mbpo, config.loop.epoch_length, env, None)
@@ -52,7 +48,7 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
         action, ou = slbo.explore_action(ts.slbo, ts.env_state.obs, k_act, sc)
         return ts.replace(key=key, slbo=ts.slbo.replace(ou=ou)), action, None
 
-    def after(ts: StageState, sched: Schedule, aux):
+    def after(ts: StageState, sched: EpochIndex, aux):
         """The stage's rounds of model steps and TRPO updates, after its real steps."""
         rows = real_rows(config, sched.epoch, lc.epoch_length)
         key, k_starts, k_prepare, k_rounds = jax.random.split(ts.key, 4)
@@ -91,7 +87,7 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
                    **{f"trpo_{name}": trpo_means[i] for i, name in enumerate(TRPO_METRICS)})
         return out, ok
 
-    return Pieces(init=init, chunks=1, schedule=Schedule, act=act, learn=lambda ts, done, carry, sched: (ts, {}),
+    return Pieces(init=init, chunks=1, schedule=EpochIndex, act=act, learn=lambda ts, done, carry, sched: (ts, {}),
                   sums0={}, metrics=metrics, policy=(slbo.act_deterministic, None),
                   policy_state=lambda ts: ts.slbo, steps=Steps(env_step), components=Components(model), after=after)
 
