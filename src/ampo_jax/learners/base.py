@@ -42,14 +42,17 @@ class RunState(struct.PyTreeNode):
 def extend(base: RunState, cls: type, **fields) -> Any:
     """A learner's state (``cls``, a subclass of ``RunState``) holding ``base``'s shared fields and
     ``fields``."""
-    shared = {f.name: getattr(base, f.name) for f in dataclasses.fields(RunState)}
-    return cls(**shared, **fields)
+    return cls(**_shared_fields(base), **fields)
 
 
 def shared_part(ts: RunState) -> RunState:
     """The ``RunState`` fields of a learner's state: what the exploration program takes, the same
     type for every learner, so that one compile serves every algorithm of a sweep."""
-    return RunState(**{f.name: getattr(ts, f.name) for f in dataclasses.fields(RunState)})
+    return RunState(**_shared_fields(ts))
+
+
+def _shared_fields(ts: RunState) -> dict:
+    return {f.name: getattr(ts, f.name) for f in dataclasses.fields(RunState)}
 
 
 def transition_example(obs_dim: int, act_dim: int) -> Transition:
