@@ -157,6 +157,37 @@ def test_elites_are_the_members_with_lowest_holdout_mse(pendulum_run):
     np.testing.assert_allclose(m["elite_holdout_mse"], np.sort(m["holdout_mse"])[:5].mean(), rtol=1e-6)
 
 
+def test_train_and_holdout_mse_equal_a_numpy_mean_over_the_split_rows(pendulum_run):
+    """train_mse is each member's mean-prediction MSE over the training set (the rows of the split
+    that are not holdout: order[n_hold:size], each once, not the bootstraps), holdout_mse over the
+    holdout; both recomputed here in numpy from the state's own predictions."""
+    _, data, state, m = pendulum_run
+    d = mt.prepare(data, jnp.int32(N), mt.training_keys(jax.random.PRNGKey(1))[0], CFG)
+    order, n_hold = np.asarray(d.order), int(d.n_hold)
+    assert sorted(order.tolist()) == list(range(N)) and n_hold == int(m["n_holdout"])
+    mean, _ = dyn.predict_all(state, data.obs, data.act)  # [E, N, D] targets' means
+    y = np.asarray(dyn.model_targets(data.obs, data.reward, data.next_obs), np.float64)
+    err = ((np.asarray(mean, np.float64) - y) ** 2).mean(-1)  # [E, N]
+    np.testing.assert_allclose(m["train_mse"], err[:, order[n_hold:]].mean(1), rtol=1e-4)
+    np.testing.assert_allclose(m["holdout_mse"], err[:, order[:n_hold]].mean(1), rtol=1e-4)
+    np.testing.assert_allclose(m["elite_train_mse"], np.asarray(m["train_mse"])[m["elites"]].mean(), rtol=1e-6)
+    assert np.all(np.asarray(m["train_mse"]) < 1e-3)  # the fit of the first test, on its own rows
+
+
+def test_rows_mse_over_a_window_of_an_index_array_matches_numpy():
+    """rows_mse(x, y, rows, start, n) reads rows[start:start + n], in blocks whose last one is partial."""
+    state = dyn.init(jax.random.PRNGKey(3), OBS, ACT, CFG)
+    x = jax.random.normal(jax.random.PRNGKey(4), (1203, OBS + ACT))
+    y = jax.random.normal(jax.random.PRNGKey(5), (1203, OBS + 1))
+    rows = jax.random.permutation(jax.random.PRNGKey(6), 1203)
+    mean, _ = dyn.apply(state.params, x)
+    err = ((np.asarray(mean, np.float64) - np.asarray(y)[None]) ** 2).mean(-1)
+    for start, n in [(0, 1203), (17, 1100), (700, 503), (1202, 1), (5, 0)]:
+        got = dyn.rows_mse(state.params, x, y, rows, jnp.int32(start), jnp.int32(n))
+        want = err[:, np.asarray(rows)[start:start + n]].mean(1) if n else np.zeros(err.shape[0])
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+
+
 def test_warm_start_continues_from_trained_params_and_refits_normalizer(pendulum_run):
     _, data, state, m1 = pendulum_run
     _, m2 = run(state, data, N, 2)

@@ -15,12 +15,13 @@ from ampo_jax import rundir
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "golden")
 
-# metrics.csv's columns as run.metric_columns(cfg) gave them before rundir existed (commit a710f47)
+# metrics.csv's columns as run.metric_columns(cfg) gave them before rundir existed (commit a710f47), and
+# model_train_mse (the elites' one-step MSE on the training set) since 2026-12-24
 BASE = ("seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
         "train_episodes", "sac_q_loss", "sac_actor_loss", "sac_alpha_loss", "sac_alpha", "sac_entropy",
         "sac_q_mean")
-MODEL = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length", "model_buffer_size",
-         "rollout_terminal_frac", "compounding_error")
+MODEL = ("model_train_loss", "model_val_loss", "model_train_mse", "model_passes", "rollout_length",
+         "model_buffer_size", "rollout_terminal_frac", "compounding_error")
 ADAPT = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
 
 

@@ -21,7 +21,7 @@ Components follow the optax style: pure functions of pytrees (``init``, ``step``
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -341,6 +341,23 @@ def elite_params(state: ModelState) -> ModelParams:
 _HOLDOUT_BLOCK = 500  # holdout rows evaluated per block
 
 
+def _blocked_mse(params: ModelParams, n, B: int, rows_of: Callable) -> jax.Array:
+    """Per-member MSE of the mean prediction over n rows and all target dims, [E]: the rows go
+    through in blocks of B (``rows_of(i)`` -> (x [B, in], y [B, D]) of block i), looping over
+    ceil(n / B) of them (a traced count), so few rows cost little whatever the arrays' size."""
+    E = params.decoder["w"].shape[0]
+
+    def block(i, total):
+        xb, yb = rows_of(i)
+        mean, _ = apply(params, xb)
+        per_row = jnp.mean(jnp.square(mean - yb), axis=-1)  # [E, B]
+        valid = i * B + jnp.arange(B) < n
+        return total + jnp.sum(jnp.where(valid, per_row, 0.0), axis=-1)
+
+    total = jax.lax.fori_loop(0, (n + B - 1) // B, block, jnp.zeros((E,), params.decoder["w"].dtype))
+    return total / jnp.maximum(n, 1)
+
+
 def holdout_mse(params: ModelParams, xh: jax.Array, yh: jax.Array, n_hold) -> jax.Array:
     """Per-member MSE of the mean prediction over the first ``n_hold`` holdout rows and all target
     dims: [E]. The rows go through in blocks, looping over ceil(n_hold / block) of them (a traced
@@ -349,18 +366,21 @@ def holdout_mse(params: ModelParams, xh: jax.Array, yh: jax.Array, n_hold) -> ja
     B = min(_HOLDOUT_BLOCK, H)
     pad = -H % B
     xh, yh = jnp.pad(xh, ((0, pad), (0, 0))), jnp.pad(yh, ((0, pad), (0, 0)))
-    E = params.decoder["w"].shape[0]
+    return _blocked_mse(params, n_hold, B, lambda i: (jax.lax.dynamic_slice_in_dim(xh, i * B, B),
+                                                      jax.lax.dynamic_slice_in_dim(yh, i * B, B)))
 
-    def block(i, total):
-        xb = jax.lax.dynamic_slice_in_dim(xh, i * B, B)
-        yb = jax.lax.dynamic_slice_in_dim(yh, i * B, B)
-        mean, _ = apply(params, xb)
-        per_row = jnp.mean(jnp.square(mean - yb), axis=-1)  # [E, B]
-        valid = i * B + jnp.arange(B) < n_hold
-        return total + jnp.sum(jnp.where(valid, per_row, 0.0), axis=-1)
 
-    total = jax.lax.fori_loop(0, (n_hold + B - 1) // B, block, jnp.zeros((E,), xh.dtype))
-    return total / jnp.maximum(n_hold, 1)
+def rows_mse(params: ModelParams, x: jax.Array, y: jax.Array, rows: jax.Array, start, n) -> jax.Array:
+    """``holdout_mse`` over the rows ``rows[start:start + n]`` of x [N, in], y [N, D] (``rows`` an
+    index array, ``start`` and ``n`` traced or not): [E], in blocks, at a cost that follows n."""
+    B = min(_HOLDOUT_BLOCK, rows.shape[0])
+    rows = jnp.pad(rows, (0, B))  # a last block that starts near the end stays inside the array
+
+    def rows_of(i):
+        idx = jax.lax.dynamic_slice_in_dim(rows, start + i * B, B)
+        return x[idx], y[idx]
+
+    return _blocked_mse(params, n, B, rows_of)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -96,10 +96,11 @@ def _fit(model_config, model: dynamics.ModelState, data, rows, key):
 
 def train(model_config: dynamics.DynamicsConfig, model: dynamics.ModelState, real: BufferState, rows, key):
     """Model training on the real buffer's first ``rows`` transitions until early stopping (warm
-    start). -> (model, stats {train_loss (elites' mean NLL), val_loss, passes}, ok)."""
+    start). -> (model, stats {train_loss (elites' mean NLL), val_loss and train_mse (their holdout and
+    training MSE), passes}, ok)."""
     model, m = _fit(model_config, model, real.data, rows, key)
     stats = dict(train_loss=jnp.mean(m["train_nll"][m["elites"]]), val_loss=m["elite_holdout_mse"],
-                 passes=m["passes"].astype(jnp.float32))
+                 train_mse=m["elite_train_mse"], passes=m["passes"].astype(jnp.float32))
     return model, stats, finite((stats["train_loss"], stats["val_loss"], model.params))
 
 
@@ -210,6 +211,7 @@ def epoch_metrics(chunk_stats: dict, k, model_buffer: BufferState, window, rollo
     metrics = dict(
         model_train_loss=chunk_stats["train_loss"][-1],
         model_val_loss=chunk_stats["val_loss"][-1],
+        model_train_mse=chunk_stats["train_mse"][-1],
         model_passes=jnp.mean(chunk_stats["passes"]),
     )
     if rollouts:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from ampo_jax import nets
 from ampo_jax.dynamics import (DynamicsConfig, ModelParams, ModelState, Normalizer, continues, data_field,
                                holdout_mse, member_select, model_inputs, model_loss, model_targets,
-                               multistep_training_loss, normalize, optimizer)
+                               multistep_training_loss, normalize, optimizer, rows_mse)
 
 
 def bootstrap_indices(key: jax.Array, num_members: int, capacity: int, n_train) -> jax.Array:
@@ -99,8 +99,9 @@ class TrainingData(NamedTuple):
     """One training's data, prepared once (``prepare``): standardized inputs ``x [N, in]`` and targets
     ``y [N, D]`` of every buffer row (rows >= size zeroed), each member's bootstrap rows
     ``train_rows [E, N]`` (the first ``n_train`` are its sample), the holdout ``xh [H, in]``,
-    ``yh [H, D]`` (the first ``n_hold`` rows are used), the refit normalizer and the counts; with a
-    multi-step loss also what its windows need."""
+    ``yh [H, D]`` (the first ``n_hold`` rows are used), the refit normalizer, the counts and the
+    split's ``order [N]`` (the holdout is rows order[:n_hold], the training set the next n_train);
+    with a multi-step loss also what its windows need."""
 
     x: jax.Array
     y: jax.Array
@@ -110,6 +111,7 @@ class TrainingData(NamedTuple):
     normalizer: Normalizer
     n_train: jax.Array
     n_hold: jax.Array
+    order: jax.Array
     # The multi-step loss's (``DynamicsConfig.multistep``; None otherwise): the raw inputs
     # x_raw [N, in] (rows >= size zeroed), cont [N] (``continues``), the floored target std [D]
     # over the training rows, and size.
@@ -157,7 +159,7 @@ def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
         extra = dict(x_raw=x_raw, cont=continues(data, size), size=size,
                      target_std=masked_moments(y_all, w, n_train, config.target_std_floor)[1])
     return TrainingData(x=x_all, y=y_all, train_rows=train_rows, xh=x_all[hold_rows], yh=y_all[hold_rows],
-                        normalizer=normalizer, n_train=n_train, n_hold=n_hold, **extra)
+                        normalizer=normalizer, n_train=n_train, n_hold=n_hold, order=perm, **extra)
 
 
 def masked_moments(v: jax.Array, w: jax.Array, n, floor: float) -> tuple[jax.Array, jax.Array]:
@@ -256,10 +258,10 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
        worse); the shared log-variance bounds and the Adam state keep their final values, as in the
        reference code. Elites = the ``num_elites`` members with the lowest holdout MSE after restore.
     Returns (state, metrics) with metrics: passes, grad_steps, stopped_early, n_train, n_holdout,
-    train_nll [E] (mean over the last pass), holdout_mse [E], elites [K], elite_holdout_mse
-    (mean over elites), multistep_loss (the last pass's mean multi-step loss, averaged over members;
-    NaN when ``config.loss`` is "nll") and holdout_mse_history [history_length, E] if configured
-    (NaN after the end). With a multi-step loss (``config.loss``) each minibatch step also unrolls
+    train_nll [E] (mean over the last pass), multistep_loss (the last pass's mean multi-step loss, averaged over members;
+    NaN when ``config.loss`` is "nll"), the one-step errors of ``mse_metrics`` (holdout and training
+    MSE per member and over the elites, the elites) and holdout_mse_history [history_length, E] if
+    configured (NaN after the end). With a multi-step loss (``config.loss``) each minibatch step also unrolls
     H-step windows from its rows (``multistep_training_loss``); early stopping stays on the one-step
     holdout MSE.
     """
@@ -315,8 +317,8 @@ def train_steps(state: ModelState, data, size, n_steps, key: jax.Array, config: 
     int. No weights are restored; the elites are the ``num_elites`` members of lowest holdout MSE at
     the end (``trained_state``). Returns (state, metrics) with metrics: passes (begun), grad_steps,
     stopped_early (False), n_train, n_holdout, train_nll [E] and multistep_loss (means over the last
-    pass's steps; multistep_loss averaged over members, NaN for loss "nll"), holdout_mse [E],
-    elites [K], elite_holdout_mse: the keys of ``train``'s metrics.
+    pass's steps; multistep_loss averaged over members, NaN for loss "nll") and ``mse_metrics``:
+    the keys of ``train``'s metrics.
     """
     _check_state(state, config)
     prepare_keys, k_loop = training_keys(key)
@@ -342,12 +344,9 @@ def steps_on(state: ModelState, d: TrainingData, n_steps, key: jax.Array, config
         key=key, params=state.params, opt_state=state.opt_state, done=zero, passes=zero,
         train_nll=jnp.full((E,), jnp.nan), train_multistep=jnp.full((E,), jnp.nan)))
     new_state, mse = trained_state(c["params"], c["opt_state"], d, config)
-    elites = new_state.elites
-    metrics = dict(
-        passes=c["passes"], grad_steps=c["done"], stopped_early=jnp.asarray(False), n_train=d.n_train,
-        n_holdout=d.n_hold, train_nll=c["train_nll"], holdout_mse=mse, elites=elites,
-        elite_holdout_mse=jnp.mean(mse[elites]), multistep_loss=jnp.mean(c["train_multistep"]),
-    )
+    metrics = dict(passes=c["passes"], grad_steps=c["done"], stopped_early=jnp.asarray(False),
+                   n_train=d.n_train, n_holdout=d.n_hold, train_nll=c["train_nll"],
+                   multistep_loss=jnp.mean(c["train_multistep"]), **mse_metrics(new_state, mse, d))
     return new_state, metrics
 
 
@@ -356,16 +355,23 @@ def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
     keeps its warm-start weights; the shared log-variance bounds in best_params are the last pass's),
     the elites, the metrics."""
     new_state, mse = trained_state(c["best_params"], c["opt_state"], d, config)
-    elites = new_state.elites
-    metrics = dict(
-        passes=c["passes"], grad_steps=c["passes"] * num_minibatches(d, config),
-        stopped_early=c["since"] > config.patience, n_train=d.n_train, n_holdout=d.n_hold,
-        train_nll=c["train_nll"], holdout_mse=mse, elites=elites,
-        elite_holdout_mse=jnp.mean(mse[elites]), multistep_loss=jnp.mean(c["train_multistep"]),
-    )
+    metrics = dict(passes=c["passes"], grad_steps=c["passes"] * num_minibatches(d, config),
+                   stopped_early=c["since"] > config.patience, n_train=d.n_train, n_holdout=d.n_hold,
+                   train_nll=c["train_nll"], multistep_loss=jnp.mean(c["train_multistep"]),
+                   **mse_metrics(new_state, mse, d))
     if config.history_length > 0:
         metrics["holdout_mse_history"] = c["history"]
     return new_state, metrics
+
+
+def mse_metrics(state: ModelState, mse: jax.Array, d: TrainingData) -> dict:
+    """A training's one-step errors of the state it ends in: holdout_mse [E] (``mse``), elites [K],
+    elite_holdout_mse, train_mse [E] (``rows_mse`` over the training set, not the bootstraps) and
+    elite_train_mse (both means over the elites)."""
+    train_mse = rows_mse(state.params, d.x, d.y, d.order, d.n_hold, d.n_train)
+    elites = state.elites
+    return dict(holdout_mse=mse, elites=elites, elite_holdout_mse=jnp.mean(mse[elites]), train_mse=train_mse,
+                elite_train_mse=jnp.mean(train_mse[elites]))
 
 
 def trained_state(params: ModelParams, opt_state, d: TrainingData, config: DynamicsConfig):

@@ -62,7 +62,7 @@ TMP_SUFFIX = ".tmp"
 # ----------------------------------------------------------------------------------------------
 
 SAC_METRICS = ("q_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_passes", "rollout_length",
+MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_train_mse", "model_passes", "rollout_length",
                  "model_buffer_size", "rollout_terminal_frac", "compounding_error")
 ADAPT_METRICS = ("wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss")
 PHASES = ("env", "model", "rollout", "adapt", "sac", "plan", "trpo", "eval")  # the NaN guard names the phase that went bad
@@ -74,7 +74,7 @@ PLAN_REWARD_COLUMN = "plan_known_reward"
 # gain, the policy's entropy, the accepted share of the full step, the value loss, the virtual
 # episodes' return
 TRPO_METRICS = ("kl", "surrogate_gain", "entropy", "step_fraction", "value_loss", "virtual_return")
-STAGE_MODEL_METRICS = ("model_train_loss", "model_val_loss", "compounding_error")  # of MODEL_METRICS (slbo)
+STAGE_MODEL_METRICS = ("model_train_loss", "model_val_loss", "model_train_mse", "compounding_error")  # of MODEL_METRICS (slbo)
 ROLLOUT_METRICS = ("rollout_length", "model_buffer_size", "rollout_terminal_frac")  # of MODEL_METRICS
 BASE_COLUMNS = ("seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std", "train_return",
                 "train_episodes")

@@ -73,7 +73,8 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
             round_, (ts.model, ts.slbo), jax.random.split(k_rounds, sc.iterations))
         train_loss = (model_stats["multistep_loss"][-1] if config.model.multistep
                       else jnp.mean(model_stats["train_nll"][-1][model_state.elites]))
-        out = dict(train_loss=train_loss, val_loss=model_stats["elite_holdout_mse"][-1], trpo=stats.mean(axis=0),
+        out = dict(train_loss=train_loss, val_loss=model_stats["elite_holdout_mse"][-1],
+                   train_mse=model_stats["elite_train_mse"][-1], trpo=stats.mean(axis=0),
                    rollout_ok=jnp.all(rollout_ok))
         return ts.replace(key=key, model=model_state, slbo=state), aux, out, {}
 
@@ -82,7 +83,7 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
         trpo_means = last["trpo"]
         ok = dict(model=finite((ts.model.params, last["val_loss"])), rollout=last["rollout_ok"],
                   trpo=finite((ts.slbo.trpo, trpo_means)))
-        out = dict(model_train_loss=last["train_loss"], model_val_loss=last["val_loss"],
+        out = dict(model_train_loss=last["train_loss"], model_val_loss=last["val_loss"], model_train_mse=last["train_mse"],
                    compounding_error=model.compounding_error(ts.model, ts.buffer),
                    **{f"trpo_{name}": trpo_means[i] for i, name in enumerate(TRPO_METRICS)})
         return out, ok
