@@ -9,19 +9,20 @@ import struct
 import numpy as np
 import pytest
 
-from ampo_jax import cli, plot, rundir
+from ampo_jax import cli, plot, rundir, tables
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 BASE_COLUMNS = ["seed", "epoch", "env_steps", "env_steps_total", "eval_return", "eval_return_std",
                 "train_return", "train_episodes", "sac_q_loss", "sac_actor_loss", "sac_alpha_loss",
                 "sac_alpha", "sac_entropy", "sac_q_mean"]
-MODEL_COLUMNS = ["model_train_loss", "model_val_loss", "model_passes", "rollout_length",
+MODEL_COLUMNS = ["model_train_loss", "model_val_loss", "model_train_mse", "model_passes", "rollout_length",
                  "model_buffer_size", "rollout_terminal_frac", "compounding_error"]
 ADAPT_COLUMNS = ["wasserstein", "mmd", "adapt_steps", "critic_loss", "extractor_loss"]
 RETURN_SCALE = {"ampo": 300.0, "mbpo": 200.0, "sac": 100.0}
 ADAPT_STOP_EPOCH = 1
 ALL_FIGURES = ["learning_curves.png", "model_losses.png", "compounding_error.png", "wasserstein.png",
                "time_ratio.png"]
+TABLES = ["mechanism.csv", "mechanism.md"]
 
 
 def value(algo, column, seed, epoch):
@@ -32,6 +33,8 @@ def value(algo, column, seed, epoch):
         return -1.0 - 0.1 * epoch - 0.01 * seed  # an NLL: negative
     if column == "model_val_loss":
         return 1.0 / (epoch + 1) + 0.01 * seed
+    if column == "model_train_mse":
+        return 0.5 / (epoch + 1) + 0.01 * seed
     if column == "compounding_error":
         return None if (seed, epoch) == (0, 2) else 0.5 / (epoch + 1) + 0.1 * seed
     if column == "wasserstein":
@@ -110,22 +113,22 @@ def test_mbpo_run_without_critic_writes_model_figures_but_no_wasserstein(tmp_pat
     run_dir = write_run(tmp_path / "mbpo", "hopper", "mbpo", epoch_times=[3, 2, 2])
     written = plot.plot([run_dir], str(tmp_path / "figs"), log=lambda _: None)
     assert [os.path.basename(p) for p in written] == ["learning_curves.png", "model_losses.png",
-                                                      "compounding_error.png"]
+                                                      "compounding_error.png"] + TABLES
     width, height = png_size(written[1])
-    assert height == round(2 * plot.PANEL_SIZE[1] * plot.DPI)  # train NLL and holdout MSE blocks
+    assert height == round(3 * plot.PANEL_SIZE[1] * plot.DPI)  # training MSE, holdout MSE and NLL blocks
 
 
 def test_sweep_folder_writes_all_five_figures_and_skips_unstarted_cells(tmp_path):
     sweep = write_sweep(tmp_path / "sweep")
     lines = []
     written = plot.plot([sweep], str(tmp_path / "figs"), log=lines.append)
-    assert written == [str(tmp_path / "figs" / name) for name in ALL_FIGURES]
-    for path in written:
+    assert written == [str(tmp_path / "figs" / name) for name in ALL_FIGURES + TABLES]
+    for path in written[:len(ALL_FIGURES)]:
         width, _ = png_size(path)
         assert width == round(2 * plot.PANEL_SIZE[0] * plot.DPI)  # two env panels side by side
     assert f"skipped {os.path.join(sweep, 'hopper-ampo-sw')}: no metrics.csv yet" in lines
     assert f"skipped {os.path.join(sweep, 'notes')}: no config.json" in lines
-    assert sum(line.startswith("wrote ") for line in lines) == 5
+    assert sum(line.startswith("wrote ") for line in lines) == 7
 
 
 def test_runs_group_by_env_in_paper_order_and_by_sweep_label():
@@ -233,10 +236,55 @@ def test_plot_cli_ci_bootstrap_writes_the_figures_and_a_bad_band_is_refused(tmp_
     run_dir = write_run(tmp_path / "mbpo", "hopper", "mbpo")
     assert cli.main(["plot", run_dir, "--out", str(tmp_path / "figs"), "--ci", "bootstrap"]) == 0
     assert sorted(os.listdir(tmp_path / "figs")) == ["compounding_error.png", "learning_curves.png",
-                                                     "model_losses.png"]
+                                                     "mechanism.csv", "mechanism.md", "model_losses.png"]
     with pytest.raises(SystemExit) as err:
         cli.main(["plot", run_dir, "--out", str(tmp_path / "other"), "--ci", "sem"])
     assert err.value.code == 2 and "invalid choice: 'sem'" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "other")
     with pytest.raises(plot.PlotError, match="--ci sem: not a band; valid: std, bootstrap"):
         plot.plot([run_dir], str(tmp_path / "other"), ci="sem")
+
+
+def test_mechanism_table_has_each_labels_iqm_interval_and_probability_of_beating_mbpo(tmp_path):
+    """mechanism.csv: per env, metric, step and model-based label the IQM over the pooled seeds, its
+    bootstrap interval and P(a run of the label is better than one of mbpo), lower being better for
+    the errors, higher for the return, no P for mbpo itself or for the pass count; SAC has no row."""
+    sweep = write_sweep(tmp_path / "sweep")
+    plot.plot([sweep], str(tmp_path / "figs"), log=lambda _: None)
+    with open(tmp_path / "figs" / "mechanism.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["label"] for r in rows} == {"ampo", "mbpo", "ampo h=5"} and {r["env"] for r in rows} == {"hopper", "walker2d"}
+    at = {(r["env"], r["metric"], int(r["env_steps"]), r["label"]): r for r in rows}
+    # ampo's and mbpo's synthetic MSEs are equal (same formula): P = 1/2; returns differ by scale
+    for e in range(5):
+        train = at["hopper", "model_train_mse", 100 * (e + 1), "ampo"]
+        v = [value("ampo", "model_train_mse", s, e) for s in (0, 1, 2)]
+        assert int(train["seeds"]) == 3 and float(train["iqm"]) == pytest.approx(np.mean(v))  # 3 seeds: no trim
+        assert min(v) <= float(train["ci_low"]) <= float(train["iqm"]) <= float(train["ci_high"]) <= max(v)
+        assert float(train["p_better"]) == pytest.approx(0.5)
+        ret = at["hopper", "eval_return", 100 * (e + 1), "ampo"]
+        ampo_r = [value("ampo", "eval_return", s, e) for s in (0, 1, 2)]
+        mbpo_r = [value("mbpo", "eval_return", s, e) for s in (0, 1, 2)]
+        want = np.mean([[a > m for m in mbpo_r] for a in ampo_r])
+        assert float(ret["p_better"]) == pytest.approx(want) and want == 1.0
+        assert at["hopper", "eval_return", 100 * (e + 1), "mbpo"]["p_better"] == ""
+        assert at["hopper", "model_passes", 100 * (e + 1), "ampo"]["p_better"] == ""
+    # W1: ampo's falls below mbpo's constant 3.0 + 0.1 seed; only the epochs it adapted have a row
+    w1 = [r for r in rows if r["env"] == "hopper" and r["metric"] == "wasserstein" and r["label"] == "ampo"]
+    assert [int(r["env_steps"]) for r in w1] == [100, 200] and all(float(r["p_better"]) == 1.0 for r in w1)
+    md = (tmp_path / "figs" / "mechanism.md").read_text()
+    assert "## hopper" in md and "| P(ampo better than mbpo) | 0.50 [" in md
+    assert f"| ampo | {float(at['hopper', 'model_train_mse', 100, 'ampo']['iqm']):.3g} [" in md
+
+
+def test_table_of_p_better_matches_brute_force_over_pairs_with_ties():
+    """tables.mechanism_rows' P(better) for a lower-is-better metric: the share of (label, mbpo) run
+    pairs where the label's value is below mbpo's, ties counting one half."""
+    a, b = [1.0, 2.0, 3.0, 3.0], [2.0, 3.0, 4.0]
+    values = {"hopper": {"ampo": {"compounding_error": {1000.0: np.array(a)}},
+                         "mbpo": {"compounding_error": {1000.0: np.array(b)}}}}
+    rows = {r["label"]: r for r in tables.mechanism_rows(values)}
+    want = np.mean([[1.0 if x < y else 0.5 if x == y else 0.0 for y in b] for x in a])
+    assert rows["ampo"]["p_better"] == pytest.approx(want) and rows["mbpo"]["p_better"] is None
+    assert rows["ampo"]["p_low"] <= want <= rows["ampo"]["p_high"]
+    assert rows["ampo"]["iqm"] == pytest.approx(2.5)  # 4 values: the middle two

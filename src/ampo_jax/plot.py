@@ -6,10 +6,12 @@ and, within an env, by label (``config["sweep"]["label"]``, else the algorithm):
 the seeds of all runs sharing env and label pooled. The figures, each written only if it has data:
 
   learning_curves.png    eval return vs real env steps, SAC's final value also as a dashed line
-  model_losses.png       model train loss (NLL) and holdout MSE vs env steps, model-based runs
+  model_losses.png       the model's training and holdout MSE and its train loss (NLL) vs env steps
   compounding_error.png  h-step compounding error of the model vs env steps
   wasserstein.png        W1 estimate between real and simulated features vs env steps
   time_ratio.png         mean epoch time of each label over MBPO's, per env
+  mechanism.csv, .md     the model metrics per env step: IQM, 95% intervals, P(better than MBPO)
+                         (``tables``; model-based runs)
 
 Each line is the mean over the pooled seeds with a band of +- one std (``ci="std"``, the default), or,
 with ``ci="bootstrap"`` (``ampo plot --ci bootstrap``), the interquartile mean with its 95% percentile
@@ -31,7 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
 
-from ampo_jax import algorithms, rundir, stats  # noqa: E402
+from ampo_jax import algorithms, rundir, stats, tables  # noqa: E402
 
 ENV_ORDER = ("inverted_pendulum", "swimmer", "hopper", "walker2d", "ant", "halfcheetah", "humanoid")
 MAIN_COLORS = {"ampo": "tab:red", "mbpo": "tab:blue", "sac": "tab:green"}
@@ -192,6 +194,14 @@ def band(runs: Iterable[Run], column: str, ci: str = "std") -> tuple[np.ndarray,
     return x, np.array([float(stats.iqm(v)) for v in at]), intervals[:, 0], intervals[:, 1]
 
 
+def table_values(groups, columns: list[str]) -> dict:
+    """env -> label -> column -> {env steps: the finite values of the label's pooled seeds there}
+    (``pooled``), the labels of model-based runs only: what ``tables`` makes its tables of."""
+    return {env: {label: {c: dict(zip(*pooled(rs, c))) for c in columns}
+                  for label, rs in labels.items() if all(r.model_based for r in rs)}
+            for env, labels in groups.items()}
+
+
 def final_value(runs: Iterable[Run], column: str = "eval_return") -> float:
     """Mean over the pooled seeds of each seed's value at its last epoch with a finite one."""
     last = []
@@ -316,10 +326,11 @@ def learning_curves_figure(groups, colors, ci: str = "std"):
 
 
 def model_losses_figure(groups, colors, ci: str = "std"):
-    """Model train loss (Gaussian NLL of the elites) and holdout MSE vs env steps, one block each
-    (different quantities: the NLL can be negative)."""
-    return line_figure(groups, colors, [("model_train_loss", "model train loss (NLL)"),
-                                        ("model_val_loss", "model holdout MSE")], ci=ci)
+    """The paper's Fig. 3a: the elites' one-step MSE on the training set and on the holdout vs env
+    steps, then their training loss (the Gaussian NLL, which can be negative), one block each."""
+    return line_figure(groups, colors, [("model_train_mse", "model training MSE"),
+                                        ("model_val_loss", "model holdout MSE"),
+                                        ("model_train_loss", "model train loss (NLL)")], ci=ci)
 
 
 def compounding_error_figure(groups, colors, ci: str = "std"):
@@ -393,4 +404,7 @@ def plot(paths: list[str], out_dir: str, log: Callable[[str], None] = print, ci:
     for name, fig in figures:
         written.append(save(fig, os.path.join(out_dir, name)))
         log(f"wrote {written[-1]}")
+    for path in tables.write(table_values(groups, [c for c, _, _ in tables.MECHANISM]), out_dir) or []:
+        written.append(path)
+        log(f"wrote {path}")
     return written
