@@ -18,9 +18,9 @@ README_MAX_LINES = 220
 SKIP_DIRS = {".git", ".venv", "runs", "__pycache__", ".pytest_cache"}
 # Notes that were never part of the repository; built from parts so this file does not cite them.
 OUTSIDE_NOTES = tuple(name + ".md" for name in ("DESIGN", "PAPER_SETTINGS", "BASELINES", "STYLE"))
-# Bare names of files the tools write into an output folder (`ampo bench`, `ampo sweep`,
+# Bare names of files the tools write into an output folder (`ampo bench`, `ampo sweep`, `ampo plot`,
 # experiments/env_speed.py, experiments/env_fidelity.py); a mention of one is not a reference to a repository file.
-OUTPUT_FILES = {"bench.md", "ab.md", "summary.md", "env_speed.md", "env_fidelity.md"}
+OUTPUT_FILES = {"bench.md", "ab.md", "summary.md", "env_speed.md", "env_fidelity.md", "mechanism.md"}
 
 # docs/x.md, experiments/x.py, tests/x.py, src/x/y.py: relative to the repository root. Not when
 # part of a longer path (runs/x/docs/..., /tmp/src/..., ../docs/...).

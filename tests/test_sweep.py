@@ -78,7 +78,7 @@ preset = "smoke"
 
 def test_every_experiment_file_loads_at_both_sizes():
     files = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "experiments", "*.toml")))
-    assert len(files) == 12
+    assert len(files) == 13
     for path in files:
         for size in sweep.cells.SIZES:
             _, cells = sweep.load(path, size)
