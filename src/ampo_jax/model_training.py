@@ -258,12 +258,12 @@ def train(state: ModelState, data, size, key: jax.Array, config: DynamicsConfig)
        worse); the shared log-variance bounds and the Adam state keep their final values, as in the
        reference code. Elites = the ``num_elites`` members with the lowest holdout MSE after restore.
     Returns (state, metrics) with metrics: passes, grad_steps, stopped_early, n_train, n_holdout,
-    train_nll [E] (mean over the last pass), multistep_loss (the last pass's mean multi-step loss, averaged over members;
-    NaN when ``config.loss`` is "nll"), the one-step errors of ``mse_metrics`` (holdout and training
-    MSE per member and over the elites, the elites) and holdout_mse_history [history_length, E] if
-    configured (NaN after the end). With a multi-step loss (``config.loss``) each minibatch step also unrolls
-    H-step windows from its rows (``multistep_training_loss``); early stopping stays on the one-step
-    holdout MSE.
+    train_nll [E] (mean over the last pass), multistep_loss (the last pass's mean multi-step loss,
+    averaged over members; NaN when ``config.loss`` is "nll"), the one-step errors of ``mse_metrics``
+    (holdout and training MSE per member and over the elites, the elites) and holdout_mse_history
+    [history_length, E] if configured (NaN after the end). With a multi-step loss (``config.loss``)
+    each minibatch step also unrolls H-step windows from its rows (``multistep_training_loss``);
+    early stopping stays on the one-step holdout MSE.
     """
     E = config.ensemble_size
     _check_state(state, config)

@@ -83,8 +83,8 @@ def make(config: Config, env: MjxEnv, env_step: Callable) -> Pieces:
         trpo_means = last["trpo"]
         ok = dict(model=finite((ts.model.params, last["val_loss"])), rollout=last["rollout_ok"],
                   trpo=finite((ts.slbo.trpo, trpo_means)))
-        out = dict(model_train_loss=last["train_loss"], model_val_loss=last["val_loss"], model_train_mse=last["train_mse"],
-                   compounding_error=model.compounding_error(ts.model, ts.buffer),
+        out = dict(model_train_loss=last["train_loss"], model_val_loss=last["val_loss"],
+                   model_train_mse=last["train_mse"], compounding_error=model.compounding_error(ts.model, ts.buffer),
                    **{f"trpo_{name}": trpo_means[i] for i, name in enumerate(TRPO_METRICS)})
         return out, ok
 
