@@ -17,7 +17,6 @@ import math
 import os
 from typing import Optional
 
-import numpy as np
 
 from ampo_jax import rundir, stats
 
