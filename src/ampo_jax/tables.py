@@ -17,7 +17,6 @@ import math
 import os
 from typing import Optional
 
-
 from ampo_jax import rundir, stats
 
 REFERENCE = "mbpo"  # the label every other label is compared with
