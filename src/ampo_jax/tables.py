@@ -56,7 +56,7 @@ def mechanism_rows(values: dict) -> list[dict]:
     return rows
 
 
-def _number(v: float) -> str:
+def _number(v: Optional[float]) -> str:
     return "nan" if v is None or not math.isfinite(v) else f"{v:.3g}"
 
 
