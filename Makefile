@@ -31,7 +31,7 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
-# The main job: a smoke sweep of AMPO vs MBPO on inverted_pendulum, 3 seeds per cell (the two cells
+# The main job: a smoke sweep of AMPO vs MBPO on inverted_pendulum, 4 seeds per cell (the two cells
 # at once, one process each, each pinned to its share of the cores), then its
 # figures (README, "The two commands"). Finished cells are skipped, so a second call only redraws.
 run: $(STAMP)
