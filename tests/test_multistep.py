@@ -241,23 +241,31 @@ def test_train_steps_takes_exactly_n_adam_steps_across_passes_without_recompilin
 
 
 # The trained state's sha256, recorded with the code before the multi-step option (commit db6a27c)
-# with the golden files' versions on an "AMD EPYC" CPU. Rounding differs between CPUs (see
-# tests/golden/record.py), so it is compared only there; elsewhere, record at db6a27c and compare.
-NLL_FINGERPRINT = "6a54d83114c542edee984c006945237602fc8f3c9ca23062ae94a0b8e551ff15"
-FINGERPRINT_CPU = "AMD EPYC"
+# with the golden files' versions, per CPU kind: the "model name" of /proc/cpuinfo and whether it has
+# AVX-512 (XLA's vector code, so the rounding, differs with it). Rounding differs between CPUs (see
+# tests/golden/record.py), so it is compared only on these; elsewhere, record at db6a27c and compare.
+NLL_FINGERPRINTS = {
+    ("AMD EPYC", False): "6a54d83114c542edee984c006945237602fc8f3c9ca23062ae94a0b8e551ff15",  # AVX2 EPYCs, Zen 1 too
+    ("AMD EPYC", True): "9128b827bd234bc5eaffc305eba99b49b8a5a44d5c89806e2c1d22966c911be5",  # Zen 5 (family 26)
+}
 
 
-def _cpu_model() -> str:
+def _cpu_kind() -> tuple[str, bool]:
     try:
         with open("/proc/cpuinfo") as f:
-            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+            lines = f.read().splitlines()
     except OSError:
-        return ""
+        return "", False
+    field = {}
+    for line in lines:
+        name, _, value = line.partition(":")
+        field.setdefault(name.strip(), value.strip())
+    return field.get("model name", ""), "avx512f" in field.get("flags", "").split()
 
 
 _DIFF = {k: v for k, v in record.recorded_versions().items() if record.installed_versions().get(k) != v}
-if _cpu_model() != FINGERPRINT_CPU:
-    _DIFF["cpu"] = FINGERPRINT_CPU
+if _cpu_kind() not in NLL_FINGERPRINTS:
+    _DIFF["cpu"] = _cpu_kind()
 
 
 @pytest.mark.skipif(bool(_DIFF), reason=f"fingerprint recorded with other versions or CPU: {_DIFF}")
@@ -276,7 +284,7 @@ def test_default_nll_loss_trains_bit_for_bit_as_before_the_option():
     h = hashlib.sha256()
     for leaf in jax.tree.leaves(new):
         h.update(np.asarray(leaf).tobytes())
-    assert h.hexdigest() == NLL_FINGERPRINT
+    assert h.hexdigest() == NLL_FINGERPRINTS[_cpu_kind()]
     assert np.isnan(float(m["multistep_loss"]))
 
 
