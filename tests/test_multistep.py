@@ -244,9 +244,9 @@ def test_train_steps_takes_exactly_n_adam_steps_across_passes_without_recompilin
 # with the golden files' versions, per CPU kind: the "model name" of /proc/cpuinfo and whether it has
 # AVX-512 (XLA's vector code, so the rounding, differs with it). Rounding differs between CPUs (see
 # tests/golden/record.py), so it is compared only on these; elsewhere, record at db6a27c and compare.
-NLL_FINGERPRINTS = {
-    ("AMD EPYC", False): "6a54d83114c542edee984c006945237602fc8f3c9ca23062ae94a0b8e551ff15",  # EPYCs without AVX-512, Zen 1 among them
-    ("AMD EPYC", True): "9128b827bd234bc5eaffc305eba99b49b8a5a44d5c89806e2c1d22966c911be5",  # Zen 5 (family 26)
+NLL_FINGERPRINTS = {  # EPYCs without AVX-512 (Zen 1 among them), then a Zen 5 (family 26)
+    ("AMD EPYC", False): "6a54d83114c542edee984c006945237602fc8f3c9ca23062ae94a0b8e551ff15",
+    ("AMD EPYC", True): "9128b827bd234bc5eaffc305eba99b49b8a5a44d5c89806e2c1d22966c911be5",
 }
 
 
