@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from ampo_jax import cli
+from ampo_jax.bench import harness
 from ampo_jax import dynamics as dyn
 from ampo_jax import model_training as mt
 from ampo_jax.buffers import Transition
@@ -253,14 +254,10 @@ NLL_FINGERPRINTS = {  # EPYCs without AVX-512 (Zen 1 among them), then a Zen 5 (
 def _cpu_kind() -> tuple[str, bool]:
     try:
         with open("/proc/cpuinfo") as f:
-            lines = f.read().splitlines()
+            avx512 = "avx512f" in f.read().split()  # a token of the "flags" lines only
     except OSError:
-        return "", False
-    field = {}
-    for line in lines:
-        name, _, value = line.partition(":")
-        field.setdefault(name.strip(), value.strip())
-    return field.get("model name", ""), "avx512f" in field.get("flags", "").split()
+        avx512 = False
+    return harness.cpu_name(), avx512
 
 
 _DIFF = {k: v for k, v in record.recorded_versions().items() if record.installed_versions().get(k) != v}
