@@ -113,7 +113,7 @@ def test_model_training_units_are_dynamics_train():
     step = jax.jit(units.make_units(cfg, program, 0).model_step)
     c = (ts.model.params, ts.model.opt_state)
     for b in range(int(model_training.num_minibatches(d, dc))):
-        c = step(c, jnp.int32(b), d.x, d.y, rows, d.n_train)
+        c = step(c, jnp.int32(b), d, rows)
     mine = jax.jit(lambda c, d: model_training.trained_state(*c, d, dc)[0])(c, d)
     for a, b in zip(jax.tree.leaves((mine.params, mine.normalizer)), jax.tree.leaves((trained.params,
                                                                                        trained.normalizer))):

@@ -163,7 +163,7 @@ def test_train_and_holdout_mse_equal_a_numpy_mean_over_the_split_rows(pendulum_r
     holdout; both recomputed here in numpy from the state's own predictions."""
     _, data, state, m = pendulum_run
     d = mt.prepare(data, jnp.int32(N), mt.training_keys(jax.random.PRNGKey(1))[0], CFG)
-    order, n_hold = np.asarray(d.order), int(d.n_hold)
+    order, n_hold = np.asarray(d.order)[:N], int(d.n_hold)
     assert sorted(order.tolist()) == list(range(N)) and n_hold == int(m["n_holdout"])
     mean, _ = dyn.predict_all(state, data.obs, data.act)  # [E, N, D] targets' means
     y = np.asarray(dyn.model_targets(data.obs, data.reward, data.next_obs), np.float64)
@@ -175,7 +175,7 @@ def test_train_and_holdout_mse_equal_a_numpy_mean_over_the_split_rows(pendulum_r
 
 
 def test_rows_mse_over_a_window_of_an_index_array_matches_numpy():
-    """rows_mse(x, y, rows, start, n) reads rows[start:start + n], in blocks whose last one is partial."""
+    """rows_mse(fetch, rows, start, n) reads rows[start:start + n], in blocks whose last one is partial."""
     state = dyn.init(jax.random.PRNGKey(3), OBS, ACT, CFG)
     x = jax.random.normal(jax.random.PRNGKey(4), (1203, OBS + ACT))
     y = jax.random.normal(jax.random.PRNGKey(5), (1203, OBS + 1))
@@ -183,7 +183,7 @@ def test_rows_mse_over_a_window_of_an_index_array_matches_numpy():
     mean, _ = dyn.apply(state.params, x)
     err = ((np.asarray(mean, np.float64) - np.asarray(y)[None]) ** 2).mean(-1)
     for start, n in [(0, 1203), (17, 1100), (700, 503), (1202, 1), (5, 0)]:
-        got = dyn.rows_mse(state.params, x, y, rows, jnp.int32(start), jnp.int32(n))
+        got = dyn.rows_mse(state.params, lambda i: (x[i], y[i]), rows, jnp.int32(start), jnp.int32(n))
         want = err[:, np.asarray(rows)[start:start + n]].mean(1) if n else np.zeros(err.shape[0])
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
 
@@ -205,12 +205,86 @@ def test_warm_start_continues_from_trained_params_and_refits_normalizer(pendulum
     assert float(state3.normalizer.std[2]) == 1.0
 
 
-def test_bootstrap_samples_with_replacement_differently_per_member():
-    idx = np.asarray(mt.bootstrap_indices(jax.random.PRNGKey(0), 7, 4096, jnp.int32(3000)))[:, :3000]
-    assert idx.min() >= 0 and idx.max() < 3000
+def test_bootstrap_samples_with_replacement_uniformly_and_differently_per_member():
+    seeds = jax.random.bits(jax.random.PRNGKey(0), (2, 7), jnp.uint32)
+    idx = np.asarray(mt.bootstrap_positions(seeds, jnp.int32(3000), jnp.arange(3000)[None, :]))
+    assert idx.shape == (7, 3000) and idx.min() >= 0 and idx.max() < 3000
     uniq = np.array([len(np.unique(r)) for r in idx]) / 3000
     np.testing.assert_allclose(uniq, 1 - math.exp(-1), atol=0.02)  # with replacement: ~63% distinct
     assert all(not np.array_equal(idx[i], idx[j]) for i in range(7) for j in range(i))
+    # uniform: a chi-square over 30 equal bins of the 21,000 draws (29 dof; 5e-4 upper tail at 60)
+    counts = np.bincount(idx.reshape(-1) // 100, minlength=30)
+    assert ((counts - 700) ** 2 / 700).sum() < 60
+    # independent of the draw number and of the other members: correlations near 0 (sd ~ 0.018)
+    corr = np.corrcoef(np.vstack([idx, np.arange(3000)]))
+    assert np.abs(corr[np.triu_indices(8, 1)]).max() < 0.08
+    # the t-th draw does not depend on how many draws are listed (any one costs O(1))
+    some = mt.bootstrap_positions(seeds, jnp.int32(3000), jnp.asarray([[5, 2999, 17]]))
+    np.testing.assert_array_equal(some, idx[:, [5, 2999, 17]])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 17, 1000, 4096, 4097, 65_537, 300_001])
+def test_random_permutation_is_a_bijection_of_0_n_that_looks_uniform(n):
+    keys = jax.random.bits(jax.random.PRNGKey(n), (4,), jnp.uint32)
+    perm = np.asarray(jax.jit(mt.random_permutation)(keys, jnp.int32(n), jnp.arange(n, dtype=jnp.int32)))
+    np.testing.assert_array_equal(np.sort(perm), np.arange(n))
+    if n >= 1000:
+        head = perm[:n // 5]  # a holdout: its rows spread evenly over [0, n) (chi-square, 9 dof, 1e-4 tail)
+        counts = np.bincount(head * 10 // n, minlength=10)
+        assert ((counts - len(head) / 10) ** 2 / (len(head) / 10)).sum() < 33.7
+        assert abs(np.corrcoef(perm, np.arange(n))[0, 1]) < 0.1  # position does not predict the row
+        other = jax.random.bits(jax.random.PRNGKey(n + 1), (4,), jnp.uint32)
+        again = np.asarray(mt.random_permutation(other, jnp.int32(n), jnp.arange(n, dtype=jnp.int32)))
+        assert np.mean(again == perm) < 0.01
+
+
+def test_prepare_splits_the_filled_rows_and_refits_the_normalizer_on_the_training_rows_alone():
+    """On a partly filled buffer (garbage past size): order[:size] is a permutation of the filled
+    rows, the holdout its first n_hold, and the normalizer (and multi-step target std) equal NumPy's
+    moments over the training rows order[n_hold:size]; the holdout arrays are those rows standardized."""
+    data = pendulum(3000)
+    data = data._replace(obs=data.obs.at[1234:].set(jnp.nan))
+    cfg = dyn.DynamicsConfig(hidden_sizes=(8,), weight_decays=(1e-4, 1e-4), loss="nll+multistep")
+    d = jax.jit(mt.prepare, static_argnames="config")(data, jnp.int32(1234), mt.training_keys(jax.random.PRNGKey(2))[0],
+                                                      config=cfg)
+    order, n_hold = np.asarray(d.order)[:1234], int(d.n_hold)
+    np.testing.assert_array_equal(np.sort(order), np.arange(1234))
+    assert n_hold == 246 and int(d.n_train) == 1234 - 246
+    x = np.asarray(dyn.model_inputs(data.obs, data.act), np.float64)
+    y = np.asarray(dyn.model_targets(data.obs, data.reward, data.next_obs), np.float64)
+    rows = order[n_hold:]
+    np.testing.assert_allclose(d.normalizer.mean, x[rows].mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(d.normalizer.std, x[rows].std(0), rtol=1e-5)
+    np.testing.assert_allclose(d.target_std, y[rows].std(0), rtol=1e-5)
+    np.testing.assert_allclose(d.xh[:n_hold], (x[order[:n_hold]] - x[rows].mean(0)) / x[rows].std(0), rtol=1e-4,
+                               atol=1e-5)
+    np.testing.assert_allclose(d.yh[:n_hold], y[order[:n_hold]], rtol=1e-6)
+
+
+def test_a_training_costs_what_its_fill_needs_no_sort_and_no_capacity_sized_table():
+    """Below 2^20 rows nothing in ``train`` sorts more than the members (the elites), and no value it computes has E x capacity entries
+    (the old bootstrap table) or is a float array as long as the buffer (the old standardized copy):
+    the set-up's loops and the passes run over the filled rows only."""
+    cap = 50_000
+    data = pendulum(cap)
+    state = dyn.init(jax.random.PRNGKey(0), OBS, ACT, CFG)
+    jaxpr = jax.make_jaxpr(lambda s, d, n: mt.train(s, d, n, jax.random.PRNGKey(0), CFG))(state, data, jnp.int32(7))
+    shapes, sorted_sizes = [], []
+
+    def walk(jp):
+        for eqn in jp.eqns:
+            if eqn.primitive.name == "sort":
+                sorted_sizes.append(math.prod(eqn.invars[0].aval.shape))
+            shapes.extend((tuple(v.aval.shape), str(v.aval.dtype)) for v in eqn.outvars if hasattr(v.aval, "shape"))
+            for p in eqn.params.values():
+                for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                    if hasattr(sub, "jaxpr"):
+                        walk(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr)
+
+    walk(jaxpr.jaxpr)
+    assert sorted_sizes and max(sorted_sizes) == CFG.ensemble_size
+    assert not [s for s in shapes if math.prod(s[0]) >= CFG.ensemble_size * cap]
+    assert not [s for s in shapes if s[0] and s[0][0] >= cap and s[1].startswith("float")]
 
 
 def test_identically_initialized_members_differ_after_training_on_their_bootstraps():

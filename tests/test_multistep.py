@@ -148,7 +148,7 @@ def test_multistep_only_trains_the_means_by_the_multistep_loss_and_the_variance_
     rows = jnp.asarray([[0, 1, 4, 8], [2, 5, 6, 9]], jnp.int32)
     mask = jnp.ones(4, bool)
     win = WINDOWS(d, rows, mask, config=TINY)
-    args = (d.x[rows], d.y[rows], mask, win, d.normalizer, d.target_std)
+    args = (*mt.batch(d, rows), mask, win, d.normalizer, d.target_std)
     D = 1 + OBS
 
     def grads(config):
@@ -166,7 +166,7 @@ def test_multistep_only_trains_the_means_by_the_multistep_loss_and_the_variance_
     assert np.abs(np.asarray(both.decoder["w"][..., :D] - only.decoder["w"][..., :D])).max() > 1e-4
     # "nll+multistep": total = model_loss's total + the summed multi-step loss
     total, (nll, ms) = dyn.multistep_training_loss(state.params, *args, dataclasses.replace(TINY, loss="nll+multistep"))
-    base, base_nll = dyn.model_loss(state.params, d.x[rows], d.y[rows], mask, TINY)
+    base, base_nll = dyn.model_loss(state.params, *mt.batch(d, rows), mask, TINY)
     np.testing.assert_allclose(total, base + jnp.sum(ms), rtol=1e-6)
     np.testing.assert_array_equal(nll, base_nll)
     # the training loss reuses its one-step pass as the windows' step 0: the same loss as recomputing it

@@ -27,7 +27,7 @@ def test_train_pass_equals_minibatch_steps_over_pass_rows():
 
         def body(b, c):
             params, opt_state, total = c
-            params, opt_state, nll = model_training.minibatch_step(params, opt_state, d.x, d.y, rows, b, d.n_train, dc)
+            params, opt_state, nll = model_training.minibatch_step(params, opt_state, d, rows, b, dc)
             return params, opt_state, total + nll
 
         params, opt_state, total = jax.lax.fori_loop(0, n, body, (params, opt_state, jnp.zeros((3,))))
@@ -39,5 +39,5 @@ def test_train_pass_equals_minibatch_steps_over_pass_rows():
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
     # and the order is a permutation of each member's bootstrap sample
     rows = np.asarray(model_training.pass_rows(d, key, dc))[:, :int(d.n_train)]
-    boot = np.asarray(d.train_rows)[:, :int(d.n_train)]
+    boot = np.asarray(model_training.draw_rows(d, jnp.arange(int(d.n_train))[None, :]))
     assert all(sorted(r) == sorted(b) for r, b in zip(rows, boot))

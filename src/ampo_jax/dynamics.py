@@ -370,15 +370,15 @@ def holdout_mse(params: ModelParams, xh: jax.Array, yh: jax.Array, n_hold) -> ja
                                                       jax.lax.dynamic_slice_in_dim(yh, i * B, B)))
 
 
-def rows_mse(params: ModelParams, x: jax.Array, y: jax.Array, rows: jax.Array, start, n) -> jax.Array:
-    """``holdout_mse`` over the rows ``rows[start:start + n]`` of x [N, in], y [N, D] (``rows`` an
-    index array, ``start`` and ``n`` traced or not): [E], in blocks, at a cost that follows n."""
+def rows_mse(params: ModelParams, fetch: Callable, rows: jax.Array, start, n) -> jax.Array:
+    """``holdout_mse`` over the rows ``rows[start:start + n]`` (``rows`` an index array, ``start`` and
+    ``n`` traced or not; ``fetch(idx)`` -> (x [B, in], y [B, D]) of rows idx [B]): [E], in blocks,
+    at a cost that follows n."""
     B = min(_HOLDOUT_BLOCK, rows.shape[0])
     rows = jnp.pad(rows, (0, B))  # a last block that starts near the end stays inside the array
 
     def rows_of(i):
-        idx = jax.lax.dynamic_slice_in_dim(rows, start + i * B, B)
-        return x[idx], y[idx]
+        return fetch(jax.lax.dynamic_slice_in_dim(rows, start + i * B, B))
 
     return _blocked_mse(params, n, B, rows_of)
 

@@ -15,16 +15,54 @@ import jax
 import jax.numpy as jnp
 
 from ampo_jax import nets
-from ampo_jax.dynamics import (DynamicsConfig, ModelParams, ModelState, Normalizer, continues, data_field,
-                               holdout_mse, member_select, model_inputs, model_loss, model_targets,
-                               multistep_training_loss, normalize, optimizer, rows_mse)
+from ampo_jax.dynamics import (DynamicsConfig, ModelParams, ModelState, Normalizer, data_field, holdout_mse,
+                               member_select, model_inputs, model_loss, model_targets, multistep_training_loss,
+                               normalize, optimizer, rows_mse)
 
 
-def bootstrap_indices(key: jax.Array, num_members: int, capacity: int, n_train) -> jax.Array:
-    """Each member's bootstrap: i.i.d. uniform draws from [0, n_train) with replacement, [E, capacity];
-    entries t < n_train form member e's bootstrap sample (n_train may be traced)."""
-    return jax.random.randint(key, (num_members, capacity), 0, n_train)
+def _mix32(x: jax.Array) -> jax.Array:
+    """A 32-bit integer hash, bijective on uint32 (C. Wellons' "lowbias32")."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
 
+
+def _feistel(x: jax.Array, keys: jax.Array, h: jax.Array) -> jax.Array:
+    """A 4-round Feistel network: a keyed bijection of [0, 4^h) (x uint32 < 4^h, keys [4] uint32,
+    h the halves' bit width, traced)."""
+    mask = (jnp.uint32(1) << h) - 1
+    left, right = x >> h, x & mask
+    for i in range(4):
+        left, right = right, left ^ (_mix32(right ^ keys[i]) & mask)
+    return (left << h) | right
+
+
+def random_permutation(keys: jax.Array, n, p: jax.Array) -> jax.Array:
+    """perm(p) for positions p (int32 in [0, n), any shape) of a pseudo-random permutation of [0, n)
+    keyed by ``keys`` ([4] uint32; ``n`` may be traced), in O(1) work per position, no sort: a
+    Feistel network permutes [0, 4^h), the smallest such range holding [0, n) (so 4^h < 4n), and a
+    position it maps past n is mapped again until it lands inside ("cycle walking", which keeps the
+    map a bijection of [0, n)); on average fewer than 4 rounds of the network per position."""
+    n = jnp.maximum(jnp.asarray(n, jnp.int32), 1).astype(jnp.uint32)
+    bits = 32 - jax.lax.clz(n - 1)  # ceil(log2 n); 0 for n = 1
+    h = jnp.maximum((bits + 1) // 2, 1).astype(jnp.uint32)
+    x = _feistel(p.astype(jnp.uint32), keys, h)
+    x = jax.lax.while_loop(lambda x: jnp.any(x >= n), lambda x: jnp.where(x >= n, _feistel(x, keys, h), x), x)
+    return x.astype(jnp.int32)
+
+
+def bootstrap_positions(seeds: jax.Array, n_train, t: jax.Array) -> jax.Array:
+    """Member e's t-th bootstrap draw, a training position in [0, n_train): a keyed hash of (e, t)
+    reduced mod n_train, so draws are i.i.d. uniform with replacement across t and members and any
+    one of them costs O(1), with no [E, capacity] table. seeds [2, E] uint32 (``prepare``'s), t
+    [1 or E, T] int32 -> [E, T] int32."""
+    u = _mix32(_mix32(t.astype(jnp.uint32) ^ seeds[0][:, None]) + seeds[1][:, None])
+    return (u % jnp.maximum(jnp.asarray(n_train, jnp.int32), 1).astype(jnp.uint32)).astype(jnp.int32)
+
+
+_BLOCK = 4096  # rows per block of ``prepare``'s loops over the data
 
 
 _AFFINE_LIMIT = 1 << 20  # (a * t) mod n in int32 is exact below this (see ``shuffle_order``)
@@ -66,12 +104,20 @@ def _affine_order(a: jax.Array, c: jax.Array, n: jax.Array, t: jax.Array) -> jax
     return (at + c[:, None]) % n
 
 
-def _rows_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows_b: jax.Array, valid: jax.Array,
+def batch(d: "TrainingData", rows: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The standardized inputs x [..., in] and the targets y [..., D] of buffer rows ``rows`` [...]
+    (rows < size), gathered from the buffer and standardized with the training's normalizer."""
+    obs, act = data_field(d.data, "obs")[rows], data_field(d.data, "act")[rows]
+    y = model_targets(obs, data_field(d.data, "reward")[rows], data_field(d.data, "next_obs")[rows])
+    return normalize(d.normalizer, model_inputs(obs, act)), y
+
+
+def _rows_step(params: ModelParams, opt_state, d: "TrainingData", rows_b: jax.Array, valid: jax.Array,
                config: DynamicsConfig):
-    """One Adam step of all members on their minibatches ``x[rows_b], y[rows_b]`` (rows_b [E, bs]),
-    positions where ``valid`` [bs] is false masked out. Returns (params, opt_state, nll [E])."""
-    params, opt_state, _, nll = nets.gradient_step(optimizer(config), model_loss, params, opt_state, x[rows_b],
-                                                   y[rows_b], valid, config)
+    """One Adam step of all members on their minibatches of buffer rows ``rows_b`` [E, bs], positions
+    where ``valid`` [bs] is false masked out. Returns (params, opt_state, nll [E])."""
+    params, opt_state, _, nll = nets.gradient_step(optimizer(config), model_loss, params, opt_state,
+                                                   *batch(d, rows_b), valid, config)
     return params, opt_state, nll
 
 
@@ -80,54 +126,49 @@ def _windows_step(params: ModelParams, opt_state, d: "TrainingData", rows_b: jax
     """``_rows_step`` with a multi-step loss (``multistep_training_loss``): the windows start at the
     minibatch's rows. Returns (params, opt_state, nll [E], multistep [E])."""
     params, opt_state, _, (nll, ms) = nets.gradient_step(
-        optimizer(config), multistep_training_loss, params, opt_state, d.x[rows_b], d.y[rows_b], valid,
+        optimizer(config), multistep_training_loss, params, opt_state, *batch(d, rows_b), valid,
         windows(d, rows_b, valid, config), d.normalizer, d.target_std, config)
     return params, opt_state, nll, ms
 
 
-def minibatch_step(params: ModelParams, opt_state, x: jax.Array, y: jax.Array, rows: jax.Array, b, n_train,
-                   config: DynamicsConfig):
-    """One Adam step of all members: member e's minibatch ``b`` is rows ``rows[e, b*bs : (b+1)*bs]`` of
-    the standardized inputs ``x [N, in]`` and targets ``y [N, out]``; positions >= ``n_train`` (the
-    last, partial minibatch) are masked out. Returns (params, opt_state, nll [E])."""
-    bs, N = config.batch_size, x.shape[0]
+def minibatch_step(params: ModelParams, opt_state, d: "TrainingData", rows: jax.Array, b, config: DynamicsConfig):
+    """One Adam step of all members: member e's minibatch ``b`` is buffer rows ``rows[e, b*bs :
+    (b+1)*bs]`` (a pass's rows, ``pass_rows``) of the prepared data ``d``; positions >= ``n_train``
+    (the last, partial minibatch) are masked out. Returns (params, opt_state, nll [E])."""
+    bs, N = config.batch_size, rows.shape[-1]
     p = b * bs + jnp.arange(bs)
-    return _rows_step(params, opt_state, x, y, rows[:, jnp.minimum(p, N - 1)], p < n_train, config)
+    return _rows_step(params, opt_state, d, rows[:, jnp.minimum(p, N - 1)], p < d.n_train, config)
 
 
 class TrainingData(NamedTuple):
-    """One training's data, prepared once (``prepare``): standardized inputs ``x [N, in]`` and targets
-    ``y [N, D]`` of every buffer row (rows >= size zeroed), each member's bootstrap rows
-    ``train_rows [E, N]`` (the first ``n_train`` are its sample), the holdout ``xh [H, in]``,
-    ``yh [H, D]`` (the first ``n_hold`` rows are used), the refit normalizer, the counts and the
-    split's ``order [N]`` (the holdout is rows order[:n_hold], the training set the next n_train);
-    with a multi-step loss also what its windows need."""
+    """One training's data, prepared once (``prepare``) at a cost that follows the buffer's fill, not
+    its capacity: the buffer's rows ``data`` themselves (obs, act, reward, next_obs, and terminated
+    for a multi-step loss; read where a minibatch needs them, ``batch``), the split ``order`` (position
+    p < size holds buffer row order[p]: the holdout is positions [0, n_hold), the training set the
+    next n_train), the bootstrap's hash ``seeds`` [2, E] (``bootstrap_positions``), the refit
+    normalizer, the holdout ``xh [H, in]``, ``yh [H, D]`` (the first ``n_hold`` rows are used), the
+    counts and the fill ``size``; with a multi-step loss also the floored target std [D] over the
+    training rows."""
 
-    x: jax.Array
-    y: jax.Array
-    train_rows: jax.Array
+    data: Any
+    order: jax.Array
+    seeds: jax.Array
     xh: jax.Array
     yh: jax.Array
     normalizer: Normalizer
     n_train: jax.Array
     n_hold: jax.Array
-    order: jax.Array
-    # The multi-step loss's (``DynamicsConfig.multistep``; None otherwise): the raw inputs
-    # x_raw [N, in] (rows >= size zeroed), cont [N] (``continues``), the floored target std [D]
-    # over the training rows, and size.
-    x_raw: Any = None
-    cont: Any = None
-    target_std: Any = None
-    size: Any = None
+    size: jax.Array
+    target_std: Any = None  # the multi-step loss's (``DynamicsConfig.multistep``; None otherwise)
 
 
 def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
     """Steps 1-3 of ``train``: the holdout split, the normalizer refit on the training inputs and each
-    member's bootstrap. ``data``, ``size`` as in ``train``; ``key`` is ``train``'s first split key pair."""
+    member's bootstrap. ``data``, ``size`` as in ``train``; ``key`` is ``train``'s first split key pair.
+    Every loop here runs over the filled rows, in blocks, so a training's set-up costs O(size)."""
     E = config.ensemble_size
-    obs, act = data_field(data, "obs"), data_field(data, "act")
-    reward, next_obs = data_field(data, "reward"), data_field(data, "next_obs")
-    N = obs.shape[0]
+    obs = data_field(data, "obs")
+    N, obs_dim = obs.shape[0], obs.shape[-1]
     H = min(config.max_holdout, N)  # static holdout slots; the first n_hold are used
     size = jnp.clip(jnp.asarray(size, jnp.int32), 1, N)
     n_hold = jnp.minimum(jnp.floor(size.astype(jnp.float32) * config.holdout_ratio).astype(jnp.int32),
@@ -136,50 +177,80 @@ def prepare(data, size, key: jax.Array, config: DynamicsConfig) -> TrainingData:
     n_train = size - n_hold
     k_perm, k_boot = key
 
-    # 1. split: valid rows first in random order (rows >= size get key 2 > any uniform draw).
-    ar = jnp.arange(N)
-    valid = ar < size
-    perm = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (N,)), 2.0))
-    rank = jnp.zeros((N,), jnp.int32).at[perm].set(ar.astype(jnp.int32))  # position of row i in perm
-    is_train = valid & (rank >= n_hold)
+    # 1. split: a random permutation of the filled rows (``random_permutation``), tabulated.
+    order = _split_order(jax.random.bits(k_perm, (4,), jnp.uint32), size, N)
 
-    # 2. normalizer on training inputs; garbage rows are zeroed before they touch arithmetic.
-    x_raw = jnp.where(valid[:, None], model_inputs(obs, act), 0.0)
-    y_all = jnp.where(valid[:, None], model_targets(obs, reward, next_obs), 0.0)
-    w = is_train[:, None].astype(x_raw.dtype)
-    mean, std = masked_moments(x_raw, w, n_train, config.input_std_floor)
-    normalizer = Normalizer(mean=mean, std=std)
-    x_all = jnp.where(valid[:, None], normalize(normalizer, x_raw), 0.0)
-    hold_rows = perm[:H]
+    # 2. normalizer on the training inputs (and the multi-step loss's target std on its targets).
+    def values(rows):
+        o, a = obs[rows], data_field(data, "act")[rows]
+        x = model_inputs(o, a)
+        if not config.multistep:
+            return x
+        return jnp.concatenate([x, model_targets(o, data_field(data, "reward")[rows],
+                                                 data_field(data, "next_obs")[rows])], axis=-1)
 
-    # 3. bootstrap: member e's t-th training sample is row perm[n_hold + boot[e, t]], t < n_train.
-    train_rows = perm[n_hold + bootstrap_indices(k_boot, E, N, n_train)]  # [E, N], all valid rows
-    extra = {}
-    if config.multistep:  # 4. what the windows of the multi-step loss read
-        extra = dict(x_raw=x_raw, cont=continues(data, size), size=size,
-                     target_std=masked_moments(y_all, w, n_train, config.target_std_floor)[1])
-    return TrainingData(x=x_all, y=y_all, train_rows=train_rows, xh=x_all[hold_rows], yh=y_all[hold_rows],
-                        normalizer=normalizer, n_train=n_train, n_hold=n_hold, order=perm, **extra)
+    mean, std = training_moments(values, order, n_hold, n_train)
+    in_dim = data_field(data, "act").shape[-1] + obs_dim
+    floored = lambda s, floor: jnp.where(s < floor, 1.0, s)
+    normalizer = Normalizer(mean=mean[:in_dim], std=floored(std[:in_dim], config.input_std_floor))
+    target_std = floored(std[in_dim:], config.target_std_floor) if config.multistep else None
+
+    # 3. bootstrap: member e's t-th training sample is position n_hold + bootstrap_positions(e, t).
+    seeds = jax.random.bits(k_boot, (2, E), jnp.uint32)
+    d = TrainingData(data=data, order=order, seeds=seeds, xh=None, yh=None, normalizer=normalizer,
+                     n_train=n_train, n_hold=n_hold, size=size, target_std=target_std)
+    xh, yh = batch(d, order[:H])
+    return d._replace(xh=xh, yh=yh)
 
 
-def masked_moments(v: jax.Array, w: jax.Array, n, floor: float) -> tuple[jax.Array, jax.Array]:
-    """Per-dim (mean, std) of the rows of v [N, D] with weight w [N, 1] in {0, 1} summing to n: [D]
-    each; a dim with std < floor gets std 1 (the reference code's rule)."""
-    mean = jnp.sum(v * w, axis=0) / n
-    std = jnp.sqrt(jnp.sum(jnp.square(v - mean) * w, axis=0) / n)
-    return mean, jnp.where(std < floor, 1.0, std)
+def _split_order(keys: jax.Array, size, N: int) -> jax.Array:
+    """``random_permutation(keys, size, p)`` for every position p < size, [ceil(N / B) * B] int32 (the
+    entries from size on hold 0), written block by block for the ceil(size / B) blocks that hold one."""
+    B = min(_BLOCK, N)
+
+    def block(i, order):
+        p = i * B + jnp.arange(B, dtype=jnp.int32)
+        inside = p < size
+        rows = jnp.where(inside, random_permutation(keys, size, jnp.where(inside, p, 0)), 0)
+        return jax.lax.dynamic_update_slice(order, rows, (i * B,))
+
+    return jax.lax.fori_loop(0, (size + B - 1) // B, block, jnp.zeros((-(-N // B) * B,), jnp.int32))
+
+
+def training_moments(values, order: jax.Array, start, n) -> tuple[jax.Array, jax.Array]:
+    """Per-dim mean and (population) std of ``values(rows)`` ([B, D] for buffer rows [B]) over the rows
+    order[start : start + n], n >= 1: two passes (the mean, then the squared deviations from it) over
+    ceil(n / B) blocks of rows. Returns ([D], [D])."""
+    B = min(_BLOCK, order.shape[0])
+
+    def block_sum(f):
+        def body(i, total):
+            j = i * B + jnp.arange(B)
+            v = values(order[jnp.minimum(start + j, order.shape[0] - 1)])
+            return total + jnp.sum(jnp.where((j < n)[:, None], f(v), 0.0), axis=0)
+        dims = jax.eval_shape(values, order[:B]).shape[-1]
+        return jax.lax.fori_loop(0, (n + B - 1) // B, body, jnp.zeros((dims,), jnp.float32)) / n
+
+    mean = block_sum(lambda v: v)
+    return mean, jnp.sqrt(block_sum(lambda v: jnp.square(v - mean)))
 
 
 def windows(d: TrainingData, rows_b: jax.Array, valid: jax.Array, config: DynamicsConfig) -> tuple:
-    """The multi-step loss's windows starting at rows rows_b [E, B] (``valid`` [B] as a minibatch's):
-    rows i, ..., i + H - 1 gathered from the prepared data as (obs_w, act_w, y_w, cont_w, valid_w) of
-    ``multistep_loss``, [E, B, H, ...]; a step past the last filled row is not valid."""
-    N, obs_dim = d.x.shape[0], d.y.shape[-1] - 1
+    """The multi-step loss's windows starting at buffer rows rows_b [E, B] (``valid`` [B] as a
+    minibatch's): rows i, ..., i + H - 1 of the buffer as (obs_w, act_w, y_w, cont_w, valid_w) of
+    ``multistep_loss``, [E, B, H, ...]; a step past the last filled row is not valid (and reads zeros).
+    cont_w is ``continues`` at those rows, computed here for them alone."""
+    obs, next_obs = data_field(d.data, "obs"), data_field(d.data, "next_obs")
+    N = obs.shape[0]
     rows_w = rows_b[..., None] + jnp.arange(config.multistep_h)  # [E, B, H]
     idx = jnp.minimum(rows_w, N - 1)
-    x_w = d.x_raw[idx]  # [E, B, H, in]
-    valid_w = valid[:, None] & (rows_w < d.size)
-    return x_w[..., :obs_dim], x_w[..., obs_dim:], d.y[idx], d.cont[idx], valid_w
+    filled = rows_w < d.size
+    keep = lambda v: jnp.where(filled.reshape(filled.shape + (1,) * (v.ndim - filled.ndim)), v, 0.0)
+    obs_w = keep(obs[idx])
+    y_w = keep(model_targets(obs[idx], data_field(d.data, "reward")[idx], next_obs[idx]))
+    cont_w = ((rows_w + 1 < d.size) & jnp.all(obs[jnp.minimum(idx + 1, N - 1)] == next_obs[idx], axis=-1)
+              & (data_field(d.data, "terminated")[idx] == 0))
+    return obs_w, keep(data_field(d.data, "act")[idx]), y_w, cont_w, valid[:, None] & filled
 
 
 def num_minibatches(d: TrainingData, config: DynamicsConfig) -> jax.Array:
@@ -193,11 +264,20 @@ def training_keys(key: jax.Array) -> tuple[tuple, jax.Array]:
     return (k_perm, k_boot), k_loop
 
 
+def capacity(d: TrainingData) -> int:
+    """The buffer's rows N (static)."""
+    return data_field(d.data, "obs").shape[0]
+
+
+def draw_rows(d: TrainingData, draws: jax.Array) -> jax.Array:
+    """The buffer rows of bootstrap draws ``draws`` [1 or E, T] (member e's draw numbers): [E, T]."""
+    return d.order[d.n_hold + bootstrap_positions(d.seeds, d.n_train, draws)]
+
+
 def pass_rows(d: TrainingData, key: jax.Array, config: DynamicsConfig) -> jax.Array:
-    """The bootstrap rows [E, N] one pass walks in minibatches: each member's bootstrap in a fresh
+    """The buffer rows [E, N] one pass walks in minibatches: each member's bootstrap draws in a fresh
     order (``shuffle_order``; only the first n_train entries are used)."""
-    order = shuffle_order(key, config.ensemble_size, d.x.shape[0], d.n_train)
-    return jnp.take_along_axis(d.train_rows, order, axis=-1)
+    return draw_rows(d, shuffle_order(key, config.ensemble_size, capacity(d), d.n_train))
 
 
 def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, config: DynamicsConfig,
@@ -210,15 +290,14 @@ def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, 
     Below 2^20 buffer rows each minibatch's rows are computed from the affine shuffle directly (the
     same rows ``pass_rows`` lists, so the same numbers), rather than listing all [E, capacity] of
     them every pass: that per-pass work grew with the buffer's capacity, not with its fill."""
-    E, bs, N = config.ensemble_size, config.batch_size, d.x.shape[0]
+    E, bs, N = config.ensemble_size, config.batch_size, capacity(d)
     num_batches = num_minibatches(d, config) if num_steps is None else num_steps
     if N >= _AFFINE_LIMIT:
         rows = pass_rows(d, key, config)
         minibatch = lambda b: rows[:, jnp.minimum(b * bs + jnp.arange(bs), N - 1)]
     else:
         a, c, n = _affine_params(key, E, d.n_train)
-        minibatch = lambda b: jnp.take_along_axis(
-            d.train_rows, _affine_order(a, c, n, jnp.minimum(b * bs + jnp.arange(bs), N - 1)[None, :]), axis=-1)
+        minibatch = lambda b: draw_rows(d, _affine_order(a, c, n, jnp.minimum(b * bs + jnp.arange(bs), N - 1)[None, :]))
 
     def step(b, carry):
         params, opt_state, nll_sum, ms_sum = carry
@@ -226,7 +305,7 @@ def train_pass(params: ModelParams, opt_state, d: TrainingData, key: jax.Array, 
         if config.multistep:
             params, opt_state, nll, ms = _windows_step(params, opt_state, d, minibatch(b), valid, config)
         else:
-            params, opt_state, nll = _rows_step(params, opt_state, d.x, d.y, minibatch(b), valid, config)
+            params, opt_state, nll = _rows_step(params, opt_state, d, minibatch(b), valid, config)
             ms = 0.0
         return params, opt_state, nll_sum + nll, ms_sum + ms
 
@@ -368,7 +447,7 @@ def mse_metrics(state: ModelState, mse: jax.Array, d: TrainingData) -> dict:
     """A training's one-step errors of the state it ends in: holdout_mse [E] (``mse``), elites [K],
     elite_holdout_mse, train_mse [E] (``rows_mse`` over the training set, not the bootstraps) and
     elite_train_mse (both means over the elites)."""
-    train_mse = rows_mse(state.params, d.x, d.y, d.order, d.n_hold, d.n_train)
+    train_mse = rows_mse(state.params, lambda rows: batch(d, rows), d.order, d.n_hold, d.n_train)
     elites = state.elites
     return dict(holdout_mse=mse, elites=elites, elite_holdout_mse=jnp.mean(mse[elites]), train_mse=train_mse,
                 elite_train_mse=jnp.mean(train_mse[elites]))

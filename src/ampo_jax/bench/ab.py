@@ -107,12 +107,12 @@ def phase_program(name: str, cfg, env, program, ts) -> tuple[Callable, tuple, in
         per_pass = int(model_training.num_minibatches(d, dc))
         order = jax.jit(functools.partial(model_training.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
 
-        def model_phase(ts, x, y, order, n_train):
+        def model_phase(ts, d, order):
             def body(i, c):
-                return units.model_step(c, i % per_pass, x, y, order, n_train)
+                return units.model_step(c, i % per_pass, d, order)
             params, opt_state = jax.lax.fori_loop(0, n, body, (ts.model.params, ts.model.opt_state))
             return ts.replace(model=ts.model.replace(params=params, opt_state=opt_state))
-        return model_phase, (d.x, d.y, order, d.n_train), n
+        return model_phase, (d, order), n
     if name == "training_pass":
         fixed = _phase_config(cfg.env, {"model.max_passes": str(n), "model.patience": str(n)})
         train = loop.make_train(fixed, env).model.train

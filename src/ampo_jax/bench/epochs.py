@@ -90,7 +90,7 @@ class PerStepEpoch:
         for _ in range(dc.max_passes):
             k_loop, rows = self.shuffle(d, k_loop)
             for b in range(num_batches):
-                c = self.step["model_step"](c, jnp.int32(b), d.x, d.y, rows, d.n_train)
+                c = self.step["model_step"](c, jnp.int32(b), d, rows)
             self.holdout(c[0], d.xh, d.yh, d.n_hold).block_until_ready()  # the host decides whether to stop
         return ts.replace(model=self.finish(*c, d))
 

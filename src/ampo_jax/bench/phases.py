@@ -193,13 +193,13 @@ class PhaseBench:
         order = jax.jit(functools.partial(model_training.pass_rows, config=dc))(d, jax.random.PRNGKey(6))
         unit = self.units.model_step
 
-        def model_unit(c, i, x, y, order, n_train):
-            return unit(c, i % per_pass, x, y, order, n_train)
+        def model_unit(c, i, d, order):
+            return unit(c, i % per_pass, d, order)
 
-        def model_phase(c, x, y, order, n_train):  # the loop train runs inside each pass
-            return jax.lax.fori_loop(0, n_c, lambda i, c: model_unit(c, i, x, y, order, n_train), c)
+        def model_phase(c, d, order):  # the loop train runs inside each pass
+            return jax.lax.fori_loop(0, n_c, lambda i, c: model_unit(c, i, d, order), c)
 
-        consts = (d.x, d.y, order, d.n_train)
+        consts = (d, order)
         _, carry, eager_s, ps, comp = self.three_modes("model_step", model_phase, n_c,
                                                        (ts.model.params, ts.model.opt_state), consts, model_unit)
         self.ts = ts.replace(model=ts.model.replace(params=carry[0], opt_state=carry[1]))

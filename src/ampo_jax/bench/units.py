@@ -6,7 +6,7 @@ it draws, or the minibatch index of a model-training step):
 
 - ``env_step(ts, i)``: the agent's stochastic action, then ``steps.env_step`` (MJX step, store);
 - ``sac_update(ts, i)``: ``steps.sac_batch`` (real and model data), then ``agent.update``;
-- ``model_step((params, opt_state), b, x, y, rows, n_train)``: ``model_training.minibatch_step``;
+- ``model_step((params, opt_state), b, d, rows)``: ``model_training.minibatch_step`` on prepared data ``d``;
 - ``rollout_step(carry, i, model, agent_state)``: ``ModelPhase.rollout_step`` on a ``RolloutCarry``;
 - ``adapt_iteration(carry, i, ts, key)``: ``Adaptation.iteration`` on an ``IterationCarry``, with the
   model phase's input samplers.
@@ -54,8 +54,8 @@ def make_units(cfg: Config, program, window) -> Units:
         agent_state, _ = agent.update(ts.agent, steps.sac_batch(ts, window, k_sample), k_update)
         return ts.replace(agent=agent_state)
 
-    def model_step(c, b, x, y, rows, n_train):  # c = (params, opt_state); b: the minibatch of the pass
-        return model_training.minibatch_step(*c, x, y, rows, b, n_train, cfg.model)[:2]
+    def model_step(c, b, d, rows):  # c = (params, opt_state); b: the minibatch of the pass
+        return model_training.minibatch_step(*c, d, rows, b, cfg.model)[:2]
 
     def rollout_step(c, i, model_state, agent_state):  # c: a RolloutCarry, the model buffer included
         return model.rollout_step(model_state, agent_state, c)
