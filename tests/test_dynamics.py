@@ -174,6 +174,21 @@ def test_train_and_holdout_mse_equal_a_numpy_mean_over_the_split_rows(pendulum_r
     assert np.all(np.asarray(m["train_mse"]) < 1e-3)  # the fit of the first test, on its own rows
 
 
+def test_train_mse_is_over_a_holdout_sized_random_sample_of_the_training_rows():
+    """With more training rows than holdout slots, train_mse is the MSE over the first H of them in
+    the split's order (order[n_hold : n_hold + H]), a fixed cost however full the buffer is."""
+    cfg = dyn.DynamicsConfig(hidden_sizes=(8,), weight_decays=(1e-4, 1e-4), max_holdout=50)
+    data, state = pendulum(N), dyn.init(jax.random.PRNGKey(3), OBS, ACT, cfg)
+    key = jax.random.PRNGKey(4)
+    new, m = jax.jit(mt.train_steps, static_argnames="config")(state, data, jnp.int32(N), jnp.int32(0), key, config=cfg)
+    d = mt.prepare(data, jnp.int32(N), mt.training_keys(key)[0], cfg)
+    assert int(d.n_hold) == 50 and int(d.n_train) == N - 50
+    mean, _ = dyn.predict_all(new, data.obs, data.act)
+    y = np.asarray(dyn.model_targets(data.obs, data.reward, data.next_obs), np.float64)
+    err = ((np.asarray(mean, np.float64) - y) ** 2).mean(-1)
+    np.testing.assert_allclose(m["train_mse"], err[:, np.asarray(d.order)[50:100]].mean(1), rtol=1e-4)
+
+
 def test_rows_mse_over_a_window_of_an_index_array_matches_numpy():
     """rows_mse(fetch, rows, start, n) reads rows[start:start + n], in blocks whose last one is partial."""
     state = dyn.init(jax.random.PRNGKey(3), OBS, ACT, CFG)

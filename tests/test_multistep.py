@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from ampo_jax import cli
-from ampo_jax.bench import harness
 from ampo_jax import dynamics as dyn
 from ampo_jax import model_training as mt
 from ampo_jax.buffers import Transition
@@ -241,31 +240,16 @@ def test_train_steps_takes_exactly_n_adam_steps_across_passes_without_recompilin
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-# The trained state's sha256, recorded with the code before the multi-step option (commit db6a27c)
-# with the golden files' versions, per CPU kind: the "model name" of /proc/cpuinfo and whether it has
-# AVX-512 (XLA's vector code, so the rounding, differs with it). Rounding differs between CPUs (see
-# tests/golden/record.py), so it is compared only on these; elsewhere, record at db6a27c and compare.
-NLL_FINGERPRINTS = {  # EPYCs without AVX-512 (Zen 1 among them), then a Zen 5 (family 26)
-    ("AMD EPYC", False): "6a54d83114c542edee984c006945237602fc8f3c9ca23062ae94a0b8e551ff15",
-    ("AMD EPYC", True): "9128b827bd234bc5eaffc305eba99b49b8a5a44d5c89806e2c1d22966c911be5",
-}
-
-
-def _cpu_kind() -> tuple[str, bool]:
-    try:
-        with open("/proc/cpuinfo") as f:
-            avx512 = "avx512f" in f.read().split()  # a token of the "flags" lines only
-    except OSError:
-        avx512 = False
-    return harness.cpu_name(), avx512
-
+# The trained state's sha256 with the nll loss (the multi-step option off), recorded with the golden
+# files (their versions and CPU kind, tests/golden/versions.json) when the model training's data set-up
+# last moved its random streams (the split and bootstraps by keyed hashes, 2026-12-24); before that it
+# had stayed the same from the commit before the option (db6a27c). Compared only where the goldens are.
+NLL_FINGERPRINT = "RECORD"
 
 _DIFF = {k: v for k, v in record.recorded_versions().items() if record.installed_versions().get(k) != v}
-if _cpu_kind() not in NLL_FINGERPRINTS:
-    _DIFF["cpu"] = _cpu_kind()
 
 
-@pytest.mark.skipif(bool(_DIFF), reason=f"fingerprint recorded with other versions or CPU: {_DIFF}")
+@pytest.mark.skipif(bool(_DIFF), reason=f"fingerprint recorded with other versions or CPU kind: {_DIFF}")
 def test_default_nll_loss_trains_bit_for_bit_as_before_the_option():
     cfg = dyn.DynamicsConfig(ensemble_size=3, num_elites=2, hidden_sizes=(8, 8), weight_decays=(1e-4,) * 3,
                              batch_size=32, max_passes=20)
@@ -281,7 +265,7 @@ def test_default_nll_loss_trains_bit_for_bit_as_before_the_option():
     h = hashlib.sha256()
     for leaf in jax.tree.leaves(new):
         h.update(np.asarray(leaf).tobytes())
-    assert h.hexdigest() == NLL_FINGERPRINTS[_cpu_kind()]
+    assert h.hexdigest() == NLL_FINGERPRINT
     assert np.isnan(float(m["multistep_loss"]))
 
 

@@ -445,9 +445,12 @@ def _finish(c: dict, d: TrainingData, config: DynamicsConfig):
 
 def mse_metrics(state: ModelState, mse: jax.Array, d: TrainingData) -> dict:
     """A training's one-step errors of the state it ends in: holdout_mse [E] (``mse``), elites [K],
-    elite_holdout_mse, train_mse [E] (``rows_mse`` over the training set, not the bootstraps) and
-    elite_train_mse (both means over the elites)."""
-    train_mse = rows_mse(state.params, lambda rows: batch(d, rows), d.order, d.n_hold, d.n_train)
+    elite_holdout_mse, train_mse [E] (``rows_mse`` over the training set's first min(n_train, H)
+    rows in the split's random order, H the holdout's slots: a uniform sample without replacement,
+    not the bootstraps, at a cost that stays fixed as the buffer fills) and elite_train_mse (both
+    means over the elites)."""
+    train_mse = rows_mse(state.params, lambda rows: batch(d, rows), d.order, d.n_hold,
+                         jnp.minimum(d.n_train, d.xh.shape[0]))
     elites = state.elites
     return dict(holdout_mse=mse, elites=elites, elite_holdout_mse=jnp.mean(mse[elites]), train_mse=train_mse,
                 elite_train_mse=jnp.mean(train_mse[elites]))

@@ -7,11 +7,10 @@ in one golden file, each after a ``# <point folder>`` line). ``python tests/gold
 ``python tests/golden/record.py --check`` trains the same cases and compares byte for byte (the slow
 test ``tests/test_golden.py`` does this). Recording also writes ``tests/golden/versions.json``: the
 jax, jaxlib, mujoco and mujoco-mjx versions, backend and CPU architecture the files were made with
-(jax/jaxlib 0.10.2, mujoco 3.17.0, an x86_64 CPU). Float rounding can differ on other CPUs or XLA
-versions, so the test compares only where ``installed_versions()`` equals that record. Even two
-x86_64 CPUs can differ: on an AMD EPYC of 2026-12-17 the recorded sac and ampo files differed in the
-last digits of a few losses, from the code that recorded them as much as from the next commit. On
-such a machine, record at the commit before the change, then ``--check`` at the change.
+and the CPU kind (``cpu_kind``: model name, family, AVX-512). Float rounding differs between CPU
+kinds and XLA versions, so the test compares only where ``installed_versions()`` equals that record:
+every file differed between a Zen 1 and a Zen 5 EPYC at one commit, the sac case included. On
+another machine, record at the commit before the change, then ``--check`` at the change.
 """
 
 from __future__ import annotations
@@ -37,13 +36,29 @@ VERSIONS = os.path.join(HERE, "versions.json")
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx")
 
 
+def cpu_kind() -> str:
+    """The CPU as far as rounding goes: /proc/cpuinfo's model name and cpu family, and whether it has
+    AVX-512 (XLA's vector code, so the rounding, differs with it): "AMD EPYC, family 26, AVX-512"."""
+    from ampo_jax.bench.harness import cpu_name
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return cpu_name()
+    family = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("cpu family")), "?")
+    avx512 = "avx512f" in info.split()  # a token of the "flags" lines only
+    return f"{cpu_name()}, family {family}, {'AVX-512' if avx512 else 'no AVX-512'}"
+
+
 def installed_versions() -> dict[str, str]:
     """What decides the goldens' rounding here: the packages' versions, jax's backend, the CPU."""
     from importlib.metadata import version
 
     import jax
 
-    return {**{p: version(p) for p in PACKAGES}, "backend": jax.default_backend(), "machine": platform.machine()}
+    return {**{p: version(p) for p in PACKAGES}, "backend": jax.default_backend(), "machine": platform.machine(),
+            "cpu": cpu_kind()}
 
 
 def recorded_versions() -> dict[str, str]:
