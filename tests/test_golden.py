@@ -10,13 +10,13 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "golden"))
 import record  # noqa: E402
 
-# Recorded with the versions in tests/golden/versions.json (jax/jaxlib 0.10.2, mujoco 3.17.0, x86_64
-# CPU): other XLA or MuJoCo versions may round differently, so the comparison runs only on those.
-# The files in the repository were last recorded on a 2-core AMD EPYC (2026-12-22, after the model
-# training began running vmapped seeds one at a time: every model-based case moved by rounding,
-# at most 5e-3 relative, the sac case not at all); an Intel Xeon rounds some of them differently.
-# The pets, slbo, mbpo-multistep and study files were added on an older AMD EPYC (Zen 1, 2026-12-24),
-# where the other files, recorded again at the same commit, came out byte for byte the same.
+# Recorded with the versions and the CPU kind in tests/golden/versions.json (jax/jaxlib 0.10.2, mujoco
+# 3.17.0, x86_64, the CPU's model name, family and AVX-512): other XLA or MuJoCo versions and other
+# CPU kinds round differently (a Zen 1 and a Zen 5 EPYC differed in every file at one commit), so
+# the comparison runs only there. The files were last recorded on a Zen 5 EPYC (family 26,
+# 2026-12-24) when the model training's set-up began following the buffer's fill (the split and
+# the bootstraps by keyed hashes, the training MSE on a sample): against the files recorded on that
+# machine at the commit before, every model-based file moved and the sac file did not.
 _HAVE, _RECORDED = record.installed_versions(), record.recorded_versions()
 _DIFF = ", ".join(f"{k} {_HAVE.get(k)} (recorded {v})" for k, v in _RECORDED.items() if _HAVE.get(k) != v)
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(_DIFF), reason=f"golden files are exact for other versions: {_DIFF}")]

@@ -298,17 +298,20 @@ def model_targets(obs: jax.Array, reward: jax.Array, next_obs: jax.Array) -> jax
     return jnp.concatenate([reward[..., None], next_obs - obs], axis=-1)
 
 
-def continues(data, size) -> jax.Array:
-    """Which rows continue into the next one: bool [N], row i iff i + 1 < size, it did not terminate
-    and the next row starts where it ended (obs[i+1] == next_obs[i] exactly, which no reset, after a
-    terminal or a time-limit cut, passes). The real buffer is one env's steps in order and never
-    wraps in a run (``algorithms.replay_capacity`` clips it to the run's steps); were it to wrap, its
-    newest row would be ptr - 1, not size - 1, and the chaining test still refuses the seam.
-    data: as ``train``'s (obs, next_obs, terminated); size: the fill level (may be traced)."""
+def continues(data, size, rows=None) -> jax.Array:
+    """Which rows continue into the next one: bool [N] (or shaped like ``rows``, the rows asked
+    about), row i iff i + 1 < size, it did not terminate and the next row starts where it ended
+    (obs[i+1] == next_obs[i] exactly, which no reset, after a terminal or a time-limit cut, passes).
+    The real buffer is one env's steps in order and never wraps in a run
+    (``algorithms.replay_capacity`` clips it to the run's steps); were it to wrap, its newest row
+    would be ptr - 1, not size - 1, and the chaining test still refuses the seam.
+    data: as ``train``'s (obs, next_obs, terminated); size: the fill level (may be traced); rows: int
+    indices in [0, N) (default: every row)."""
     obs, next_obs = data_field(data, "obs"), data_field(data, "next_obs")
-    following = jnp.roll(obs, -1, axis=0)  # obs[i+1]; row N-1 gets row 0, refused by i + 1 < size
-    chained = jnp.all(following == next_obs, axis=-1)
-    return (jnp.arange(obs.shape[0]) + 1 < size) & chained & (data_field(data, "terminated") == 0)
+    N = obs.shape[0]
+    rows = jnp.arange(N) if rows is None else rows
+    chained = jnp.all(obs[jnp.minimum(rows + 1, N - 1)] == next_obs[rows], axis=-1)  # row N-1: refused below
+    return (rows + 1 < size) & chained & (data_field(data, "terminated")[rows] == 0)
 
 
 def normalize(normalizer: Normalizer, x: jax.Array) -> jax.Array:

@@ -1,5 +1,6 @@
 """Training the dynamics ensemble (``dynamics``) on real transitions: the data prepared once per
-training (bootstrap draws, standardization, the holdout split), minibatch passes with early stopping
+training at a cost that follows the buffer's fill (the holdout split, the normalizer refit, each
+member's bootstrap as a keyed hash), minibatch passes with early stopping
 on the holdout MSE, and a fixed number of Adam steps (SLBO's stages).
 
 ``train`` is jittable with the config as a static argument (``jax.jit(train, static_argnames=
@@ -15,9 +16,9 @@ import jax
 import jax.numpy as jnp
 
 from ampo_jax import nets
-from ampo_jax.dynamics import (DynamicsConfig, ModelParams, ModelState, Normalizer, data_field, holdout_mse,
-                               member_select, model_inputs, model_loss, model_targets, multistep_training_loss,
-                               normalize, optimizer, rows_mse)
+from ampo_jax.dynamics import (DynamicsConfig, ModelParams, ModelState, Normalizer, continues, data_field,
+                               holdout_mse, member_select, model_inputs, model_loss, model_targets,
+                               multistep_training_loss, normalize, optimizer, rows_mse)
 
 
 def _mix32(x: jax.Array) -> jax.Array:
@@ -63,7 +64,6 @@ def bootstrap_positions(seeds: jax.Array, n_train, t: jax.Array) -> jax.Array:
 
 
 _BLOCK = 4096  # rows per block of ``prepare``'s loops over the data
-
 
 _AFFINE_LIMIT = 1 << 20  # (a * t) mod n in int32 is exact below this (see ``shuffle_order``)
 
@@ -239,18 +239,16 @@ def windows(d: TrainingData, rows_b: jax.Array, valid: jax.Array, config: Dynami
     """The multi-step loss's windows starting at buffer rows rows_b [E, B] (``valid`` [B] as a
     minibatch's): rows i, ..., i + H - 1 of the buffer as (obs_w, act_w, y_w, cont_w, valid_w) of
     ``multistep_loss``, [E, B, H, ...]; a step past the last filled row is not valid (and reads zeros).
-    cont_w is ``continues`` at those rows, computed here for them alone."""
-    obs, next_obs = data_field(d.data, "obs"), data_field(d.data, "next_obs")
+    cont_w is ``continues`` at those rows alone."""
+    obs = data_field(d.data, "obs")
     N = obs.shape[0]
     rows_w = rows_b[..., None] + jnp.arange(config.multistep_h)  # [E, B, H]
     idx = jnp.minimum(rows_w, N - 1)
     filled = rows_w < d.size
     keep = lambda v: jnp.where(filled.reshape(filled.shape + (1,) * (v.ndim - filled.ndim)), v, 0.0)
     obs_w = keep(obs[idx])
-    y_w = keep(model_targets(obs[idx], data_field(d.data, "reward")[idx], next_obs[idx]))
-    cont_w = ((rows_w + 1 < d.size) & jnp.all(obs[jnp.minimum(idx + 1, N - 1)] == next_obs[idx], axis=-1)
-              & (data_field(d.data, "terminated")[idx] == 0))
-    return obs_w, keep(data_field(d.data, "act")[idx]), y_w, cont_w, valid[:, None] & filled
+    y_w = keep(model_targets(obs[idx], data_field(d.data, "reward")[idx], data_field(d.data, "next_obs")[idx]))
+    return obs_w, keep(data_field(d.data, "act")[idx]), y_w, continues(d.data, d.size, idx), valid[:, None] & filled
 
 
 def num_minibatches(d: TrainingData, config: DynamicsConfig) -> jax.Array:
