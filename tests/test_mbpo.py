@@ -212,7 +212,10 @@ def test_vmapped_model_training_runs_each_seed_alone_and_equals_it(monkeypatch):
     cfg = C.resolve("inverted_pendulum", "mbpo", "smoke", {"model.max_passes": "40"})
     n, seeds = 400, 3
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    lrs = jnp.array([1e-3, 3e-3, 1e-2])
+    # learning rates that stop the seeds at different passes (24, 15, 13 here); at 1e-2 (batch 32)
+    # the training is chaotic: the two programs' rounding, 1e-7 relative after a pass, grew to 60% in
+    # a member's last-pass NLL by pass 22 (2026-12-24), so that rate compared noise, not the programs
+    lrs = jnp.array([1e-3, 3e-3, 5e-3])
 
     def one(key, lr):
         k_data, k_init, k_train = jax.random.split(key, 3)
@@ -239,7 +242,7 @@ def test_vmapped_model_training_runs_each_seed_alone_and_equals_it(monkeypatch):
             assert bool(ok) and bool(ok_1)
             np.testing.assert_array_equal(model.elites, model_1.elites)
             chex.assert_trees_all_close(stats, stats_1, rtol=1e-2)
-            # rounding differs between the programs and grows over 10-30 passes (most at lr 1e-2):
+            # rounding differs between the programs and grows over 10-30 passes (most at lr 5e-3):
             # each leaf within 0.5% of its largest entry; Adam's moments, which follow the last
             # minibatches' gradients, within 5%
             for frac, tree, tree_1 in ((5e-3, (model.params, model.normalizer), (model_1.params, model_1.normalizer)),
