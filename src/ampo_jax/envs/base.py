@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import mujoco
 from flax import struct
 
-from ampo_jax.envs import contacts
+from ampo_jax.envs import contacts, integrators
 
 with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" without a GPU
     from mujoco import mjx
@@ -216,7 +216,7 @@ class MjxEnv:
     def _physics_step(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         data = data.replace(ctrl=ctrl)
         with contacts.c_contact_frames() if self.c_contact_frames else contextlib.nullcontext():
-            return jax.lax.scan(lambda d, _: (mjx.step(self.sys, d), None), data, None, self.n_frames)[0]
+            return jax.lax.scan(lambda d, _: (integrators.step(self.sys, d), None), data, None, self.n_frames)[0]
 
     def action_to_ctrl(self, action: jax.Array) -> jax.Array:
         """Map an action in [-1, 1]^act_dim (clipped) onto the actuators' control ranges."""
