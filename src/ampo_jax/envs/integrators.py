@@ -7,7 +7,8 @@ the solver's loop) for XLA to compile. ``step`` does the same arithmetic in the 
 four evaluations as one rolled loop: one copy. Euler and implicit steps go to ``mjx.step`` unchanged.
 
 It uses MJX's internal integrator helpers, so it is tied to the pinned ``mujoco-mjx`` version; the
-tests compare it with ``mjx.step`` and with MuJoCo C (``tests/test_envs.py``).
+tests compare it with ``mjx.step`` (``tests/test_integrators.py``) and with MuJoCo C
+(``tests/test_gym_reference.py``).
 """
 
 from __future__ import annotations
