@@ -329,3 +329,29 @@ def test_the_engines_workers_import_no_jax_to_run_a_cell():
              "print(sorted(m for m in ('jax', 'jaxlib', 'flax', 'ampo_jax.sweep', 'ampo_jax.run') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize("exited", [False, True])
+def test_stop_cell_returns_while_the_interrupted_thread_holds_popens_lock(exited):
+    """submitit calls ``CellTask.checkpoint`` from its SIGUSR2 handler, which can interrupt the
+    task's ``proc.poll()`` with Popen's (non-reentrant) wait lock held: a ``proc.wait()`` there never
+    returned, and the preempted job hung with its finished cell an unreaped zombie (seen twice on
+    a Zen 5 EPYC, where a smoke cell ends within a second). Here the lock is held while
+    ``stop_cell`` runs, for a cell still running (it exits 130 on SIGINT) and one already exited."""
+    child = ("import signal, sys, time; signal.signal(signal.SIGINT, lambda *a: sys.exit(130)); "
+             "print('ready', flush=True); time.sleep(0 if sys.argv[1] == '1' else 60)")
+    proc = subprocess.Popen([sys.executable, "-c", child, str(int(exited))], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    if exited:
+        deadline = time.time() + 10
+        while time.time() < deadline and open(f"/proc/{proc.pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z":
+            time.sleep(0.01)
+    result = {}
+    with proc._waitpid_lock:  # as the interrupted proc.poll() holds it
+        stopper = threading.Thread(target=lambda: result.update(code=executors.stop_cell(proc, 5.0)), daemon=True)
+        stopper.start()
+        stopper.join(15)
+        assert not stopper.is_alive(), "stop_cell blocked on Popen's lock"
+    assert result["code"] == (0 if exited else 130)
+    assert proc.poll() == result["code"]  # the Popen agrees once the lock is free
+    proc.stdout.close()

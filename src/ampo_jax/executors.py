@@ -144,18 +144,36 @@ def start_cell(args: list[str], job: str = "") -> subprocess.Popen:
                             preexec_fn=_cell_signals)
 
 
+def _exit_code(proc: subprocess.Popen) -> Optional[int]:
+    """The cell's exit code once it has exited, else None: reaped by ``os.waitpid`` itself, not by
+    ``proc.poll``, whose lock the interrupted main thread may hold (``stop_cell`` runs in a signal
+    handler; Popen's lock is not reentrant, so ``proc.wait()`` there could wait forever)."""
+    if proc.returncode is not None:
+        return proc.returncode
+    try:
+        pid, status = os.waitpid(proc.pid, os.WNOHANG)
+    except ChildProcessError:  # reaped meanwhile by Popen, which then holds the code
+        return proc.returncode if proc.returncode is not None else 0
+    if pid == 0:
+        return None
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode
+
+
 def stop_cell(proc: subprocess.Popen, wait_s: float) -> int:
     """Stop a cell process after its epoch (SIGINT: it checkpoints and exits 130); one still running
-    after ``wait_s`` gets a second SIGINT (stop at once: the last complete checkpoint stays), then SIGKILL."""
+    after ``wait_s`` gets a second SIGINT (stop at once: the last complete checkpoint stays), then SIGKILL.
+    Safe in a signal handler that interrupted a ``proc.poll()`` (``_exit_code``)."""
     for sig, patience in ((signal.SIGINT, wait_s), (signal.SIGINT, 10.0), (signal.SIGKILL, 30.0)):
-        if proc.poll() is not None:
+        if _exit_code(proc) is not None:
             break
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=patience)
-        except subprocess.TimeoutExpired:
-            pass
-    return proc.wait()
+        os.kill(proc.pid, sig)
+        deadline = time.monotonic() + patience
+        while _exit_code(proc) is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+    while _exit_code(proc) is None:  # after SIGKILL: only the kernel can delay it
+        time.sleep(0.02)
+    return proc.returncode
 
 
 def wait_forwarding_sigint(proc: subprocess.Popen) -> int:
