@@ -152,7 +152,7 @@ def _exit_code(proc: subprocess.Popen) -> Optional[int]:
         return proc.returncode
     try:
         pid, status = os.waitpid(proc.pid, os.WNOHANG)
-    except ChildProcessError:  # reaped meanwhile by Popen, which then holds the code
+    except ChildProcessError:  # reaped elsewhere, its code lost: 0, as Popen itself reports then
         return proc.returncode if proc.returncode is not None else 0
     if pid == 0:
         return None
