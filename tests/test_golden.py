@@ -14,11 +14,11 @@ import record  # noqa: E402
 # 3.17.0, x86_64, the CPU's model name, family and AVX-512): other XLA or MuJoCo versions and other
 # CPU kinds round differently (a Zen 1 and a Zen 5 EPYC differed in every file at one commit), so
 # the comparison runs only there. The files were last recorded on a Zen 5 EPYC (family 26,
-# 2026-12-24) when the model training's set-up began following the buffer's fill (the split and
-# the bootstraps by keyed hashes, the training MSE on a sample): against the files recorded on that
-# machine at the commit before, every model-based file moved and the sac file did not.
-_HAVE, _RECORDED = record.installed_versions(), record.recorded_versions()
-_DIFF = ", ".join(f"{k} {_HAVE.get(k)} (recorded {v})" for k, v in _RECORDED.items() if _HAVE.get(k) != v)
+# 2026-12-24) twice: when the model training's set-up began following the buffer's fill (the split
+# and the bootstraps by keyed hashes, the training MSE on a sample), against the files recorded on
+# that machine at the commit before, every model-based file moved and the sac file did not; then
+# when the RK4 envs' step became one rolled loop (envs/integrators.py), every file moved, sac's too.
+_DIFF = ", ".join(f"{k} {have} (recorded {v})" for k, (have, v) in record.version_differences().items())
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(_DIFF), reason=f"golden files are exact for other versions: {_DIFF}")]
 
 

@@ -246,7 +246,7 @@ def test_train_steps_takes_exactly_n_adam_steps_across_passes_without_recompilin
 # had stayed the same from the commit before the option (db6a27c). Compared only where the goldens are.
 NLL_FINGERPRINT = "d2aba1030afe3c09304185344f78f0ede0f5d056c4a173944d7ef6b998ce75e0"
 
-_DIFF = {k: v for k, v in record.recorded_versions().items() if record.installed_versions().get(k) != v}
+_DIFF = record.version_differences()
 
 
 @pytest.mark.skipif(bool(_DIFF), reason=f"fingerprint recorded with other versions or CPU kind: {_DIFF}")

@@ -66,6 +66,12 @@ def recorded_versions() -> dict[str, str]:
         return json.load(f)
 
 
+def version_differences() -> dict[str, tuple]:
+    """{key: (installed, recorded)} for each recorded version or CPU kind this machine does not match."""
+    have = installed_versions()
+    return {k: (have.get(k), v) for k, v in recorded_versions().items() if have.get(k) != v}
+
+
 def case_name(env: str, algo: str) -> str:
     return f"{env}-{algo}"
 
