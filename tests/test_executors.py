@@ -4,8 +4,9 @@ whole interrupted-and-resumed sweeps are slow tests (``make test-slow``), the lo
 
 The cells are test_sweep's two SAC cells at 40 epochs with the replay buffer held at the shared
 smoke runs' 300 slots: the same programs as the shared 4-epoch runs (so the compilation cache
-serves them), but enough epochs that a cell is still training when a test stops it (a smoke SAC
-epoch and its checkpoint take about 0.3 s: a cell trains for about 12 s after its first epoch)."""
+serves them). A smoke SAC epoch takes 0.3 s on one CPU and under 0.05 s on another, so a cell that
+starts first could finish its 40 before the other logs one: the Ctrl-C tests pause each cell
+(SIGSTOP) once it has logged an epoch, until every cell has (``hold_each_cell_after_an_epoch``)."""
 
 import os
 import re
@@ -58,6 +59,28 @@ def wait_until(condition, what, proc=None):
         time.sleep(0.02)
 
 
+def hold_each_cell_after_an_epoch(out, proc=None):
+    """Wait until every cell has logged an epoch, pausing each (SIGSTOP to its lock's process, the one
+    training it) once it has, so none finishes its 40 while another is still starting; then let them
+    all go on (SIGCONT). A test interrupts right after: every cell is then mid-run, on any CPU."""
+    paused = {}
+
+    def every_cell_paused():
+        for name in CELLS:
+            if name not in paused and epochs_logged(out, name) >= 1:
+                holder = locks.read_lock(locks.lock_path(out, name))
+                assert holder is not None and epochs_logged(out, name) < EPOCHS, f"{name} finished unpaused"
+                os.kill(holder["pid"], signal.SIGSTOP)
+                paused[name] = holder["pid"]
+        return len(paused) == len(CELLS)
+
+    try:
+        wait_until(every_cell_paused, "every cell logged an epoch", proc)
+    finally:
+        for pid in paused.values():
+            os.kill(pid, signal.SIGCONT)
+
+
 def assert_resumable(out, name):
     """Stopped after an epoch, checkpointed: not complete, a checkpoint at the epochs done."""
     summary = rundir.read_summary(os.path.join(out, name))
@@ -102,7 +125,7 @@ def test_ctrl_c_on_local_workers_stops_every_cell_checkpointed_and_the_same_comm
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        wait_until(lambda: all(epochs_logged(out, name) >= 1 for name in CELLS), "both cells logged an epoch", proc)
+        hold_each_cell_after_an_epoch(out, proc)
         proc.send_signal(signal.SIGINT)
         text, _ = proc.communicate(timeout=DEADLINE_S)
     finally:
@@ -181,7 +204,7 @@ def test_ray_local_trains_the_sweep_and_ctrl_c_cancels_every_cell_checkpointed(l
     handler = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
     try:
         def interrupt():
-            wait_until(lambda: all(epochs_logged(out, name) >= 1 for name in CELLS), "both cells logged an epoch")
+            hold_each_cell_after_an_epoch(out)
             os.kill(os.getpid(), signal.SIGINT)
 
         watcher = threading.Thread(target=interrupt)

@@ -51,11 +51,14 @@ def run(step, sys, data, ctrl):
     return jax.jit(lambda d, c: jax.lax.scan(body, d, c)[1])(data, ctrl)
 
 
-@pytest.mark.parametrize("name", ["hopper", pytest.param("ant", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", ["inverted_pendulum", *(pytest.param(n, marks=pytest.mark.slow)
+                                                          for n in ("hopper", "ant"))])
 def test_rolled_rk4_is_mjx_rk4_to_float32_rounding(name):
-    """Hopper (hinge and slide joints) and ant (a free joint: its quaternion's first stage must be the
-    start's, not one integrated by zero and renormalized): every qpos and qvel of 25 physics steps
-    under random controls within 1e-4 of ``mjx.step``'s, most of them much closer."""
+    """Inverted pendulum (a cart's slide joint and a pole's hinge), hopper (hinges on a slide, floor
+    contacts) and ant (a free joint: its quaternion's first stage must be the start's, not one
+    integrated by zero and renormalized): every qpos and qvel of 25 physics steps under random
+    controls within 1e-4 of ``mjx.step``'s, most of them much closer. Hopper and ant are slow tests:
+    the two programs of hopper took 52 s to compile on 2 cores (inverted pendulum's 15 s)."""
     env, data, ctrl = start(name)
     assert env.sys.opt.integrator == mjx.IntegratorType.RK4
     ours = run(integrators.step, env.sys, data, ctrl)
