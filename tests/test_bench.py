@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import adaptation, algorithms, config as config_lib, dynamics, envs, loop, model_training, planner, sac
+from ampo_jax import adaptation, algorithms, cli, config as config_lib, dynamics, envs, loop, model_training, planner, sac
 from ampo_jax.bench import epochs, harness, phases, plans, reference, report, units
 
 
@@ -266,18 +266,27 @@ def _cli(*args, cwd=None):
                           cwd=cwd)
 
 
-def test_bad_input_is_one_line_and_writes_nothing(tmp_path):
+def _refused(capsys, *args) -> str:
+    """``ampo bench ARGS`` in this process (a refusal happens before anything is measured, so a fresh
+    process would only add its imports): it must exit with code 2; returns what it printed on stderr."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["bench", *args])
+    assert exit_.value.code == 2
+    return capsys.readouterr().err
+
+
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "b"
-    p = _cli("--env", "nope", "--out", str(out))
-    assert p.returncode == 2 and "unknown env 'nope'" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    err = _refused(capsys, "--env", "nope", "--out", str(out))
+    assert "unknown env 'nope'" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
     out.mkdir()
     (out / "bench.json").write_text("{}")
-    p = _cli("--quick", "--out", str(out))
-    assert p.returncode == 2 and "--overwrite" in p.stderr and "Traceback" not in p.stderr
+    err = _refused(capsys, "--quick", "--out", str(out))
+    assert "--overwrite" in err and "Traceback" not in err
     assert (out / "bench.json").read_text() == "{}"
-    p = _cli("--quick")
-    assert p.returncode == 2 and "--out" in p.stderr
+    assert "--out" in _refused(capsys, "--quick")
 
 
 @pytest.mark.slow
@@ -584,10 +593,10 @@ def test_ab_arms_get_their_dashes():
      "preset 'mbpo' is not defined for pets"),
     (["--ab=", "--ab", "a=1", "--unit", "epoch", "--set", "loop.nope=1"], "loop.nope"),
 ])
-def test_ab_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
+def test_ab_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message, capsys):
     out = tmp_path / "ab"
-    p = _cli("--out", str(out), *args)
-    assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    err = _refused(capsys, "--out", str(out), *args)
+    assert message in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
 
 

@@ -217,6 +217,7 @@ def test_the_study_is_one_program_compiled_once_for_all_its_values(vmapped):
 # ---- resume ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 30 s more; the same session code resumes a single run in test_checkpoint's fast tests
 def test_a_resumed_study_equals_the_uninterrupted_one_in_every_point_folder(vmapped, resumed):
     (whole, _), (out, crashed) = vmapped, resumed
     # the crash: epoch 2's rows were written in each point folder, its checkpoint was not
@@ -229,8 +230,8 @@ def test_a_resumed_study_equals_the_uninterrupted_one_in_every_point_folder(vmap
     assert os.listdir(os.path.join(out, rundir.CHECKPOINT_DIR)) == ["4"]
 
 
-def test_resuming_a_study_folder_with_another_study_is_refused(resumed, capsys):
-    out, _ = resumed
+def test_resuming_a_study_folder_with_another_study_is_refused(vmapped, capsys):
+    out, _ = vmapped
     before = {d: smoke_runs.text(d) for d in point_dirs(out)}
     with pytest.raises(SystemExit) as exit_:
         cli.main(["train", *smoke_runs.ARGS, "--algo", ALGO, "--vmap", "adapt.stop_epoch=0,2",
