@@ -200,7 +200,8 @@ def _result(ratio=2.0):
     for name in phases.PEER_UNITS:
         ph[name].update(compiled_over_pytorch=ratio, pytorch=pt)
     ph["model_step"]["training_pass_over_pytorch"] = ratio
-    epoch = dict(chunks=4, model_passes=phases.EPOCH_MODEL_PASSES, mbpo_over_pytorch=ratio)
+    epoch = dict(chunks=4, model_passes=phases.EPOCH_MODEL_PASSES, mbpo_over_pytorch=ratio, g2=400,
+                 mbpo_s=100.0, ampo_s=140.0)
     return dict(phases=dict(env="hopper", phases=ph, paper_epoch=epoch), matmul=dict(large=dict(gflops=80.0)),
                 epochs=dict(compiled_over_per_step=2.0, seeds=[dict(seeds=1, epoch_over_one_seed=1.0),
                                                                dict(seeds=4, epoch_over_one_seed=3.5)]))
@@ -208,7 +209,7 @@ def _result(ratio=2.0):
 
 def test_targets_report_met_and_missed():
     met = {t["target"]: t["met"] for t in report.targets(_result())}
-    assert all(met.values()) and len(met) == 11
+    assert all(met.values()) and len(met) == 12
     assert "SAC phase >= 60% of the large-matmul GFLOP/s" in met and "4 vmapped seeds <= 4x one seed" in met
     assert "JAX compiled >= 1.3x PyTorch: SAC update" in met
     assert "JAX compiled >= 1.5x PyTorch: hopper paper-preset MBPO epoch (4 trainings x 20 passes)" in met
@@ -218,10 +219,15 @@ def test_targets_report_met_and_missed():
     r["epochs"]["seeds"][1]["epoch_over_one_seed"] = 4.2
     r["phases"]["phases"]["adapt_iteration"]["compiled_over_pytorch"] = 1.49
     r["phases"]["phases"]["sac_update"]["compiled_over_pytorch"] = 1.31  # its bar is 1.3x
-    missed = [t["target"] for t in report.targets(r) if not t["met"]]
-    assert len(missed) == 4
+    r["phases"]["paper_epoch"].update(ampo_s=151.0)  # 1.51x MBPO's 100 s
+    rows = {t["target"]: t for t in report.targets(r)}
+    missed = [name for name, t in rows.items() if not t["met"]]
+    assert len(missed) == 5
     assert any("SAC phase" in t for t in missed) and any("rollout step" in t for t in missed)
     assert any("4 vmapped seeds" in t for t in missed) and any("PyTorch: adaptation iteration" in t for t in missed)
+    assert rows["AMPO's adapting epoch <= 1.5x MBPO's (composed, paper preset)"]["value"] == "1.51x (151.0 s over 100.0 s)"
+    r["phases"]["paper_epoch"]["g2"] = 0  # an algorithm that does not adapt: no such target
+    assert not any("AMPO" in t["target"] for t in report.targets(r))
 
 
 def test_pytorch_targets_without_torch_are_not_measured():
@@ -240,7 +246,7 @@ def test_targets_come_from_the_reference_file():
     rows = {t["target"]: t["met"] for t in report.targets(_result(), limits)}
     assert rows["SAC phase >= 90% of the large-matmul GFLOP/s"] is False
     assert rows["JAX compiled >= 2.5x PyTorch: SAC update"] is False
-    assert sum(rows.values()) == 9
+    assert sum(rows.values()) == 10
     assert reference.section("targets")["sac_matmul_share_min"] == 0.6  # load() hands out fresh copies
 
 
