@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ampo_jax import adaptation, algorithms, cli, config as config_lib, dynamics, envs, loop, model_training, planner, sac
+from ampo_jax import (adaptation, algorithms, cli, config as config_lib, dynamics, envs, loop, model_training, planner,
+                      sac)
 from ampo_jax.bench import epochs, harness, phases, plans, reference, report, units
 
 
@@ -225,7 +226,8 @@ def test_targets_report_met_and_missed():
     assert len(missed) == 5
     assert any("SAC phase" in t for t in missed) and any("rollout step" in t for t in missed)
     assert any("4 vmapped seeds" in t for t in missed) and any("PyTorch: adaptation iteration" in t for t in missed)
-    assert rows["AMPO's adapting epoch <= 1.5x MBPO's (composed, paper preset)"]["value"] == "1.51x (151.0 s over 100.0 s)"
+    ampo = rows["AMPO's adapting epoch <= 1.5x MBPO's (composed, paper preset)"]
+    assert ampo["value"] == "1.51x (151.0 s over 100.0 s)"
     r["phases"]["paper_epoch"]["g2"] = 0  # an algorithm that does not adapt: no such target
     assert not any("AMPO" in t["target"] for t in report.targets(r))
 
