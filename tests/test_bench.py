@@ -202,7 +202,7 @@ def _result(ratio=2.0):
         ph[name].update(compiled_over_pytorch=ratio, pytorch=pt)
     ph["model_step"]["training_pass_over_pytorch"] = ratio
     epoch = dict(chunks=4, model_passes=phases.EPOCH_MODEL_PASSES, mbpo_over_pytorch=ratio, g2=400,
-                 mbpo_s=100.0, ampo_s=140.0)
+                 mbpo_s=100.0, ampo_s=140.0, ampo_over_mbpo=1.4)
     return dict(phases=dict(env="hopper", phases=ph, paper_epoch=epoch), matmul=dict(large=dict(gflops=80.0)),
                 epochs=dict(compiled_over_per_step=2.0, seeds=[dict(seeds=1, epoch_over_one_seed=1.0),
                                                                dict(seeds=4, epoch_over_one_seed=3.5)]))
@@ -220,7 +220,7 @@ def test_targets_report_met_and_missed():
     r["epochs"]["seeds"][1]["epoch_over_one_seed"] = 4.2
     r["phases"]["phases"]["adapt_iteration"]["compiled_over_pytorch"] = 1.49
     r["phases"]["phases"]["sac_update"]["compiled_over_pytorch"] = 1.31  # its bar is 1.3x
-    r["phases"]["paper_epoch"].update(ampo_s=151.0)  # 1.51x MBPO's 100 s
+    r["phases"]["paper_epoch"].update(ampo_s=151.0, ampo_over_mbpo=1.51)  # over MBPO's 100 s
     rows = {t["target"]: t for t in report.targets(r)}
     missed = [name for name, t in rows.items() if not t["met"]]
     assert len(missed) == 5

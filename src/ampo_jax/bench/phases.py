@@ -354,6 +354,7 @@ def paper_epoch(cfg: config_lib.Config, phases: dict) -> dict:
                g2=algorithms.adapt_steps(cfg, 0) if algorithms.adapting(cfg, 0) else 0,
                model_pass_s=ours["training_pass"], **epoch_parts(cfg, ours))
     out["mbpo_without_model_training_s"] = out["mbpo_s"] - out["model_training_s"]
+    out["ampo_over_mbpo"] = out["ampo_s"] / out["mbpo_s"]  # the adapting epoch over MBPO's
     pt = {name: phases[name].get("pytorch") or PYTORCH_NULL for name in PEER_UNITS}
     theirs = {name: pt[name]["s"] for name in PEER_UNITS}
     theirs.update(env_step=ours["env_step"], training_pass=pt["model_step"].get("training_pass_s"))

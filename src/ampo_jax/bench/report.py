@@ -81,7 +81,7 @@ def targets(result: dict, limits: dict | None = None) -> list[dict]:
                          met=scaled[0]["epoch_over_one_seed"] <= ratio))
     e = result["phases"]["paper_epoch"]
     if e["g2"]:  # the bench's algorithm adapts in epoch 0
-        most, over = t["ampo_over_mbpo_max"], e["ampo_s"] / e["mbpo_s"]
+        most, over = t["ampo_over_mbpo_max"], e["ampo_over_mbpo"]
         rows.append(dict(target=f"AMPO's adapting epoch <= {most:g}x MBPO's (composed, paper preset)",
                          value=f"{over:.2f}x ({e['ampo_s']:.1f} s over {e['mbpo_s']:.1f} s)", met=over <= most))
     return rows + pytorch_targets(result["phases"], t)
@@ -176,7 +176,7 @@ def _paper_epoch(result: dict, pt: dict) -> list[str]:
              f"- MBPO's epoch: **{e['mbpo_s']:.1f} s** ({e['mbpo_without_model_training_s']:.1f} s without model "
              "training)",
              f"- AMPO adds {e['g2']} adaptation iterations per chunk while it adapts: {e['adapt_s_epoch0']:.1f} s, "
-             f"so its adapting epoch takes **{e['ampo_s']:.1f} s, {e['ampo_s'] / e['mbpo_s']:.2f}x MBPO's**"]
+             f"so its adapting epoch takes **{e['ampo_s']:.1f} s, {e['ampo_over_mbpo']:.2f}x MBPO's**"]
     their = e.get("pytorch")
     if their is None:
         lines.append("- the same epoch from the PyTorch references: not measured")
