@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from ampo_jax import threefry  # noqa: F401  (jax.random's hash, compiled faster on CPU)
+
 Initializer = Callable[[jax.Array, tuple], jax.Array]  # (key, shape [*lead, in, out]) -> weights
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+from ampo_jax import threefry  # noqa: F401  (jax.random's hash, compiled faster on CPU)
 from ampo_jax.envs.base import EnvSpec, EnvState, MjxEnv, SolverOptions
 from ampo_jax.envs import tasks
 from ampo_jax.envs.tasks import MODELS
