@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import os
 
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))  # Threefry-2x32's rotation constants (Salmon et al. 2011)
 KEY_PARITY = 0x1BD11BDA
@@ -30,8 +32,6 @@ _registered = False
 
 
 def _rotate_left(x, d):
-    from jax import lax
-
     five_bits = np.uint32(31)
     return lax.shift_left(x, d & five_bits) | lax.shift_right_logical(x, (np.uint32(32) - d) & five_bits)
 
@@ -46,9 +46,6 @@ def _round_group(x, rotations):
 def hash_2x32(key1, key2, x1, x2):
     """Threefry-2x32 of the counters (x1, x2) under the key (key1, key2), uint32 arrays: the rolled
     loop of jax's CPU lowering, shift amounts masked."""
-    import jax.numpy as jnp
-    from jax import lax
-
     ks = [key1, key2, key1 ^ key2 ^ np.uint32(KEY_PARITY)]
     x = [x1 + ks[0], x2 + ks[1]]
 
