@@ -12,8 +12,8 @@ LLVM time and most of the init program's (docs/benchmarks.md, "Threefry's shifts
 gives the CPU the same rolled loop with each shift amount masked to its low 5 bits (``d & 31``).
 Threefry's rotations are 1..31, so masking changes no amount, and no value: every operation is on
 uint32, exact. LLVM knows that a masked amount is below 32, drops the tests and has nothing to
-unswitch. Same loop, same op count in the HLO, so XLA's own passes do not grow (the unrolled
-lowering jax uses on GPU did: docs/benchmarks.md). tests/test_threefry.py checks the hash against
+unswitch. The same loop, with one ``and`` per shift more in the HLO, so XLA's own passes do not
+grow (with the unrolled lowering jax uses on GPU they did: docs/benchmarks.md). tests/test_threefry.py checks the hash against
 Random123's known answers and a NumPy Threefry-2x32 on random keys and counters, and that jax's
 samplers give the same draws through it.
 """
