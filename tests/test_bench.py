@@ -592,8 +592,22 @@ def test_ab_arms_get_their_dashes():
     assert ab.normalize("  ") == ""
 
 
+def test_ab_arms_set_upper_case_names_as_variables_and_the_rest_as_flags():
+    from ampo_jax.bench import ab
+
+    assert ab.parse_arm("xla_a=1 AMPO_JAX_STOCK_THREEFRY=1 --xla_b=B=2 Z9_=") == (
+        "--xla_a=1 --xla_b=B=2", {"AMPO_JAX_STOCK_THREEFRY": "1", "Z9_": ""})
+    # one spelling per arm, so the same arm written two ways is refused as a repeat
+    assert ab.normalize("xla_b=2 B=1 A=0 --xla_a=1") == ab.normalize("A=0 --xla_b=2 --xla_a=1 B=1") == \
+        "A=0 B=1 --xla_b=2 --xla_a=1"
+    assert ab.normalize("A=0") == "A=0"
+
+
 @pytest.mark.parametrize("args, message", [
-    (["--ab="], "--ab needs at least two XLA_FLAGS strings, got 1"),
+    (["--ab="], "--ab needs at least two arms (XLA_FLAGS strings), got 1"),
+    (["--ab=", "--ab", "XLA_FLAGS=--a=1"], "--ab arm 'XLA_FLAGS=--a=1' sets XLA_FLAGS, which the A/B sets itself"),
+    (["--ab=", "--ab", "AMPO_JAX_CACHE_DIR=/tmp/c"], "sets AMPO_JAX_CACHE_DIR, which the A/B sets itself"),
+    (["--ab", "B=1 A=2", "--ab", "A=2 B=1"], "--ab arms must differ"),
     (["--ab=", "--ab", "a=1", "--rounds", "4"], "--rounds must be >= 5, got 4: with 4 fresh processes per arm "
      "the smallest Mann-Whitney p is 0.029"),
     (["--ab=", "--ab", "a=1", "--rounds", "0"], "--rounds must be >= 5, got 0"),
@@ -613,18 +627,22 @@ def test_ab_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message, ca
 def test_ab_runs_each_arm_in_a_fresh_process_with_its_flags(tmp_path):
     out = tmp_path / "ab"
     arm = "--xla_cpu_enable_concurrency_optimized_scheduler=true"
-    p = _cli("--out", str(out), "--env", "inverted_pendulum", "--unit", "env_step", "--ab=", f"--ab={arm}",
-             "--rounds", "5", "--calls", "1")
+    p = _cli("--out", str(out), "--env", "inverted_pendulum", "--unit", "env_step", "--ab=",
+             f"--ab=AMPO_JAX_STOCK_THREEFRY=1 {arm}", "--rounds", "5", "--calls", "1")
     assert p.returncode == 0, p.stderr[-2000:]
     result = json.loads((out / "ab.json").read_text())
     default, other = result["arms"]
-    # the package's default adds its scheduler flag; an arm that chooses the scheduler keeps its own
+    # the package's default adds its scheduler flag; an arm that chooses the scheduler keeps its own,
+    # and its variables reach its processes alone
     assert {r["xla_flags"] for r in default["runs"]} == {"--xla_cpu_enable_concurrency_optimized_scheduler=false"}
     assert {r["xla_flags"] for r in other["runs"]} == {arm}
+    assert all(r["arm_env"] == {} for r in default["runs"])
+    assert all(r["arm_env"] == {"AMPO_JAX_STOCK_THREEFRY": "1"} for r in other["runs"])
+    assert other["env"] == {"AMPO_JAX_STOCK_THREEFRY": "1"} and other["flags"] == arm
     for a in result["arms"]:
         assert a["failed"] == 0 and a["unit_s"]["n"] == 5 and 0 < a["unit_s"]["min"] <= a["unit_s"]["max"]
     assert other["vs_first"]["verdict"] in ("faster", "slower", "not separated")
-    assert "| XLA_FLAGS |" in (out / "ab.md").read_text()
+    assert f"| `AMPO_JAX_STOCK_THREEFRY=1 {arm}` |" in (out / "ab.md").read_text()
 
 
 @pytest.mark.slow

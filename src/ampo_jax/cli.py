@@ -156,10 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "times) (default: --env; inverted_pendulum with --quick, the fastest to compile)")
     bench.add_argument("--overwrite", action="store_true", help="replace DIR's bench.json and bench.md (ab.json "
                        "and ab.md with --ab)")
-    bench.add_argument("--ab", action="append", default=None, metavar="XLA_FLAGS",
-                       help="instead of the bench: time --unit under each XLA_FLAGS string given (one --ab per arm, "
-                       "at least two; --ab='' is the package default; write --ab='--flag=v' or --ab flag=v, the "
-                       "leading dashes are added), each measurement a fresh process, arms interleaved; writes "
+    bench.add_argument("--ab", action="append", default=None, metavar="ARM",
+                       help="instead of the bench: time --unit under each arm given (one --ab per arm, at least two), "
+                       "an arm being XLA_FLAGS and environment variables: --ab='' is the package default; write "
+                       "--ab='--flag=v' or --ab flag=v (the leading dashes are added), and NAME=VALUE with an "
+                       "upper-case NAME sets that variable (--ab AMPO_JAX_STOCK_THREEFRY=1); "
+                       "each measurement a fresh process, arms interleaved; writes "
                        "ab.json and ab.md with min, median, quartiles and a verdict where the arms separate")
     bench.add_argument("--unit", default="model_step", choices=ab_units(),
                        help="with --ab: the unit to time (default: model_step); epoch is a whole epoch program of "

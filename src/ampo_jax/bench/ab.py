@@ -1,10 +1,12 @@
-"""``ampo bench --ab``: which of two or more XLA configurations runs a unit faster, decided by
+"""``ampo bench --ab``: which of two or more configurations runs a unit faster, decided by
 interleaved fresh processes.
 
-One XLA configuration is one ``XLA_FLAGS`` string (an *arm*; the empty string is the package's
-default, which adds the safe scheduler flag: see ``ampo_jax/__init__.py``). Every measurement of an
-arm is a fresh process (``python -m ampo_jax.bench`` with ``{"ab": ...}``) started with that
-``XLA_FLAGS`` and no persistent compilation cache, so its compile is cold and its flags reach every
+One configuration (an *arm*) is one string of ``XLA_FLAGS`` tokens and environment variables: a
+token ``NAME=VALUE`` whose name is upper case (``AMPO_JAX_STOCK_THREEFRY=1``) sets that variable,
+every other token is an XLA flag (``parse_arm``); the empty string is the package's default, which
+adds the safe scheduler flag (see ``ampo_jax/__init__.py``). Every measurement of an arm is a fresh
+process (``python -m ampo_jax.bench`` with ``{"ab": ...}``) started with that ``XLA_FLAGS``, those
+variables and no persistent compilation cache, so its compile is cold and its settings reach every
 program. The arms are interleaved round by round, A B then B A (an ABBA order, so that a drift of the
 machine's speed over the run falls on every arm alike), for ``rounds`` rounds.
 
@@ -32,6 +34,7 @@ import json
 import math
 import os
 import pickle
+import re
 import shutil
 import subprocess
 import sys
@@ -182,7 +185,7 @@ def _time_program(compiled, carry, consts: tuple, calls: int) -> list[float]:
 
 
 def measure(spec: dict) -> dict:
-    """One arm's measurement in this process (its ``XLA_FLAGS`` already set): compile s, and the
+    """One arm's measurement in this process (its ``XLA_FLAGS`` and variables already set): compile s, and the
     seconds per unit of each of ``spec['calls']`` calls after a warm-up call."""
     import jax
 
@@ -213,7 +216,8 @@ def measure(spec: dict) -> dict:
         times = _time_program(compiled, ts, consts, calls)
     per_unit = [s / units for s in times]
     return dict(compile_s=compile_s, unit_s=min(per_unit), unit_s_all=per_unit, units_per_call=units,
-                xla_flags=os.environ.get("XLA_FLAGS", ""), load=harness.load())
+                xla_flags=os.environ.get("XLA_FLAGS", ""), load=harness.load(),
+                arm_env={k: os.environ.get(k) for k in spec.get("arm_env", ())})
 
 
 def worker(spec: dict) -> dict:
@@ -228,19 +232,22 @@ def worker(spec: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
-def _child(spec: dict, xla_flags: str | None) -> dict:
-    """``worker(spec)`` in a fresh process with ``XLA_FLAGS=xla_flags`` (None: the caller's) and no
-    persistent compilation cache; a failure is a dict with ``error``."""
+def _child(spec: dict, arm: str | None) -> dict:
+    """``worker(spec)`` in a fresh process with ``arm``'s ``XLA_FLAGS`` and variables (None: the
+    caller's) and no persistent compilation cache; a failure is a dict with ``error``."""
     env = dict(os.environ, AMPO_JAX_CACHE_DIR="off")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("AMPO_JAX_OWN_CACHE_DIR", None)
-    if xla_flags is not None:
+    if arm is not None:
+        xla_flags, variables = parse_arm(arm)
         env.pop("AMPO_JAX_CONCURRENT_SCHEDULER", None)
         env.pop("AMPO_JAX_OWN_XLA_FLAG", None)  # the arm's flags are all the user's, none inherited
         if xla_flags:
             env["XLA_FLAGS"] = xla_flags
         else:
             env.pop("XLA_FLAGS", None)
+        env.update(variables)
+        spec = dict(spec, arm_env=sorted(variables))
     try:
         proc = subprocess.run([sys.executable, "-m", "ampo_jax.bench", json.dumps(dict(ab=spec))], env=env,
                               capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
@@ -252,8 +259,8 @@ def _child(spec: dict, xla_flags: str | None) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def label(flags: str) -> str:
-    return flags if flags else "(package default)"
+def label(arm: str) -> str:
+    return arm if arm else "(package default)"
 
 
 def summarize(values: list[float]) -> dict:
@@ -289,15 +296,39 @@ def _verdict(faster: bool, slower: bool) -> str:
     return "faster" if faster else "slower" if slower else "not separated"
 
 
+_VARIABLE = re.compile(r"[A-Z][A-Z0-9_]*=")
+# Variables the A/B sets itself (a cold compile in every process, the arm's own XLA_FLAGS).
+_RESERVED = ("XLA_FLAGS", "AMPO_JAX_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR", "AMPO_JAX_OWN_CACHE_DIR",
+             "AMPO_JAX_OWN_XLA_FLAG")
+
+
+def parse_arm(arm: str) -> tuple[str, dict]:
+    """(XLA_FLAGS, variables) of an arm: its ``NAME=VALUE`` tokens with an upper-case name are
+    environment variables, the others XLA flags, each given its leading ``--`` where it was left
+    out (``A_B=1 a=1 --b=2`` -> ``("--a=1 --b=2", {"A_B": "1"})``)."""
+    flags, variables = [], {}
+    for token in arm.split():
+        if _VARIABLE.match(token):
+            name, value = token.split("=", 1)
+            if name in _RESERVED:
+                raise BenchError(f"--ab arm {arm!r} sets {name}, which the A/B sets itself; "
+                                 f"not allowed: {', '.join(_RESERVED)} (write XLA flags as flags)")
+            variables[name] = value
+        else:
+            flags.append(token if token.startswith("--") else "--" + token)
+    return " ".join(flags), variables
+
+
 def normalize(arm: str) -> str:
-    """An arm's flags with each token's leading ``--`` added where it was left out (``a=1 --b=2``
-    -> ``--a=1 --b=2``)."""
-    return " ".join(t if t.startswith("--") else "--" + t for t in arm.split())
+    """An arm in one spelling: its variables, sorted, then its flags with their ``--`` (``b=2
+    B=1 --a=1`` -> ``B=1 --b=2 --a=1``)."""
+    flags, variables = parse_arm(arm)
+    return " ".join([f"{k}={v}" for k, v in sorted(variables.items())] + ([flags] if flags else []))
 
 
 def check(arms: list[str], unit: str, rounds: int, calls: int) -> None:
     if len(arms) < 2:
-        raise BenchError(f"--ab needs at least two XLA_FLAGS strings, got {len(arms)}")
+        raise BenchError(f"--ab needs at least two arms (XLA_FLAGS strings), got {len(arms)}")
     if len(set(arms)) != len(arms):
         raise BenchError(f"--ab arms must differ; got {arms}")
     if unit not in UNITS:
@@ -335,7 +366,8 @@ def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", r
     spec = dict(unit=unit, env=env_name, calls=calls, algo=algo, preset=preset, overrides=overrides or {},
                 state=os.path.join(tmp, "state.pkl"))
     result = dict(unit=unit, env=env_name, rounds=rounds, calls=calls, load_before=harness.load(),
-                  machine=harness.machine_info(), arms=[dict(flags=a, runs=[]) for a in arms])
+                  machine=harness.machine_info(),
+                  arms=[dict(arm=a, flags=parse_arm(a)[0], env=parse_arm(a)[1], runs=[]) for a in arms])
     if unit == "epoch":
         result.update(algo=algo, preset=preset, overrides=overrides or {})
     log(f"ampo bench --ab: {unit} on {env_name}, {len(arms)} arms x {rounds} rounds, load {result['load_before']}")
@@ -386,7 +418,7 @@ def markdown(result: dict) -> str:
              "the first arm: the ratio of medians with a Mann-Whitney test, and the median (range) of the "
              "per-round ratios with a Wilcoxon signed-rank test; above 1 is faster.",
              "",
-             "| XLA_FLAGS | min | q1 | median | q3 | max | compile s | vs first arm | paired by round |",
+             "| arm (variables, XLA_FLAGS) | min | q1 | median | q3 | max | compile s | vs first arm | paired by round |",
              "|---|---|---|---|---|---|---|---|---|"]
     for arm in result["arms"]:
         s = arm["unit_s"]
@@ -403,8 +435,8 @@ def markdown(result: dict) -> str:
         fail = f" ({arm['failed']} failed)" if arm["failed"] else ""
         if s is None:
             first_error = next(r["error"] for r in arm["runs"] if "error" in r)
-            lines.append(f"| `{label(arm['flags'])}` | every run failed: {first_error} | | | | | | | |")
+            lines.append(f"| `{label(arm['arm'])}` | every run failed: {first_error} | | | | | | | |")
             continue
         ms = [f"{s[k] * 1e3:.3f}" for k in ("min", "q1", "median", "q3", "max")]
-        lines.append(f"| `{label(arm['flags'])}`{fail} | " + " | ".join(ms) + f" | {arm['compile_s']:.1f} | {vs_text} |")
+        lines.append(f"| `{label(arm['arm'])}`{fail} | " + " | ".join(ms) + f" | {arm['compile_s']:.1f} | {vs_text} |")
     return "\n".join(lines) + "\n"
