@@ -204,40 +204,47 @@ def _result(ratio=2.0):
     epoch = dict(chunks=4, model_passes=phases.EPOCH_MODEL_PASSES, mbpo_over_pytorch=ratio, g2=400,
                  mbpo_s=100.0, ampo_s=140.0, ampo_over_mbpo=1.4)
     return dict(phases=dict(env="hopper", phases=ph, paper_epoch=epoch), matmul=dict(large=dict(gflops=80.0)),
-                epochs=dict(compiled_over_per_step=2.0, seeds=[dict(seeds=1, epoch_over_one_seed=1.0),
+                epochs=dict(env="hopper", compiled_over_per_step=2.0, compile_cold_s=20.0, seeds=[dict(seeds=1, epoch_over_one_seed=1.0),
                                                                dict(seeds=4, epoch_over_one_seed=3.5)]))
 
 
 def test_targets_report_met_and_missed():
     met = {t["target"]: t["met"] for t in report.targets(_result())}
-    assert all(met.values()) and len(met) == 12
+    assert all(met.values()) and len(met) == 14
     assert "SAC phase >= 60% of the large-matmul GFLOP/s" in met and "4 vmapped seeds <= 4x one seed" in met
-    assert "JAX compiled >= 1.3x PyTorch: SAC update" in met
+    assert "JAX compiled >= 1.5x PyTorch: SAC update" in met
+    assert "JAX compiled >= 1.5x PyTorch: model-training minibatch step" in met
     assert "JAX compiled >= 1.5x PyTorch: hopper paper-preset MBPO epoch (4 trainings x 20 passes)" in met
     r = _result()
     r["phases"]["phases"]["sac_update"]["compiled_gflops"] = 47.0  # 59% of 80
     r["phases"]["phases"]["rollout_step"]["compiled_over_per_step"] = 1.03
     r["epochs"]["seeds"][1]["epoch_over_one_seed"] = 4.2
     r["phases"]["phases"]["adapt_iteration"]["compiled_over_pytorch"] = 1.49
-    r["phases"]["phases"]["sac_update"]["compiled_over_pytorch"] = 1.31  # its bar is 1.3x
+    r["phases"]["phases"]["sac_update"]["compiled_over_pytorch"] = 1.51  # its bar is 1.5x
+    r["phases"]["phases"]["model_step"]["compiled_over_pytorch"] = 1.49
     r["phases"]["paper_epoch"].update(ampo_s=151.0, ampo_over_mbpo=1.51)  # over MBPO's 100 s
+    r["epochs"]["compile_cold_s"] = 25.04
     rows = {t["target"]: t for t in report.targets(r)}
     missed = [name for name, t in rows.items() if not t["met"]]
-    assert len(missed) == 5
+    assert len(missed) == 7
+    assert any("PyTorch: model-training minibatch step" in t for t in missed)
+    assert not any("SAC update" in t for t in missed)
+    assert rows["hopper smoke-size AMPO epoch program: cold XLA compile <= 25 s"] == dict(
+        target="hopper smoke-size AMPO epoch program: cold XLA compile <= 25 s", value="25.0 s", met=False)
     assert any("SAC phase" in t for t in missed) and any("rollout step" in t for t in missed)
     assert any("4 vmapped seeds" in t for t in missed) and any("PyTorch: adaptation iteration" in t for t in missed)
     ampo = rows["AMPO's adapting epoch <= 1.5x MBPO's (composed, paper preset)"]
     assert ampo["value"] == "1.51x (151.0 s over 100.0 s)"
     r["phases"]["paper_epoch"]["g2"] = 0  # an algorithm that does not adapt: no such target
-    assert not any("AMPO" in t["target"] for t in report.targets(r))
+    assert not any("adapting epoch" in t["target"] for t in report.targets(r))
 
 
 def test_pytorch_targets_without_torch_are_not_measured():
-    """Without PyTorch times the five PyTorch targets read "not measured" with the reason, met None
+    """Without PyTorch times the six PyTorch targets read "not measured" with the reason, met None
     (bench.md: n/a), and the others are unchanged."""
     rows = report.targets(_result(ratio=None))
     pt = [t for t in rows if "PyTorch" in t["target"]]
-    assert len(pt) == 5 and all(t["met"] is None and t["value"] == "not measured (not installed)" for t in pt)
+    assert len(pt) == 6 and all(t["met"] is None and t["value"] == "not measured (not installed)" for t in pt)
     assert all(t["met"] for t in rows if t not in pt)
 
 
@@ -248,7 +255,7 @@ def test_targets_come_from_the_reference_file():
     rows = {t["target"]: t["met"] for t in report.targets(_result(), limits)}
     assert rows["SAC phase >= 90% of the large-matmul GFLOP/s"] is False
     assert rows["JAX compiled >= 2.5x PyTorch: SAC update"] is False
-    assert sum(rows.values()) == 10
+    assert sum(rows.values()) == 12
     assert reference.section("targets")["sac_matmul_share_min"] == 0.6  # load() hands out fresh copies
 
 

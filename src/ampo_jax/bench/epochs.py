@@ -227,7 +227,7 @@ def bench_epochs(env_name: str, seeds_list: tuple, repeats: int, log: Callable[[
     for r in scaling:
         r["epoch_over_one_seed"] = r["epoch_s"] / base
         r["per_seed_s"] = r["epoch_s"] / r["seeds"]
-    return dict(config=f"{env_name} ampo smoke preset, model trainings at their {ps['model_passes']}-pass cap",
+    return dict(env=env_name, config=f"{env_name} ampo smoke preset, model trainings at their {ps['model_passes']}-pass cap",
                 lower_s=cold["lower_s"], compile_cold_s=cold["compile_s"],
                 evaluate_compile_cold_s=cold["evaluate_compile_s"], compile_cached_s=warm["compile_s"],
                 lower_cached_run_s=warm["lower_s"],

@@ -72,6 +72,8 @@ def targets(result: dict, limits: dict | None = None) -> list[dict]:
              met=ph["rollout_step"]["compiled_over_per_step"] >= roll_x),
         dict(target="compiled epoch faster than the per-step-jit epoch", value=f"{ep['compiled_over_per_step']:.1f}x",
              met=ep["compiled_over_per_step"] > t["epoch_compiled_over_per_step_min"]),
+        dict(target=f"{ep['env']} smoke-size AMPO epoch program: cold XLA compile <= {t['epoch_compile_cold_max_s']:g} s",
+             value=f"{ep['compile_cold_s']:.1f} s", met=ep["compile_cold_s"] <= t["epoch_compile_cold_max_s"]),
     ]
     n, ratio = t["seeds_scaling_seeds"], t["seeds_scaling_max_ratio"]
     scaled = [r for r in ep["seeds"] if r["seeds"] == n]
@@ -91,7 +93,8 @@ def pytorch_targets(phases: dict, t: dict) -> list[dict]:
     """JAX compiled over PyTorch per unit and for the composed paper-preset MBPO epoch; ``met`` is None
     (and the value says why) where a PyTorch time is missing."""
     ph, e = phases["phases"], phases["paper_epoch"]
-    checks = [("model-training pass", "model_step", "training_pass_over_pytorch", t["pytorch_model_pass_min"]),
+    checks = [("model-training minibatch step", "model_step", "compiled_over_pytorch", t["pytorch_model_step_min"]),
+              ("model-training pass", "model_step", "training_pass_over_pytorch", t["pytorch_model_pass_min"]),
               ("rollout step", "rollout_step", "compiled_over_pytorch", t["pytorch_rollout_step_min"]),
               ("adaptation iteration", "adapt_iteration", "compiled_over_pytorch", t["pytorch_adapt_iteration_min"]),
               ("SAC update", "sac_update", "compiled_over_pytorch", t["pytorch_sac_update_min"])]
