@@ -610,6 +610,32 @@ def test_ab_arms_set_upper_case_names_as_variables_and_the_rest_as_flags():
     assert ab.normalize("A=0") == "A=0"
 
 
+def test_ab_with_no_calls_compares_the_compile_alone(tmp_path, monkeypatch):
+    """``--calls 0``: each process only compiles, and the arms are compared on the compile's seconds
+    (the processes here are stand-ins that report given compile times)."""
+    from ampo_jax.bench import ab
+
+    compile_s = {"": iter([30.0, 31.0, 29.0, 28.0, 32.0]), "AMPO_JAX_STOCK_THREEFRY=1": iter([40.0, 41.0, 39.0, 42.0, 38.0])}
+
+    def child(spec, arm):
+        if arm is None:
+            return dict(rows=10, seconds=1.0)  # the start state
+        assert spec["calls"] == 0
+        return dict(compile_s=next(compile_s[arm]), unit_s=None, unit_s_all=[], units_per_call=2000, xla_flags="",
+                    load=0.0, arm_env={})
+
+    monkeypatch.setattr(ab, "_child", child)
+    result = ab.run_ab(str(tmp_path), ["", "AMPO_JAX_STOCK_THREEFRY=1"], "env_step", rounds=5, calls=0,
+                       log=lambda line: None)
+    base, stock = result["arms"]
+    assert result["measured"] == "compile" and base["unit_s"] is None and base["compile_s"] == 30.0
+    assert stock["compile"]["min"] == 38.0 and stock["compile"]["max"] == 42.0
+    assert stock["vs_first"]["speedup"] == pytest.approx(0.75) and stock["vs_first"]["verdict"] == "slower"
+    md = (tmp_path / "ab.md").read_text()
+    assert "#### A/B of the compile: env_step" in md and "| max | vs first arm |" in md
+    assert "| `AMPO_JAX_STOCK_THREEFRY=1` | 38.0 | 39.0 | 40.0 | 41.0 | 42.0 | 0.75x, p = 0.008: **slower** |" in md
+
+
 @pytest.mark.parametrize("args, message", [
     (["--ab="], "--ab needs at least two arms (XLA_FLAGS strings), got 1"),
     (["--ab=", "--ab", "XLA_FLAGS=--a=1"], "--ab arm 'XLA_FLAGS=--a=1' sets XLA_FLAGS, which the A/B sets itself"),
@@ -618,6 +644,7 @@ def test_ab_arms_set_upper_case_names_as_variables_and_the_rest_as_flags():
     (["--ab=", "--ab", "a=1", "--rounds", "4"], "--rounds must be >= 5, got 4: with 4 fresh processes per arm "
      "the smallest Mann-Whitney p is 0.029"),
     (["--ab=", "--ab", "a=1", "--rounds", "0"], "--rounds must be >= 5, got 0"),
+    (["--ab=", "--ab", "a=1", "--calls", "-1"], "--calls must be >= 0 (0: time the compile alone), got -1"),
     (["--ab", "a=1", "--ab=--a=1"], "--ab arms must differ"),
     (["--ab=", "--ab", "a=1", "--unit", "epoch", "--algo", "pets", "--preset", "mbpo"],
      "preset 'mbpo' is not defined for pets"),
@@ -650,6 +677,20 @@ def test_ab_runs_each_arm_in_a_fresh_process_with_its_flags(tmp_path):
         assert a["failed"] == 0 and a["unit_s"]["n"] == 5 and 0 < a["unit_s"]["min"] <= a["unit_s"]["max"]
     assert other["vs_first"]["verdict"] in ("faster", "slower", "not separated")
     assert f"| `AMPO_JAX_STOCK_THREEFRY=1 {arm}` |" in (out / "ab.md").read_text()
+
+
+@pytest.mark.slow
+def test_ab_with_no_calls_times_real_compiles(tmp_path):
+    out = tmp_path / "ab"
+    p = _cli("--out", str(out), "--env", "inverted_pendulum", "--unit", "rollout_step", "--ab=",
+             "--ab=AMPO_JAX_STOCK_THREEFRY=1", "--rounds", "5", "--calls", "0")
+    assert p.returncode == 0, p.stderr[-2000:]
+    result = json.loads((out / "ab.json").read_text())
+    assert result["measured"] == "compile"
+    for a in result["arms"]:
+        assert a["failed"] == 0 and a["unit_s"] is None and a["compile"]["n"] == 5 and a["compile"]["min"] > 0
+        assert all(r["unit_s"] is None and r["unit_s_all"] == [] for r in a["runs"])
+    assert result["arms"][1]["vs_first"]["verdict"] in ("faster", "slower", "not separated")
 
 
 @pytest.mark.slow

@@ -169,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--rounds", type=int, default=8, metavar="N",
                        help="with --ab: fresh processes per arm, interleaved (default: 8)")
     bench.add_argument("--calls", type=int, default=3, metavar="N",
-                       help="with --ab: timed calls per process after a warm-up; its value is the best (default: 3)")
+                       help="with --ab: timed calls per process after a warm-up; its value is the best; 0: no "
+                       "call, each process's value is its compile, an A/B of compile time (default: 3)")
     bench.add_argument("--algo", default="ampo", choices=config_lib.ALGOS, help="with --ab --unit epoch (default: ampo)")
     bench.add_argument("--preset", default="paper", choices=config_lib.PRESETS,
                        help="with --ab --unit epoch (default: paper)")

@@ -11,7 +11,8 @@ program. The arms are interleaved round by round, A B then B A (an ABBA order, s
 machine's speed over the run falls on every arm alike), for ``rounds`` rounds.
 
 A process compiles the unit's program (timed), calls it once to warm up, then ``calls`` times; its
-value is the best call's seconds per unit. Per arm the report gives the min, median, quartiles and
+value is the best call's seconds per unit. With ``calls = 0`` it only compiles, and its value is the
+compile's seconds (tracing, lowering and the cold XLA compile): an A/B of compile time. Per arm the report gives the min, median, quartiles and
 max of those values over the rounds and the median compile time. Each arm is compared with the first
 (``compare``): the ratio of medians, and a verdict ("faster" / "slower") only where the two arms'
 interquartile ranges do not overlap and a two-sided Mann-Whitney U test gives p < 0.01, otherwise
@@ -175,6 +176,8 @@ def phase_program(name: str, cfg, env, program, ts) -> tuple[Callable, tuple, in
 def _time_program(compiled, carry, consts: tuple, calls: int) -> list[float]:
     from ampo_jax.bench import harness
 
+    if not calls:
+        return []
     carry = harness.ready(compiled(harness.copy(carry), *consts))  # warm-up; donated: aliases nothing
     times = []
     for _ in range(calls):
@@ -215,7 +218,7 @@ def measure(spec: dict) -> dict:
         compiled, compile_s = harness.compile_timed(fn, ts, *consts, donate_argnums=0)
         times = _time_program(compiled, ts, consts, calls)
     per_unit = [s / units for s in times]
-    return dict(compile_s=compile_s, unit_s=min(per_unit), unit_s_all=per_unit, units_per_call=units,
+    return dict(compile_s=compile_s, unit_s=min(per_unit, default=None), unit_s_all=per_unit, units_per_call=units,
                 xla_flags=os.environ.get("XLA_FLAGS", ""), load=harness.load(),
                 arm_env={k: os.environ.get(k) for k in spec.get("arm_env", ())})
 
@@ -338,8 +341,8 @@ def check(arms: list[str], unit: str, rounds: int, calls: int) -> None:
                f"{_smallest_mann_whitney_p(rounds):.3f}, not below {VERDICT_P}, so no verdict could come out"
                if rounds >= 1 else "")
         raise BenchError(f"--rounds must be >= {MIN_ROUNDS}, got {rounds}{why}")
-    if calls < 1:
-        raise BenchError(f"--calls must be >= 1, got {calls}")
+    if calls < 0:
+        raise BenchError(f"--calls must be >= 0 (0: time the compile alone), got {calls}")
 
 
 def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", rounds: int = 8, calls: int = 3,
@@ -382,21 +385,23 @@ def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", r
             for i in order:
                 run = _child(spec, arms[i])
                 result["arms"][i]["runs"].append(run)
-                shown = (f"error: {run['error']}" if "error" in run else
-                         f"{run['unit_s'] * 1e3:.3f} ms per unit, compile {run['compile_s']:.1f} s")
+                shown = (f"error: {run['error']}" if "error" in run else f"compile {run['compile_s']:.1f} s" if not calls
+                         else f"{run['unit_s'] * 1e3:.3f} ms per unit, compile {run['compile_s']:.1f} s")
                 log(f"  round {r + 1}/{rounds} {label(arms[i])}: {shown}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    value, stats = ("unit_s", "unit_s") if calls else ("compile_s", "compile")
+    result["measured"] = "run" if calls else "compile"
     for arm in result["arms"]:
         ok = [run for run in arm["runs"] if "error" not in run]
         arm["failed"] = len(arm["runs"]) - len(ok)
-        arm["unit_s"] = summarize([run["unit_s"] for run in ok]) if ok else None
-        arm["compile_s"] = float(np.median([run["compile_s"] for run in ok])) if ok else None
+        arm["unit_s"] = summarize([run["unit_s"] for run in ok]) if ok and calls else None
+        arm["compile"] = summarize([run["compile_s"] for run in ok]) if ok else None
+        arm["compile_s"] = arm["compile"]["median"] if ok else None
     base = result["arms"][0]
     for arm in result["arms"][1:]:
-        arm["vs_first"] = (compare([r.get("unit_s") for r in base["runs"]], [r.get("unit_s") for r in arm["runs"]])
-                           if base["unit_s"] and arm["unit_s"] and min(base["unit_s"]["n"], arm["unit_s"]["n"]) >= 2
-                           else None)
+        arm["vs_first"] = (compare([r.get(value) for r in base["runs"]], [r.get(value) for r in arm["runs"]])
+                           if base[stats] and arm[stats] and min(base[stats]["n"], arm[stats]["n"]) >= 2 else None)
     result["load_after"] = harness.load()
     result["wall_s"] = time.perf_counter() - t0
     os.makedirs(out_dir, exist_ok=True)
@@ -410,18 +415,24 @@ def markdown(result: dict) -> str:
     what = result["unit"] + (f" ({result['algo']}, {result['preset']} preset"
                              + "".join(f", {k}={v}" for k, v in result.get("overrides", {}).items()) + ")"
                              if result["unit"] == "epoch" else " (paper preset, AMPO's sizes)")
-    lines = [f"#### A/B: {what} on {result['env']}, {result['rounds']} interleaved rounds",
+    compile_only = result["calls"] == 0
+    per_process = ("its compile alone, in s of tracing, lowering and the cold XLA compile" if compile_only else
+                   f"the best of {result['calls']} calls after a warm-up, in ms per unit; compile: median s of "
+                   "tracing, lowering and the cold XLA compile")
+    lines = [f"#### A/B{' of the compile' if compile_only else ''}: {what} on {result['env']}, "
+             f"{result['rounds']} interleaved rounds",
              "",
              f"{result['machine'].get('cpu', '')}; load {result['load_before']} before, {result['load_after']} after; "
-             f"{result['wall_s'] / 60:.1f} min. Per fresh process: the best of {result['calls']} calls after a "
-             "warm-up, in ms per unit; compile: median s of tracing, lowering and the cold XLA compile. Against "
+             f"{result['wall_s'] / 60:.1f} min. Per fresh process: {per_process}. Against "
              "the first arm: the ratio of medians with a Mann-Whitney test, and the median (range) of the "
              "per-round ratios with a Wilcoxon signed-rank test; above 1 is faster.",
              "",
-             "| arm (variables, XLA_FLAGS) | min | q1 | median | q3 | max | compile s | vs first arm | paired by round |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| arm (variables, XLA_FLAGS) | min | q1 | median | q3 | max |" + ("" if compile_only else " compile s |")
+             + " vs first arm | paired by round |",
+             "|---|---|---|---|---|---|" + ("" if compile_only else "---|") + "---|---|"]
+    scale, digits = (1, 1) if compile_only else (1e3, 3)
     for arm in result["arms"]:
-        s = arm["unit_s"]
+        s = arm["compile"] if compile_only else arm["unit_s"]
         vs = arm.get("vs_first")
         vs_text = (f"{vs['speedup']:.2f}x, p = {vs['p']:.3f}: **{vs['verdict']}**" if vs else
                    ("(first)" if arm is result["arms"][0] else "too few runs"))
@@ -435,8 +446,9 @@ def markdown(result: dict) -> str:
         fail = f" ({arm['failed']} failed)" if arm["failed"] else ""
         if s is None:
             first_error = next(r["error"] for r in arm["runs"] if "error" in r)
-            lines.append(f"| `{label(arm['arm'])}` | every run failed: {first_error} | | | | | | | |")
+            lines.append(f"| `{label(arm['arm'])}` | every run failed: {first_error} |" + " |" * (6 if compile_only else 7))
             continue
-        ms = [f"{s[k] * 1e3:.3f}" for k in ("min", "q1", "median", "q3", "max")]
-        lines.append(f"| `{label(arm['arm'])}`{fail} | " + " | ".join(ms) + f" | {arm['compile_s']:.1f} | {vs_text} |")
+        cells = [f"{s[k] * scale:.{digits}f}" for k in ("min", "q1", "median", "q3", "max")]
+        cells += [] if compile_only else [f"{arm['compile_s']:.1f}"]
+        lines.append(f"| `{label(arm['arm'])}`{fail} | " + " | ".join(cells) + f" | {vs_text} |")
     return "\n".join(lines) + "\n"
