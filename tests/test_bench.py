@@ -704,4 +704,5 @@ def test_ab_times_a_whole_epoch_program(tmp_path):
     assert result["overrides"] == {"loop.epoch_length": "25"} and result["algo"] == "mbpo"
     for a in result["arms"]:
         assert a["failed"] == 0 and a["unit_s"]["n"] == 6 and all(r["units_per_call"] == 1 for r in a["runs"])
+        assert all(0 < r["xla_compile_s"] < r["compile_s"] for r in a["runs"])  # the XLA compile within the whole
     assert "paired_verdict" in result["arms"][1]["vs_first"]

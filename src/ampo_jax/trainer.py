@@ -108,14 +108,11 @@ class Trainer:
     def compile(self, ts) -> CompiledEpoch:
         """The epoch and evaluation programs for states shaped like ``ts``, compiled and timed."""
         t = time.perf_counter()
-        traced = self.epoch.trace(ts, jnp.int32(0), *self.study_values)
-        lowered, options = traced.lower(), xla.compiler_options(traced)
-        t_lowered = time.perf_counter()
-        epoch = lowered.compile(compiler_options=options or None)
+        epoch, lower_s, compile_s = xla.compile_timed(self.epoch.trace(ts, jnp.int32(0), *self.study_values))
         t_epoch = time.perf_counter()
         # eval keys: shaped like the state's
         evaluate = xla.compile(self.evaluate.trace(self.policy_state(ts), ts.key))
-        return CompiledEpoch(epoch, evaluate, t_lowered - t, t_epoch - t_lowered, time.perf_counter() - t_epoch,
+        return CompiledEpoch(epoch, evaluate, (t_epoch - t) - compile_s, compile_s, time.perf_counter() - t_epoch,
                              self.policy_state, self.study_values)
 
     def start(self) -> Any:

@@ -19,6 +19,7 @@ any chain of equations, what the other wrote.
 from __future__ import annotations
 
 import os
+import time
 from typing import Any, Iterable
 
 from jax.extend import core as jax_core
@@ -157,6 +158,16 @@ def compiler_options(traced) -> dict:
     return dict(XLA_DEFAULT_SCHEDULER)
 
 
+def compile_timed(traced) -> tuple[Any, float, float]:
+    """(``traced.lower().compile()`` with ``compiler_options(traced)``, the lowering's seconds, the
+    XLA compile's seconds)."""
+    t = time.perf_counter()
+    lowered, options = traced.lower(), compiler_options(traced)
+    t_lowered = time.perf_counter()
+    compiled = lowered.compile(compiler_options=options or None)
+    return compiled, t_lowered - t, time.perf_counter() - t_lowered
+
+
 def compile(traced) -> Any:
     """``traced.lower().compile()`` with ``compiler_options(traced)``."""
-    return traced.lower().compile(compiler_options=compiler_options(traced) or None)
+    return compile_timed(traced)[0]

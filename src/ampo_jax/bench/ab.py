@@ -202,8 +202,9 @@ def measure(spec: dict) -> dict:
         trainer = Trainer(cfg, envs.from_config(cfg))
         ts = harness.ready(trainer.start())
         t = time.perf_counter()
-        compiled = xla.compile(trainer.epoch.trace(ts, jax.numpy.int32(0)))
+        compiled, _, xla_compile_s = xla.compile_timed(trainer.epoch.trace(ts, jax.numpy.int32(0)))
         compile_s = time.perf_counter() - t
+        extra = dict(xla_compile_s=xla_compile_s)  # the XLA compile alone, without tracing and lowering
 
         def epoch(ts, index):
             return compiled(ts, index)[0]
@@ -216,11 +217,11 @@ def measure(spec: dict) -> dict:
             ts = jax.device_put(pickle.load(f))
         fn, consts, units = phase_program(name, cfg, env, program, ts)
         compiled, compile_s = harness.compile_timed(fn, ts, *consts, donate_argnums=0)
-        times = _time_program(compiled, ts, consts, calls)
+        times, extra = _time_program(compiled, ts, consts, calls), {}
     per_unit = [s / units for s in times]
     return dict(compile_s=compile_s, unit_s=min(per_unit, default=None), unit_s_all=per_unit, units_per_call=units,
                 xla_flags=os.environ.get("XLA_FLAGS", ""), load=harness.load(),
-                arm_env={k: os.environ.get(k) for k in spec.get("arm_env", ())})
+                arm_env={k: os.environ.get(k) for k in spec.get("arm_env", ())}, **extra)
 
 
 def worker(spec: dict) -> dict:
