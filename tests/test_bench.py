@@ -230,7 +230,7 @@ def test_targets_report_met_and_missed():
     assert any("PyTorch: model-training minibatch step" in t for t in missed)
     assert not any("SAC update" in t for t in missed)
     assert rows["hopper smoke-size AMPO epoch program: cold XLA compile <= 25 s"] == dict(
-        target="hopper smoke-size AMPO epoch program: cold XLA compile <= 25 s", value="25.0 s", met=False)
+        target="hopper smoke-size AMPO epoch program: cold XLA compile <= 25 s", value="25.04 s", met=False)
     assert any("SAC phase" in t for t in missed) and any("rollout step" in t for t in missed)
     assert any("4 vmapped seeds" in t for t in missed) and any("PyTorch: adaptation iteration" in t for t in missed)
     ampo = rows["AMPO's adapting epoch <= 1.5x MBPO's (composed, paper preset)"]
@@ -610,6 +610,30 @@ def test_ab_arms_set_upper_case_names_as_variables_and_the_rest_as_flags():
     assert ab.normalize("A=0") == "A=0"
 
 
+def test_ab_arm_variables_replace_the_callers(monkeypatch):
+    """A variable that any arm sets is that arm's alone: an arm that does not set it runs without the
+    caller's value, as it runs without the caller's XLA_FLAGS."""
+    from ampo_jax.bench import ab
+
+    seen = {}
+
+    def run(cmd, env, **kwargs):
+        seen.update(env=env, spec=json.loads(cmd[-1])["ab"])
+        return subprocess.CompletedProcess(cmd, 0, stdout=json.dumps(dict(done=True)) + "\n", stderr="")
+
+    monkeypatch.setattr(subprocess, "run", run)
+    monkeypatch.setenv("AMPO_JAX_STOCK_THREEFRY", "1")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_mine=1")
+    spec = dict(unit="env_step", arm_env=["AMPO_JAX_STOCK_THREEFRY"])
+    assert ab._child(spec, "") == dict(done=True)
+    assert "AMPO_JAX_STOCK_THREEFRY" not in seen["env"] and "XLA_FLAGS" not in seen["env"]
+    assert seen["env"]["AMPO_JAX_CACHE_DIR"] == "off" and seen["spec"] == spec
+    ab._child(spec, "AMPO_JAX_STOCK_THREEFRY=0 xla_a=1")
+    assert seen["env"]["AMPO_JAX_STOCK_THREEFRY"] == "0" and seen["env"]["XLA_FLAGS"] == "--xla_a=1"
+    ab._child(spec, None)  # the start state: the caller's settings
+    assert seen["env"]["AMPO_JAX_STOCK_THREEFRY"] == "1" and seen["env"]["XLA_FLAGS"] == "--xla_mine=1"
+
+
 def test_ab_with_no_calls_compares_the_compile_alone(tmp_path, monkeypatch):
     """``--calls 0``: each process only compiles, and the arms are compared on the compile's seconds
     (the processes here are stand-ins that report given compile times)."""
@@ -637,9 +661,11 @@ def test_ab_with_no_calls_compares_the_compile_alone(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--ab="], "--ab needs at least two arms (XLA_FLAGS strings), got 1"),
+    (["--ab="], "--ab needs at least two arms, got 1"),
+    (["--ab=", "--ab", "A=1 a=1 A=2"], "--ab arm 'A=1 a=1 A=2' sets A twice"),
     (["--ab=", "--ab", "XLA_FLAGS=--a=1"], "--ab arm 'XLA_FLAGS=--a=1' sets XLA_FLAGS, which the A/B sets itself"),
-    (["--ab=", "--ab", "AMPO_JAX_CACHE_DIR=/tmp/c"], "sets AMPO_JAX_CACHE_DIR, which the A/B sets itself"),
+    (["--ab=", "--ab", "AMPO_JAX_CACHE_DIR=/tmp/c"], "sets AMPO_JAX_CACHE_DIR, which the A/B sets itself; not "
+     "allowed: XLA_FLAGS, AMPO_JAX_CACHE_DIR, JAX_COMPILATION_CACHE_DIR, AMPO_JAX_OWN_CACHE_DIR, AMPO_JAX_OWN_XLA_FLAG\n"),
     (["--ab", "B=1 A=2", "--ab", "A=2 B=1"], "--ab arms must differ"),
     (["--ab=", "--ab", "a=1", "--rounds", "4"], "--rounds must be >= 5, got 4: with 4 fresh processes per arm "
      "the smallest Mann-Whitney p is 0.029"),
@@ -670,9 +696,9 @@ def test_ab_runs_each_arm_in_a_fresh_process_with_its_flags(tmp_path):
     # and its variables reach its processes alone
     assert {r["xla_flags"] for r in default["runs"]} == {"--xla_cpu_enable_concurrency_optimized_scheduler=false"}
     assert {r["xla_flags"] for r in other["runs"]} == {arm}
-    assert all(r["arm_env"] == {} for r in default["runs"])
+    assert all(r["arm_env"] == {"AMPO_JAX_STOCK_THREEFRY": None} for r in default["runs"])
     assert all(r["arm_env"] == {"AMPO_JAX_STOCK_THREEFRY": "1"} for r in other["runs"])
-    assert other["env"] == {"AMPO_JAX_STOCK_THREEFRY": "1"} and other["flags"] == arm
+    assert other["variables"] == {"AMPO_JAX_STOCK_THREEFRY": "1"} and other["flags"] == arm
     for a in result["arms"]:
         assert a["failed"] == 0 and a["unit_s"]["n"] == 5 and 0 < a["unit_s"]["min"] <= a["unit_s"]["max"]
     assert other["vs_first"]["verdict"] in ("faster", "slower", "not separated")

@@ -158,9 +158,9 @@ def compiler_options(traced) -> dict:
     return dict(XLA_DEFAULT_SCHEDULER)
 
 
-def compile_timed(traced) -> tuple[Any, float, float]:
-    """(``traced.lower().compile()`` with ``compiler_options(traced)``, the lowering's seconds, the
-    XLA compile's seconds)."""
+def compile_and_time(traced) -> tuple[Any, float, float]:
+    """(``traced.lower().compile()`` with ``compiler_options(traced)``, the seconds of the lowering
+    and of choosing the options, the seconds of the XLA compile)."""
     t = time.perf_counter()
     lowered, options = traced.lower(), compiler_options(traced)
     t_lowered = time.perf_counter()
@@ -170,4 +170,4 @@ def compile_timed(traced) -> tuple[Any, float, float]:
 
 def compile(traced) -> Any:
     """``traced.lower().compile()`` with ``compiler_options(traced)``."""
-    return compile_timed(traced)[0]
+    return compile_and_time(traced)[0]

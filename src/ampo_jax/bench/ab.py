@@ -12,8 +12,9 @@ machine's speed over the run falls on every arm alike), for ``rounds`` rounds.
 
 A process compiles the unit's program (timed), calls it once to warm up, then ``calls`` times; its
 value is the best call's seconds per unit. With ``calls = 0`` it only compiles, and its value is the
-compile's seconds (tracing, lowering and the cold XLA compile): an A/B of compile time. Per arm the report gives the min, median, quartiles and
-max of those values over the rounds and the median compile time. Each arm is compared with the first
+compile's seconds (tracing, lowering and the cold XLA compile): an A/B of compile time. Per arm
+the report gives the min, median, quartiles and max of those values over the rounds and the median
+compile time. Each arm is compared with the first
 (``compare``): the ratio of medians, and a verdict ("faster" / "slower") only where the two arms'
 interquartile ranges do not overlap and a two-sided Mann-Whitney U test gives p < 0.01, otherwise
 "not separated"; and, paired by round (which cancels the machine's drift over the run, often larger
@@ -201,14 +202,7 @@ def measure(spec: dict) -> dict:
         cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], spec.get("overrides") or {}, seeds=1)
         trainer = Trainer(cfg, envs.from_config(cfg))
         ts = harness.ready(trainer.start())
-        t = time.perf_counter()
-        compiled, _, xla_compile_s = xla.compile_timed(trainer.epoch.trace(ts, jax.numpy.int32(0)))
-        compile_s = time.perf_counter() - t
-        extra = dict(xla_compile_s=xla_compile_s)  # the XLA compile alone, without tracing and lowering
-
-        def epoch(ts, index):
-            return compiled(ts, index)[0]
-        times, units = _time_program(epoch, ts, (jax.numpy.int32(0),), calls), 1
+        jitted, consts, units = trainer.epoch, (jax.numpy.int32(0),), 1
     else:
         cfg = _phase_config(spec["env"])
         env = envs.from_config(cfg)
@@ -216,12 +210,19 @@ def measure(spec: dict) -> dict:
         with open(spec["state"], "rb") as f:
             ts = jax.device_put(pickle.load(f))
         fn, consts, units = phase_program(name, cfg, env, program, ts)
-        compiled, compile_s = harness.compile_timed(fn, ts, *consts, donate_argnums=0)
-        times, extra = _time_program(compiled, ts, consts, calls), {}
+        jitted = jax.jit(fn, donate_argnums=0)  # as harness.compile_timed jits it
+    t = time.perf_counter()
+    compiled, _, xla_compile_s = xla.compile_and_time(jitted.trace(ts, *consts))
+    compile_s = time.perf_counter() - t  # tracing, lowering and the XLA compile
+    if name == "epoch":  # the epoch program's state, without its metrics
+        run = lambda ts, index: compiled(ts, index)[0]  # noqa: E731
+    else:
+        run = compiled
+    times = _time_program(run, ts, consts, calls)
     per_unit = [s / units for s in times]
-    return dict(compile_s=compile_s, unit_s=min(per_unit, default=None), unit_s_all=per_unit, units_per_call=units,
-                xla_flags=os.environ.get("XLA_FLAGS", ""), load=harness.load(),
-                arm_env={k: os.environ.get(k) for k in spec.get("arm_env", ())}, **extra)
+    return dict(compile_s=compile_s, xla_compile_s=xla_compile_s, unit_s=min(per_unit, default=None),
+                unit_s_all=per_unit, units_per_call=units, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                load=harness.load(), arm_env={k: os.environ.get(k) for k in spec.get("arm_env", ())})
 
 
 def worker(spec: dict) -> dict:
@@ -238,7 +239,8 @@ def worker(spec: dict) -> dict:
 
 def _child(spec: dict, arm: str | None) -> dict:
     """``worker(spec)`` in a fresh process with ``arm``'s ``XLA_FLAGS`` and variables (None: the
-    caller's) and no persistent compilation cache; a failure is a dict with ``error``."""
+    caller's) and no persistent compilation cache; a failure is a dict with ``error``. The variables
+    any arm sets (``spec['arm_env']``) are the arm's alone: the caller's values of them are dropped."""
     env = dict(os.environ, AMPO_JAX_CACHE_DIR="off")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("AMPO_JAX_OWN_CACHE_DIR", None)
@@ -250,8 +252,9 @@ def _child(spec: dict, arm: str | None) -> dict:
             env["XLA_FLAGS"] = xla_flags
         else:
             env.pop("XLA_FLAGS", None)
+        for name in spec.get("arm_env", ()):
+            env.pop(name, None)
         env.update(variables)
-        spec = dict(spec, arm_env=sorted(variables))
     try:
         proc = subprocess.run([sys.executable, "-m", "ampo_jax.bench", json.dumps(dict(ab=spec))], env=env,
                               capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
@@ -315,8 +318,11 @@ def parse_arm(arm: str) -> tuple[str, dict]:
         if _VARIABLE.match(token):
             name, value = token.split("=", 1)
             if name in _RESERVED:
+                hint = " (write XLA flags as the arm's own tokens)" if name == "XLA_FLAGS" else ""
                 raise BenchError(f"--ab arm {arm!r} sets {name}, which the A/B sets itself; "
-                                 f"not allowed: {', '.join(_RESERVED)} (write XLA flags as flags)")
+                                 f"not allowed: {', '.join(_RESERVED)}{hint}")
+            if name in variables:
+                raise BenchError(f"--ab arm {arm!r} sets {name} twice")
             variables[name] = value
         else:
             flags.append(token if token.startswith("--") else "--" + token)
@@ -324,15 +330,15 @@ def parse_arm(arm: str) -> tuple[str, dict]:
 
 
 def normalize(arm: str) -> str:
-    """An arm in one spelling: its variables, sorted, then its flags with their ``--`` (``b=2
-    B=1 --a=1`` -> ``B=1 --b=2 --a=1``)."""
+    """An arm in one spelling: its variables, sorted, then its flags with their ``--``, in the order
+    given (XLA reads a repeated flag's last value) (``b=2 B=1 --a=1`` -> ``B=1 --b=2 --a=1``)."""
     flags, variables = parse_arm(arm)
     return " ".join([f"{k}={v}" for k, v in sorted(variables.items())] + ([flags] if flags else []))
 
 
 def check(arms: list[str], unit: str, rounds: int, calls: int) -> None:
     if len(arms) < 2:
-        raise BenchError(f"--ab needs at least two arms (XLA_FLAGS strings), got {len(arms)}")
+        raise BenchError(f"--ab needs at least two arms, got {len(arms)}")
     if len(set(arms)) != len(arms):
         raise BenchError(f"--ab arms must differ; got {arms}")
     if unit not in UNITS:
@@ -367,11 +373,12 @@ def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", r
             raise BenchError(f"{os.path.join(out_dir, name)} exists; pass --overwrite to replace it, or another --out")
     t0 = time.perf_counter()
     tmp = tempfile.mkdtemp(prefix="ampo_ab_")
+    parsed = [parse_arm(a) for a in arms]
     spec = dict(unit=unit, env=env_name, calls=calls, algo=algo, preset=preset, overrides=overrides or {},
-                state=os.path.join(tmp, "state.pkl"))
+                state=os.path.join(tmp, "state.pkl"), arm_env=sorted(set().union(*(v for _, v in parsed))))
     result = dict(unit=unit, env=env_name, rounds=rounds, calls=calls, load_before=harness.load(),
                   machine=harness.machine_info(),
-                  arms=[dict(arm=a, flags=parse_arm(a)[0], env=parse_arm(a)[1], runs=[]) for a in arms])
+                  arms=[dict(arm=a, flags=f, variables=v, runs=[]) for a, (f, v) in zip(arms, parsed)])
     if unit == "epoch":
         result.update(algo=algo, preset=preset, overrides=overrides or {})
     log(f"ampo bench --ab: {unit} on {env_name}, {len(arms)} arms x {rounds} rounds, load {result['load_before']}")
@@ -432,11 +439,13 @@ def markdown(result: dict) -> str:
              + " vs first arm | paired by round |",
              "|---|---|---|---|---|---|" + ("" if compile_only else "---|") + "---|---|"]
     scale, digits = (1, 1) if compile_only else (1e3, 3)
+    first = result["arms"][0]
+    first_failed = (first["compile"] if compile_only else first["unit_s"]) is None
     for arm in result["arms"]:
         s = arm["compile"] if compile_only else arm["unit_s"]
         vs = arm.get("vs_first")
         vs_text = (f"{vs['speedup']:.2f}x, p = {vs['p']:.3f}: **{vs['verdict']}**" if vs else
-                   ("(first)" if arm is result["arms"][0] else "too few runs"))
+                   "(first)" if arm is first else "the first arm failed" if first_failed else "too few runs")
         if vs and "paired_speedup" in vs:
             vs_text += (f" | {vs['paired_speedup']:.2f}x ({vs['paired_min']:.2f}-{vs['paired_max']:.2f}), "
                         f"p = {vs['paired_p']:.3f}: **{vs['paired_verdict']}**")
@@ -446,7 +455,7 @@ def markdown(result: dict) -> str:
             vs_text += " | too few rounds"
         fail = f" ({arm['failed']} failed)" if arm["failed"] else ""
         if s is None:
-            first_error = next(r["error"] for r in arm["runs"] if "error" in r)
+            first_error = next(r["error"] for r in arm["runs"] if "error" in r).replace("|", "\\|")
             lines.append(f"| `{label(arm['arm'])}` | every run failed: {first_error} |" + " |" * (6 if compile_only else 7))
             continue
         cells = [f"{s[k] * scale:.{digits}f}" for k in ("min", "q1", "median", "q3", "max")]

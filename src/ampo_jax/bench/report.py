@@ -73,7 +73,7 @@ def targets(result: dict, limits: dict | None = None) -> list[dict]:
         dict(target="compiled epoch faster than the per-step-jit epoch", value=f"{ep['compiled_over_per_step']:.1f}x",
              met=ep["compiled_over_per_step"] > t["epoch_compiled_over_per_step_min"]),
         dict(target=f"{ep['env']} smoke-size AMPO epoch program: cold XLA compile <= {t['epoch_compile_cold_max_s']:g} s",
-             value=f"{ep['compile_cold_s']:.1f} s", met=ep["compile_cold_s"] <= t["epoch_compile_cold_max_s"]),
+             value=f"{ep['compile_cold_s']:.2f} s", met=ep["compile_cold_s"] <= t["epoch_compile_cold_max_s"]),
     ]
     n, ratio = t["seeds_scaling_seeds"], t["seeds_scaling_max_ratio"]
     scaled = [r for r in ep["seeds"] if r["seeds"] == n]
