@@ -189,8 +189,9 @@ def _time_program(compiled, carry, consts: tuple, calls: int) -> list[float]:
 
 
 def measure(spec: dict) -> dict:
-    """One arm's measurement in this process (its ``XLA_FLAGS`` and variables already set): compile s, and the
-    seconds per unit of each of ``spec['calls']`` calls after a warm-up call."""
+    """One arm's measurement in this process (its ``XLA_FLAGS`` and variables already set): compile
+    s (the whole, and the XLA compile alone), and the seconds per unit of each of ``spec['calls']``
+    calls after a warm-up call (none where ``calls`` is 0)."""
     import jax
 
     from ampo_jax import config as config_lib, envs, loop, xla
