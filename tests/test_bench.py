@@ -671,6 +671,9 @@ def test_ab_with_no_calls_compares_the_compile_alone(tmp_path, monkeypatch):
      "the smallest Mann-Whitney p is 0.029"),
     (["--ab=", "--ab", "a=1", "--rounds", "0"], "--rounds must be >= 5, got 0"),
     (["--ab=", "--ab", "a=1", "--calls", "-1"], "--calls must be >= 0 (0: time the compile alone), got -1"),
+    (["--ab=", "--ab", "a=1", "--seeds", "2"], "--seeds must be >= 1, and above 1 only with --unit epoch; got 2 "
+     "with --unit model_step"),
+    (["--ab=", "--ab", "a=1", "--unit", "epoch", "--seeds", "0"], "--seeds must be >= 1"),
     (["--ab", "a=1", "--ab=--a=1"], "--ab arms must differ"),
     (["--ab=", "--ab", "a=1", "--unit", "epoch", "--algo", "pets", "--preset", "mbpo"],
      "preset 'mbpo' is not defined for pets"),
@@ -724,10 +727,11 @@ def test_ab_times_a_whole_epoch_program(tmp_path):
     out = tmp_path / "ab"
     p = _cli("--out", str(out), "--env", "inverted_pendulum", "--unit", "epoch", "--algo", "mbpo", "--preset",
              "smoke", "--set", "loop.epoch_length=25", "--ab=", "--ab=xla_cpu_experimental_ynn_fusion_type=",
-             "--rounds", "6", "--calls", "1")
+             "--rounds", "6", "--calls", "1", "--seeds", "2")
     assert p.returncode == 0, p.stderr[-2000:]
     result = json.loads((out / "ab.json").read_text())
-    assert result["overrides"] == {"loop.epoch_length": "25"} and result["algo"] == "mbpo"
+    assert result["overrides"] == {"loop.epoch_length": "25"} and result["algo"] == "mbpo" and result["seeds"] == 2
+    assert "(mbpo, smoke preset, 2 seeds vmapped, loop.epoch_length=25)" in (out / "ab.md").read_text()
     for a in result["arms"]:
         assert a["failed"] == 0 and a["unit_s"]["n"] == 6 and all(r["units_per_call"] == 1 for r in a["runs"])
         assert all(0 < r["xla_compile_s"] < r["compile_s"] for r in a["runs"])  # the XLA compile within the whole

@@ -176,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="with --ab --unit epoch (default: paper)")
     bench.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="with --ab --unit epoch: a config override, as for train")
+    bench.add_argument("--seeds", type=int, default=1, metavar="N",
+                       help="with --ab --unit epoch: seeds vmapped in the epoch program (default: 1)")
     return parser
 
 
@@ -286,7 +288,8 @@ def _bench(parser, args, argv) -> int:
             except config_lib.ConfigError as err:
                 raise bench.BenchError(str(err)) from None
             ab.run_ab(args.out, args.ab, args.unit, env_name=args.env, rounds=args.rounds, calls=args.calls,
-                      algo=args.algo, preset=args.preset, overrides=overrides, overwrite=args.overwrite)
+                      algo=args.algo, preset=args.preset, overrides=overrides, seeds=args.seeds,
+                      overwrite=args.overwrite)
         else:
             from ampo_jax.bench import suite
 

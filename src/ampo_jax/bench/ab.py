@@ -200,7 +200,8 @@ def measure(spec: dict) -> dict:
 
     name, calls = spec["unit"], spec["calls"]
     if name == "epoch":
-        cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], spec.get("overrides") or {}, seeds=1)
+        cfg = config_lib.resolve(spec["env"], spec["algo"], spec["preset"], spec.get("overrides") or {},
+                                 seeds=spec.get("seeds", 1))
         trainer = Trainer(cfg, envs.from_config(cfg))
         ts = harness.ready(trainer.start())
         jitted, consts, units = trainer.epoch, (jax.numpy.int32(0),), 1
@@ -354,19 +355,21 @@ def check(arms: list[str], unit: str, rounds: int, calls: int) -> None:
 
 
 def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", rounds: int = 8, calls: int = 3,
-           algo: str = "ampo", preset: str = "paper", overrides: dict | None = None, overwrite: bool = False,
-           log: Callable[[str], None] = print) -> dict:
+           algo: str = "ampo", preset: str = "paper", overrides: dict | None = None, seeds: int = 1,
+           overwrite: bool = False, log: Callable[[str], None] = print) -> dict:
     """Measure every arm ``rounds`` times, interleaved, and write ``out_dir/ab.json`` and ``ab.md``."""
     from ampo_jax import config as config_lib, envs, rundir
     from ampo_jax.bench import harness
 
     arms = [normalize(a) for a in arms]
     check(arms, unit, rounds, calls)
+    if seeds < 1 or (seeds != 1 and unit != "epoch"):
+        raise BenchError(f"--seeds must be >= 1, and above 1 only with --unit epoch; got {seeds} with --unit {unit}")
     if env_name not in envs.ENV_NAMES:
         raise BenchError(f"unknown env {env_name!r}; valid: {', '.join(envs.ENV_NAMES)}")
     if unit == "epoch":
         try:
-            config_lib.resolve(env_name, algo, preset, overrides or {}, seeds=1)
+            config_lib.resolve(env_name, algo, preset, overrides or {}, seeds=seeds)
         except config_lib.ConfigError as err:
             raise BenchError(str(err)) from None
     for name in ("ab.json", "ab.md"):
@@ -375,13 +378,13 @@ def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", r
     t0 = time.perf_counter()
     tmp = tempfile.mkdtemp(prefix="ampo_ab_")
     parsed = [parse_arm(a) for a in arms]
-    spec = dict(unit=unit, env=env_name, calls=calls, algo=algo, preset=preset, overrides=overrides or {},
+    spec = dict(unit=unit, env=env_name, calls=calls, algo=algo, preset=preset, overrides=overrides or {}, seeds=seeds,
                 state=os.path.join(tmp, "state.pkl"), arm_env=sorted(set().union(*(v for _, v in parsed))))
     result = dict(unit=unit, env=env_name, rounds=rounds, calls=calls, load_before=harness.load(),
                   machine=harness.machine_info(),
                   arms=[dict(arm=a, flags=f, variables=v, runs=[]) for a, (f, v) in zip(arms, parsed)])
     if unit == "epoch":
-        result.update(algo=algo, preset=preset, overrides=overrides or {})
+        result.update(algo=algo, preset=preset, overrides=overrides or {}, seeds=seeds)
     log(f"ampo bench --ab: {unit} on {env_name}, {len(arms)} arms x {rounds} rounds, load {result['load_before']}")
     try:
         if unit != "epoch":
@@ -422,6 +425,7 @@ def run_ab(out_dir: str, arms: list[str], unit: str, env_name: str = "hopper", r
 
 def markdown(result: dict) -> str:
     what = result["unit"] + (f" ({result['algo']}, {result['preset']} preset"
+                             + (f", {result['seeds']} seeds vmapped" if result.get("seeds", 1) > 1 else "")
                              + "".join(f", {k}={v}" for k, v in result.get("overrides", {}).items()) + ")"
                              if result["unit"] == "epoch" else " (paper preset, AMPO's sizes)")
     compile_only = result["calls"] == 0
