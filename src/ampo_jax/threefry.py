@@ -13,8 +13,8 @@ gives the CPU the same rolled loop with each shift amount masked to its low 5 bi
 Threefry's rotations are 1..31, so masking changes no amount, and no value: every operation is on
 uint32, exact. LLVM knows that a masked amount is below 32, drops the tests and has nothing to
 unswitch. The same loop, with one ``and`` per shift more in the HLO, so XLA's own passes do not
-grow (with the unrolled lowering jax uses on GPU they did: docs/benchmarks.md). tests/test_threefry.py checks the hash against
-Random123's known answers and a NumPy Threefry-2x32 on random keys and counters, and that jax's
+grow (with the unrolled lowering jax uses on GPU they did: docs/benchmarks.md).
+tests/test_threefry.py checks the hash against Random123's known answers and a NumPy Threefry-2x32 on random keys and counters, and that jax's
 samplers give the same draws through it.
 """
 

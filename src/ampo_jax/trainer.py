@@ -108,7 +108,7 @@ class Trainer:
     def compile(self, ts) -> CompiledEpoch:
         """The epoch and evaluation programs for states shaped like ``ts``, compiled and timed."""
         t = time.perf_counter()
-        epoch, _, compile_s = xla.compile_and_time(self.epoch.trace(ts, jnp.int32(0), *self.study_values))
+        epoch, compile_s = xla.compile_and_time(self.epoch.trace(ts, jnp.int32(0), *self.study_values))
         t_epoch = time.perf_counter()  # tracing and lowering: the rest of t_epoch - t
         # eval keys: shaped like the state's
         evaluate = xla.compile(self.evaluate.trace(self.policy_state(ts), ts.key))

@@ -158,14 +158,13 @@ def compiler_options(traced) -> dict:
     return dict(XLA_DEFAULT_SCHEDULER)
 
 
-def compile_and_time(traced) -> tuple[Any, float, float]:
-    """(``traced.lower().compile()`` with ``compiler_options(traced)``, the seconds of the lowering
-    and of choosing the options, the seconds of the XLA compile)."""
-    t = time.perf_counter()
+def compile_and_time(traced) -> tuple[Any, float]:
+    """(``traced.lower().compile()`` with ``compiler_options(traced)``, the seconds of the XLA
+    compile alone: not the lowering, nor choosing the options)."""
     lowered, options = traced.lower(), compiler_options(traced)
-    t_lowered = time.perf_counter()
+    t = time.perf_counter()
     compiled = lowered.compile(compiler_options=options or None)
-    return compiled, t_lowered - t, time.perf_counter() - t_lowered
+    return compiled, time.perf_counter() - t
 
 
 def compile(traced) -> Any:

@@ -214,7 +214,7 @@ def measure(spec: dict) -> dict:
         fn, consts, units = phase_program(name, cfg, env, program, ts)
         jitted = jax.jit(fn, donate_argnums=0)  # as harness.compile_timed jits it
     t = time.perf_counter()
-    compiled, _, xla_compile_s = xla.compile_and_time(jitted.trace(ts, *consts))
+    compiled, xla_compile_s = xla.compile_and_time(jitted.trace(ts, *consts))
     compile_s = time.perf_counter() - t  # tracing, lowering and the XLA compile
     if name == "epoch":  # the epoch program's state, without its metrics
         run = lambda ts, index: compiled(ts, index)[0]  # noqa: E731
