@@ -5,8 +5,9 @@ whole interrupted-and-resumed sweeps are slow tests (``make test-slow``), the lo
 The cells are test_sweep's two SAC cells at 40 epochs with the replay buffer held at the shared
 smoke runs' 300 slots: the same programs as the shared 4-epoch runs (so the compilation cache
 serves them). A smoke SAC epoch takes 0.3 s on one CPU and under 0.05 s on another, so a cell that
-starts first could finish its 40 before the other logs one: the Ctrl-C tests pause each cell
-(SIGSTOP) once it has logged an epoch, until every cell has (``hold_each_cell_after_an_epoch``)."""
+starts first could finish its 40 before the other logs one: the interrupt tests pause each cell
+(SIGSTOP) once it has logged an epoch, interrupt, and let the cells go on only once the SIGINT
+passed on to each is pending (``hold_each_cell_after_an_epoch``, ``interrupt_while_paused``)."""
 
 import os
 import re
@@ -59,26 +60,52 @@ def wait_until(condition, what, proc=None):
         time.sleep(0.02)
 
 
-def hold_each_cell_after_an_epoch(out, proc=None):
-    """Wait until every cell has logged an epoch, pausing each (SIGSTOP to its lock's process, the one
-    training it) once it has, so none finishes its 40 while another is still starting; then let them
-    all go on (SIGCONT). A test interrupts right after: every cell is then mid-run, on any CPU."""
-    paused = {}
+def sigint_pending(pid) -> bool:
+    """Whether a SIGINT waits for the process (stopped: a signal sent to it waits until SIGCONT)."""
+    with open(f"/proc/{pid}/status") as f:
+        masks = [int(line.split()[1], 16) for line in f if line.startswith(("SigPnd:", "ShdPnd:"))]
+    return any(mask >> (signal.SIGINT - 1) & 1 for mask in masks)
+
+
+def pause(pid, paused):
+    os.kill(pid, signal.SIGSTOP)
+    paused.append(pid)
+
+
+def interrupt_while_paused(paused, interrupt, proc=None):
+    """Interrupt (``interrupt()``) while the cell processes ``paused`` are stopped, wait until the
+    SIGINT passed on to each is pending, then let them go on (SIGCONT): each stops after the epoch it
+    is in, however fast the CPU; none can finish between its release and its SIGINT."""
+    try:
+        interrupt()
+        wait_until(lambda: all(sigint_pending(pid) for pid in paused), "every cell's SIGINT is pending", proc)
+    finally:
+        for pid in paused:
+            os.kill(pid, signal.SIGCONT)
+
+
+def hold_each_cell_after_an_epoch(out, interrupt, proc=None):
+    """Pause each cell (SIGSTOP to its lock's process, the one training it) once it has logged an
+    epoch, so none finishes its 40 while another is still starting; once every cell is paused,
+    interrupt them all (``interrupt_while_paused``)."""
+    paused, seen = [], set()
 
     def every_cell_paused():
         for name in CELLS:
-            if name not in paused and epochs_logged(out, name) >= 1:
+            if name not in seen and epochs_logged(out, name) >= 1:
                 holder = locks.read_lock(locks.lock_path(out, name))
                 assert holder is not None and epochs_logged(out, name) < EPOCHS, f"{name} finished unpaused"
-                os.kill(holder["pid"], signal.SIGSTOP)
-                paused[name] = holder["pid"]
-        return len(paused) == len(CELLS)
+                pause(holder["pid"], paused)
+                seen.add(name)
+        return len(seen) == len(CELLS)
 
     try:
         wait_until(every_cell_paused, "every cell logged an epoch", proc)
-    finally:
-        for pid in paused.values():
+    except BaseException:
+        for pid in paused:
             os.kill(pid, signal.SIGCONT)
+        raise
+    interrupt_while_paused(paused, interrupt, proc)
 
 
 def assert_resumable(out, name):
@@ -125,8 +152,7 @@ def test_ctrl_c_on_local_workers_stops_every_cell_checkpointed_and_the_same_comm
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        hold_each_cell_after_an_epoch(out, proc)
-        proc.send_signal(signal.SIGINT)
+        hold_each_cell_after_an_epoch(out, lambda: proc.send_signal(signal.SIGINT), proc)
         text, _ = proc.communicate(timeout=DEADLINE_S)
     finally:
         if proc.poll() is None:
@@ -177,9 +203,11 @@ def test_submitit_local_trains_the_sweep_and_a_requeued_cell_resumes(long_sweep,
         wait_until(lambda: epochs_logged(out, CELLS[0]) >= 1 or not driver.is_alive(), "the first cell logged an epoch")
         holder = locks.read_lock(lock)
         assert holder is not None and epochs_logged(out, CELLS[0]) < EPOCHS, "the cell finished before its preemption"
+        paused = []
+        pause(holder["pid"], paused)
         with open(f"/proc/{holder['pid']}/stat") as f:
             task_pid = int(f.read().rsplit(")", 1)[1].split()[1])  # the cell process's parent: submitit's task
-        os.kill(task_pid, signal.SIGUSR2)
+        interrupt_while_paused(paused, lambda: os.kill(task_pid, signal.SIGUSR2))
     finally:
         driver.join(DEADLINE_S)
     assert not driver.is_alive() and "error" not in result, result.get("error")
@@ -203,11 +231,8 @@ def test_ray_local_trains_the_sweep_and_ctrl_c_cancels_every_cell_checkpointed(l
     ray.init(num_cpus=2, include_dashboard=False)
     handler = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
     try:
-        def interrupt():
-            hold_each_cell_after_an_epoch(out)
-            os.kill(os.getpid(), signal.SIGINT)
-
-        watcher = threading.Thread(target=interrupt)
+        watcher = threading.Thread(target=hold_each_cell_after_an_epoch,
+                                   args=(out, lambda: os.kill(os.getpid(), signal.SIGINT)))
         watcher.start()
         lines = []
         with pytest.raises(run.Interrupted, match="stopped after their epoch"):
