@@ -323,7 +323,8 @@ def test_quick_bench_writes_valid_json_and_a_table(tmp_path):
     cfg = epochs.epoch_config("inverted_pendulum", 1)
     assert (ps["k"], ps["chunks"]) == (algorithms.rollout_length(cfg, 0), algorithms.chunks_per_epoch(cfg))
     assert result["machine"]["versions"]["jax"] == jax.__version__
-    assert len(result["targets"]) == 11  # no 4-seed point in --quick
+    # every target but the 4-seed one (--quick has no 4-seed point): 6 of issue 8, AMPO/MBPO, 6 against PyTorch
+    assert len(result["targets"]) == 13 and not any("vmapped seeds" in t["target"] for t in result["targets"])
     assert "AMPO's adapting epoch <= 1.5x MBPO's (composed, paper preset)" in {t["target"] for t in result["targets"]}
     p = result["planner"]
     assert p["env"] == "hopper" and list(p["presets"]) == list(plans.PRESETS)

@@ -268,6 +268,23 @@ def test_two_processes_racing_for_one_cell_train_it_once(tmp_path):
     assert not os.path.exists(locks.lock_path(out, CELLS[0]))
 
 
+def test_a_cell_process_takes_the_sigint_that_stops_it_from_a_worker_that_ignores_or_blocks_it():
+    """An engine job's cell process (``executors.start_cell``) starts with SIGINT at its default and
+    unblocked, whatever its worker had (a background driver ignores SIGINT, a Ray worker blocks it): the
+    SIGINT that stops the cell after its epoch must reach it. SIGUSR2 (submitit's) stays ignored."""
+    def worker_then_cell():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT])
+        executors._cell_signals()
+
+    probe = ("import signal; print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN, "
+             "signal.getsignal(signal.SIGUSR2) is signal.SIG_IGN, signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))")
+    for preexec, expected in ((worker_then_cell, "False True False"),
+                              (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN), "True False False")):
+        p = subprocess.run([sys.executable, "-c", probe], preexec_fn=preexec, capture_output=True, text=True, timeout=60)
+        assert p.stdout.split() == expected.split(), p.stderr  # the second: the probe sees an inherited SIG_IGN
+
+
 def test_a_lock_of_an_earlier_attempt_of_the_same_engine_job_is_taken_over(tmp_path, monkeypatch):
     """A requeued SLURM job (or retried Ray task) keeps its id: its own earlier attempt's lock, from
     any host, is stale; another job's lock from another host is held."""

@@ -126,9 +126,12 @@ def cell_args(path: str, out_dir: str, size: str, name: str, progress: str, chec
 
 def _cell_signals() -> None:
     """In the cell process before exec: no signal blocked (a Ray worker blocks SIGINT, and a child
-    inherits the mask: it would never see the SIGINT that stops it) and SIGUSR2 ignored (an ignored
-    signal stays ignored across exec)."""
+    inherits the mask: it would never see the SIGINT that stops it), SIGINT at its default (a job
+    whose driver ignores SIGINT, as a background job does, would hand that on, and the SIGINT that
+    stops the cell after its epoch would be discarded; the cell's own session keeps a terminal's
+    Ctrl-C away from it) and SIGUSR2 ignored (an ignored signal stays ignored across exec)."""
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGUSR2, signal.SIG_IGN)
 
 
