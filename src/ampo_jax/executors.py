@@ -232,6 +232,10 @@ class CellTask:
 def ray_cell(args: list[str]) -> int:
     """One cell as a Ray task: its ``--cell`` process; ``ray.cancel`` (a KeyboardInterrupt here) is
     passed on as SIGINT, so the cell stops after its epoch, checkpointed."""
+    # Ray's cancel raises KeyboardInterrupt here only where Python handles SIGINT; a worker of a driver
+    # that ignores SIGINT (a background job) inherits that, and the cancel would never reach the cell
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     job = ""
     try:
         import ray
