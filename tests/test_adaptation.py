@@ -13,6 +13,7 @@ import pytest
 from ampo_jax import adaptation as A
 from ampo_jax import algorithms
 from ampo_jax import dynamics as D
+from ampo_jax import nets
 
 
 def brute_force_mmd2(x, y, sigmas):
@@ -306,6 +307,56 @@ def test_the_extractor_step_reuses_the_last_critic_minibatch(loss):
                                  jax.random.PRNGKey(8), CFG, variant, DC.weight_decays)
     jax.eval_shape(lambda c: iteration(0, c), A.iteration_start(state, model.params))
     assert calls == {"real": 1, "sim": 1}
+
+
+def _recomputed_wgan_iteration(i, c, variant, sample_real, sample_sim, key):
+    """One WGAN iteration written out plainly: the critic steps one by one on features taken per
+    minibatch, then the extractor step's loss recomputed from its inputs and differentiated whole."""
+    state, real, sim = c.state, c.real, c.sim
+    k_r, k_s, k_gp = jax.random.split(jax.random.split(jax.random.fold_in(key, i), 3)[0], 3)
+    n = CFG.critic_steps
+    x_r, x_s = jax.vmap(sample_real)(jax.random.split(k_r, n)), jax.vmap(sample_sim)(jax.random.split(k_s, n))
+    for j, k in enumerate(jax.random.split(k_gp, n)):
+        state, _ = A.critic_step(state, D.features(real, x_r[j]), D.features(sim, x_s[j]), k, CFG)
+
+    def loss(params):
+        r, s = params
+        r = s if variant.extractors == "shared" else r
+        c_r, c_s = A.critic_apply(state.critic, D.features(r, x_r[-1])), A.critic_apply(state.critic, D.features(s, x_s[-1]))
+        return jnp.mean(A.wasserstein_loss(c_r, c_s))
+
+    e_loss, (g_real, g_sim) = jax.value_and_grad(loss)((real, sim))
+    adam = optax.adam(CFG.learning_rate)
+    sim, sim_opt = nets.apply_gradients(adam, g_sim, state.sim_opt, sim)
+    if variant.extractors == "two":
+        real, real_opt = nets.apply_gradients(adam, g_real, state.real_opt, real)
+        state = state.replace(real_opt=real_opt)
+    elif variant.extractors == "shared":
+        real = sim
+    return c._replace(state=state.replace(sim_opt=sim_opt), real=real, sim=sim, extractor_loss=e_loss)
+
+
+@pytest.mark.parametrize("extractors", ["two", "shared", "frozen_real"])
+def test_a_wgan_iteration_equals_the_one_that_recomputes_the_extractor_steps_forward_pass(extractors):
+    """The extractor step runs the pullback of the last critic step's forward pass (``jax.vjp``)
+    instead of a second forward pass: three iterations give the extractors, the critic and the loss
+    that recomputing gives, to float rounding."""
+    model = D.init(jax.random.PRNGKey(6), 3, 2, DC)
+    variant = algorithms.Variant("wgan", extractors)
+    sample_real, sample_sim = _samplers(2.0)
+    key = jax.random.PRNGKey(8)
+    iteration = A.make_iteration(model.params, sample_real, sample_sim, key, CFG, variant, DC.weight_decays)
+    ours = theirs = A.iteration_start(A.init(jax.random.PRNGKey(7), model.params, CFG, variant), model.params)
+    for i in range(3):
+        ours = jax.jit(iteration)(i, ours)
+        theirs = jax.jit(functools.partial(_recomputed_wgan_iteration, variant=variant, sample_real=sample_real,
+                                           sample_sim=sample_sim, key=key))(i, theirs)
+    assert not _same(ours.sim, model.params.features)
+    for name in ("real", "sim", "extractor_loss"):
+        for a, b in zip(jax.tree.leaves(getattr(ours, name)), jax.tree.leaves(getattr(theirs, name))):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
+    for a, b in zip(jax.tree.leaves(ours.state), jax.tree.leaves(theirs.state)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
 DECAYING = D.DynamicsConfig(hidden_sizes=(16, 16), weight_decays=(0.1, 0.2, 0.3), ensemble_size=3, num_elites=2)

@@ -25,7 +25,8 @@ never move.
 Every ensemble member has its own critic, its own minibatches and its own objective (the critic's
 and the extractors' losses are the mean over members, as in the reference code; each member's
 parameters get only its own loss's gradient). The extractor step reuses the last critic step's
-minibatches, as the reference code does. Everything is a pure function of pytrees;
+minibatches, as the reference code does, and their forward pass (the pullback of ``jax.vjp``; the
+extractors do not move between the two). Everything is a pure function of pytrees;
 ``adapt`` takes the input samplers as functions ``key -> x [E, B, in]`` so that the caller decides
 where the data comes from. ``make_adaptation(config, variant)`` binds both once and returns the
 phase's functions (``Adaptation``).
@@ -295,52 +296,70 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
     sg = jax.lax.stop_gradient
 
     def critic_steps(state, real, sim, key):
-        """``critic_steps`` critic updates, each on its own fresh minibatches; also returns the last
-        step's inputs (x_real, x_sim), on which the extractor step follows (as in the reference code).
-        The extractors do not move during the critic steps, so all the steps' features come from
-        one pass per domain over the stacked minibatches (one larger matmul per layer runs faster
-        than several small ones)."""
+        """``critic_steps`` critic updates, each on its own fresh minibatches; the extractor step
+        follows on the last step's minibatches (as in the reference code). The extractors do not move
+        during the critic steps, so the features of all but the last minibatch come from one pass per
+        domain over the stacked minibatches (one larger matmul per layer runs faster than several
+        small ones), and the last minibatch's from ``jax.vjp``, whose pullback the extractor step then
+        runs: its forward pass is the last critic step's, not taken twice (``extractor_step``).
+        Returns (state, last critic loss, last W1 estimate, (h, pullback) of each domain's last
+        minibatch)."""
         n = config.critic_steps
         k_r, k_s, k_gp = jax.random.split(key, 3)
 
         def stacked_features(params, sampler, k):
             x = jax.vmap(sampler)(jax.random.split(k, n))  # [n, E, B, in]
             E, B = x.shape[1], x.shape[2]
-            h = feats(params, jnp.swapaxes(x, 0, 1).reshape(E, n * B, -1))  # [E, n B, F]
-            return sg(jnp.swapaxes(h.reshape(E, n, B, -1), 0, 1)), x[-1]  # [n, E, B, F], [E, B, in]
+            h_last, pullback = jax.vjp(lambda p: feats(p, x[-1]), params)  # [E, B, F]
+            h = h_last[None]
+            if n > 1:
+                h_rest = feats(params, jnp.swapaxes(x[:-1], 0, 1).reshape(E, (n - 1) * B, -1))  # [E, (n-1) B, F]
+                h = jnp.concatenate([jnp.swapaxes(h_rest.reshape(E, n - 1, B, -1), 0, 1), h], axis=0)
+            return sg(h), (h_last, pullback)  # [n, E, B, F]
 
         def body(state, inputs):
             h_r, h_s, k = inputs
             state, (loss, l_wd) = critic_step(state, h_r, h_s, k, config)
             return state, (jnp.mean(loss), jnp.mean(l_wd))
 
-        (h_r, x_r), (h_s, x_s) = stacked_features(real, sample_real, k_r), stacked_features(sim, sample_sim, k_s)
+        (h_r, last_r), (h_s, last_s) = stacked_features(real, sample_real, k_r), stacked_features(sim, sample_sim, k_s)
         state, (losses, w1) = jax.lax.scan(body, state, (h_r, h_s, jax.random.split(k_gp, n)))
-        return state, losses[-1], w1[-1], (x_r, x_s)
+        return state, losses[-1], w1[-1], last_r, last_s
 
-    def extractor_loss(params, critic, x_r, x_s):
+    def extractor_step(critic, last_r, last_s):
+        """The WGAN variants' extractor gradients: mean_e L_WD_e against the critic as it now is, on
+        the last critic step's minibatches, from their features and pullbacks (``critic_steps``).
+        ``shared``: one extractor maps both domains (``real`` equals ``sim``), so it gets both
+        domains' gradients; ``frozen_real``: the real copy's gradient is not used."""
+        (h_r, pull_r), (h_s, pull_s) = last_r, last_s
+        loss = lambda h_r, h_s: jnp.mean(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
+        e_loss, (g_hr, g_hs) = jax.value_and_grad(loss, argnums=(0, 1))(h_r, h_s)
+        (g_real,), (g_sim,) = pull_r(g_hr), pull_s(g_hs)
+        if variant.extractors == "shared":
+            g_real, g_sim = None, jax.tree.map(jnp.add, g_real, g_sim)
+        return e_loss, g_real, g_sim
+
+    def mmd_loss(params, x_r, x_s):
         real, sim, decoder_w = params
         if variant.extractors == "shared":
             real = sim
         elif variant.extractors == "frozen_real":
             real = sg(real)
-        h_r, h_s = feats(real, x_r), feats(sim, x_s)
-        if variant.loss == "mmd":
-            return mmd_objective(h_r, h_s, config) + (copy_decay(sim, decoder_w, decays) if decay else 0.0)
-        return jnp.mean(wasserstein_loss(critic_apply(critic, h_r), critic_apply(critic, h_s)))
+        return (mmd_objective(feats(real, x_r), feats(sim, x_s), config)
+                + (copy_decay(sim, decoder_w, decays) if decay else 0.0))
 
     def iteration(i, c: IterationCarry) -> IterationCarry:
         state, real, sim, decoder_w = c.state, c.real, c.sim, c.decoder_w
         k_critic, k_r, k_s = jax.random.split(jax.random.fold_in(key, i), 3)
         c_loss = w1 = jnp.full((), jnp.nan)
         if wgan:
-            state, c_loss, w1, (x_r, x_s) = critic_steps(state, real, sim, k_critic)
+            state, c_loss, w1, last_r, last_s = critic_steps(state, real, sim, k_critic)
+            if variant.loss == "monitor":
+                return IterationCarry(state, real, sim, decoder_w, c_loss, jnp.full((), jnp.nan), w1)
+            e_loss, g_real, g_sim = extractor_step(sg(state.critic), last_r, last_s)
         else:
-            x_r, x_s = sample_real(k_r), sample_sim(k_s)
-        if variant.loss == "monitor":
-            return IterationCarry(state, real, sim, decoder_w, c_loss, jnp.full((), jnp.nan), w1)
-        e_loss, (g_real, g_sim, g_dec) = jax.value_and_grad(extractor_loss)(
-            (real, sim, decoder_w), sg(state.critic), x_r, x_s)
+            e_loss, (g_real, g_sim, g_dec) = jax.value_and_grad(mmd_loss)(
+                (real, sim, decoder_w), sample_real(k_r), sample_sim(k_s))
         if decay:  # one Adam over every copied layer, as the reference code's optimizer
             decoder_w, decoder_opt = nets.apply_gradients(ext_opt, g_dec, state.decoder_opt, decoder_w)
             state = state.replace(decoder_opt=decoder_opt)
