@@ -296,12 +296,10 @@ def make_iteration(model_params: dynamics.ModelParams, sample_real: Callable, sa
     sg = jax.lax.stop_gradient
 
     def critic_steps(state, real, sim, key):
-        """``critic_steps`` critic updates, each on its own fresh minibatches; the extractor step
-        follows on the last step's minibatches (as in the reference code). The extractors do not move
-        during the critic steps, so the features of all but the last minibatch come from one pass per
-        domain over the stacked minibatches (one larger matmul per layer runs faster than several
-        small ones), and the last minibatch's from ``jax.vjp``, whose pullback the extractor step then
-        runs: its forward pass is the last critic step's, not taken twice (``extractor_step``).
+        """``critic_steps`` critic updates, each on its own fresh minibatches. The extractors do not
+        move during them, so all but the last minibatch go through one stacked pass per domain (one
+        larger matmul per layer runs faster than several small ones) and the last one through
+        ``jax.vjp``: the extractor step that follows on it runs only the pullback (``extractor_step``).
         Returns (state, last critic loss, last W1 estimate, (h, pullback) of each domain's last
         minibatch)."""
         n = config.critic_steps
